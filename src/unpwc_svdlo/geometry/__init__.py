@@ -1,6 +1,6 @@
 """SE(3) helpers."""
 
 from unpwc_svdlo.geometry.kabsch import kabsch
-from unpwc_svdlo.geometry.se3 import euler_to_matrix, pose_from_x
+from unpwc_svdlo.geometry.se3 import accumulate, euler_to_matrix, pose_from_x, to_matrix
 
-__all__ = ["euler_to_matrix", "kabsch", "pose_from_x"]
+__all__ = ["accumulate", "euler_to_matrix", "kabsch", "pose_from_x", "to_matrix"]

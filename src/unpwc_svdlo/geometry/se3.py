@@ -28,3 +28,34 @@ def pose_from_x(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     if x.shape[-1] != 6:
         raise ValueError(f"pose_from_x: x must have shape (..., 6), got {tuple(x.shape)}")
     return euler_to_matrix(x[..., :3]), x[..., 3:]
+
+
+def to_matrix(R: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Homogeneous (..., 4, 4) from rotations (..., 3, 3) and translations (..., 3)."""
+    if R.shape[-2:] != (3, 3) or T.shape[-1] != 3 or R.shape[:-2] != T.shape[:-1]:
+        raise ValueError(f"to_matrix: R must be (..., 3, 3) and T (..., 3) with the same batch "
+                         f"shape, got {tuple(R.shape)} and {tuple(T.shape)}")
+    out = torch.zeros(R.shape[:-2] + (4, 4), dtype=R.dtype, device=R.device)
+    out[..., :3, :3] = R
+    out[..., :3, 3] = T
+    out[..., 3, 3] = 1
+    return out
+
+
+def accumulate(motions: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+    """Sensor poses from frame-to-frame point motions.
+
+    ``motions[k]`` (4, 4) maps points of frame k into frame k+1 (``p_{k+1} = M_k p_k``), as
+    the network's ``(R, T)`` do; the sensor's own motion is its inverse. Returns (K+1, 4, 4)
+    poses of every frame in the frame of the first one (``start``, default the identity):
+    ``pose_{k+1} = pose_k @ inv(M_k)``, in float64.
+    """
+    if motions.dim() != 3 or motions.shape[1:] != (4, 4):
+        raise ValueError(f"accumulate: motions must be (K, 4, 4), got {tuple(motions.shape)}")
+    m = motions.detach().to(torch.float64).cpu()
+    poses = torch.empty((m.shape[0] + 1, 4, 4), dtype=torch.float64)
+    poses[0] = torch.eye(4, dtype=torch.float64) if start is None else start.to(poses)
+    inv = torch.linalg.inv(m)
+    for k in range(m.shape[0]):
+        poses[k + 1] = poses[k] @ inv[k]
+    return poses
