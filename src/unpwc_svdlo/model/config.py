@@ -29,6 +29,7 @@ class ModelConfig:
     cost_k: int = 32        # cost-volume neighbourhoods (point-to-patch, patch-to-patch)
     predictor_k: int = 9    # PointConv neighbourhood inside the flow predictor
     flow_clamp: float = 20.0  # metres; the predicted residual flow is clamped to +-this
+    context_points: int = 64  # PointPWC's extra coarsest level: features only, no pose (0: off)
 
     def __post_init__(self):
         self.num_points = tuple(int(n) for n in self.num_points)
@@ -43,6 +44,9 @@ class ModelConfig:
                              f"got {self.num_points}")
         if not self.width > 0:
             raise ValueError(f"ModelConfig: width must be positive, got {self.width}")
+        if not 0 <= self.context_points <= self.num_points[3]:
+            raise ValueError(f"ModelConfig: context_points must be in [0, C3], got "
+                             f"{self.context_points}")
         for name in ("conv_k", "cost_k", "predictor_k"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ModelConfig: {name} must be >= 1, got {getattr(self, name)}")
@@ -52,7 +56,7 @@ class ModelConfig:
         """The documented CPU configuration: quarter widths, half-size levels, smaller
         neighbourhoods (see docs/architecture.md)."""
         base = dict(num_points=(4096, 1024, 256, 128), width=0.25, conv_k=8, cost_k=16,
-                    predictor_k=8)
+                    predictor_k=8, context_points=32)
         base.update(overrides)
         return cls(**base)
 
