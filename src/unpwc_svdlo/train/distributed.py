@@ -1,0 +1,73 @@
+"""Process-group setup for ``torchrun`` (DistributedDataParallel) and the single-process case.
+
+``torchrun`` sets RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT; with
+WORLD_SIZE > 1 the process group is initialised here: NCCL on CUDA, gloo on the CPU. Each
+process trains on ``cuda:LOCAL_RANK`` (or the CPU).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+__all__ = ["DistInfo", "resolve_device", "setup_distributed", "teardown_distributed"]
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    owns_group: bool = False  # initialised here, so destroyed here
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+
+def resolve_device(device: str | torch.device, local_rank: int = 0) -> torch.device:
+    """"auto" -> CUDA when available, else CPU; a bare "cuda" -> ``cuda:LOCAL_RANK``."""
+    if isinstance(device, torch.device):
+        device = str(device)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise ValueError(f"unknown device {device!r} ({err})") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} asked for, but CUDA is not available")
+        if dev.index is None:
+            dev = torch.device("cuda", local_rank)
+    return dev
+
+
+def setup_distributed(device: str | torch.device = "auto") -> tuple[DistInfo, torch.device]:
+    """Join the process group ``torchrun`` describes (if any) and pick this process's
+    device."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    info = DistInfo(rank=rank, world=world, local_rank=local)
+    dev = resolve_device(device, local)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+        info.owns_group = True
+    elif world > 1:
+        info.rank, info.world = dist.get_rank(), dist.get_world_size()
+    return info, dev
+
+
+def teardown_distributed(info: DistInfo) -> None:
+    if info.owns_group and dist.is_initialized():
+        dist.destroy_process_group()

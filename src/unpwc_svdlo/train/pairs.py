@@ -1,0 +1,134 @@
+"""Consecutive frame pairs (k, k+1) of preprocessed frames, cached in memory.
+
+Every frame is preprocessed once (:class:`PreprocessedSequence`): the network's cloud and
+normals (C0, 3) by :func:`unpwc_svdlo.data.preprocess`, and, for training, the loss cloud
+(M, 3) by :func:`unpwc_svdlo.data.prepare_for_loss` with its normals (min(k, M) neighbours).
+Preprocessing runs on ``device`` (a GPU is much faster) and the results are kept on
+``cache_device`` (CPU memory by default). :class:`FramePairs` is the torch Dataset over the
+pairs of several sequences; :func:`collate_pairs` stacks the network clouds and pads the loss
+clouds with masks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from unpwc_svdlo.data import open_sequence, prepare_for_loss, preprocess
+from unpwc_svdlo.data.preprocess import PreprocessConfig
+from unpwc_svdlo.train.loss import loss_normals, pad_clouds
+
+__all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences"]
+
+
+def open_sequences(root: str | Path, names: list[str], what: str = "training",
+                   need_poses: bool = False) -> list:
+    """Open ``names`` under ``root``, with errors naming the sequence: missing, fewer than 2
+    frames, or (``need_poses``) without ground-truth poses."""
+    out = []
+    for name in names:
+        try:
+            seq = open_sequence(root, name)
+        except FileNotFoundError as err:
+            raise FileNotFoundError(f"{what} sequence {name!r} not found under {root}: "
+                                    f"{err}") from None
+        if len(seq) < 2:
+            raise ValueError(f"{what} sequence {name!r} under {root} has {len(seq)} frame(s); "
+                             f"frame pairs need at least 2")
+        if need_poses and seq.poses is None:
+            raise ValueError(f"{what} sequence {name!r} under {root} has no ground-truth "
+                             f"poses; validation needs them")
+        out.append((str(name), seq))
+    return out
+
+
+class PreprocessedSequence:
+    """One sequence's frames, preprocessed once.
+
+    Attributes:
+        name: the sequence name.
+        points, normals: (K, C0, 3) float32 network clouds and normals.
+        loss_points, loss_normals: K tensors (M_k, 3) (empty lists when ``with_loss`` is off).
+        poses: (K, 4, 4) float64 ground truth or None (never used by the training loss).
+    """
+
+    def __init__(self, name: str, seq, cfg: PreprocessConfig, loss_normal_k: int = 16,
+                 with_loss: bool = True, device: str | torch.device = "cpu",
+                 cache_device: str | torch.device = "cpu",
+                 progress: Callable[[int], None] | None = None):
+        self.name = name
+        k = len(seq)
+        if k < 2:
+            raise ValueError(f"sequence {name!r} has {k} frame(s); frame pairs need at least 2")
+        self.poses = None if seq.poses is None else np.asarray(seq.poses, dtype=np.float64)
+        pts, nrm, self.loss_points, self.loss_normals = [], [], [], []
+        for i in range(k):
+            scan = torch.from_numpy(np.ascontiguousarray(seq[i])).to(device)
+            try:
+                p, n = preprocess(scan, cfg)
+                pts.append(p.to(cache_device))
+                nrm.append(n.to(cache_device))
+                if with_loss:
+                    q = prepare_for_loss(scan, cfg)
+                    if q.shape[0] < 3:
+                        raise ValueError(f"only {q.shape[0]} loss points after ground removal")
+                    self.loss_points.append(q.to(cache_device))
+                    self.loss_normals.append(loss_normals(q, loss_normal_k).to(cache_device))
+            except ValueError as err:
+                raise ValueError(f"sequence {name!r}, frame {i}: {err}") from None
+            if progress is not None:
+                progress(1)
+        self.points = torch.stack(pts)
+        self.normals = torch.stack(nrm)
+
+    def __len__(self) -> int:
+        return self.points.shape[0]
+
+
+class FramePairs(Dataset):
+    """The pairs (k, k+1) of every sequence, in order: sequence by sequence, k ascending.
+
+    Item ``i`` is a dict: ``src_points``, ``src_normals``, ``tgt_points``, ``tgt_normals``
+    (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
+    (M', 3); ``seq`` (int index into ``sequences``) and ``frame`` (k).
+    """
+
+    def __init__(self, sequences: list[PreprocessedSequence]):
+        if not sequences:
+            raise ValueError("FramePairs: no sequences")
+        for s in sequences:
+            if not s.loss_points:
+                raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
+                                 f"loss clouds")
+        self.sequences = sequences
+        self.index = [(j, k) for j, s in enumerate(sequences) for k in range(len(s) - 1)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        j, k = self.index[i]
+        s = self.sequences[j]
+        return {"src_points": s.points[k], "src_normals": s.normals[k],
+                "tgt_points": s.points[k + 1], "tgt_normals": s.normals[k + 1],
+                "src_loss": s.loss_points[k], "tgt_loss": s.loss_points[k + 1],
+                "tgt_loss_normals": s.loss_normals[k + 1], "seq": j, "frame": k}
+
+
+def collate_pairs(items: list[dict]) -> dict:
+    """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
+    :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
+    (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
+    ``seq`` and ``frame`` as (B,) int64."""
+    out = {key: torch.stack([it[key] for it in items])
+           for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
+    out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
+    out["tgt_loss"], out["tgt_loss_normals"], out["tgt_mask"] = pad_clouds(
+        [it["tgt_loss"] for it in items], [it["tgt_loss_normals"] for it in items])
+    out["seq"] = torch.tensor([it["seq"] for it in items])
+    out["frame"] = torch.tensor([it["frame"] for it in items])
+    return out

@@ -1,0 +1,297 @@
+"""The training loop: Adam + StepLR, per-level losses, validation, checkpoints, resume, DDP.
+
+One :class:`Trainer` per process. Batches come from a :class:`DistributedSampler` in every
+case (one replica without DDP), so the order of an epoch is a function of (seed, epoch)
+only; resuming mid-epoch replays that order and skips the batches already done. Only rank 0
+logs, validates and writes files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import random
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import BatchSampler, DataLoader, DistributedSampler
+
+from unpwc_svdlo.train.checkpoint import FORMAT, atomic_save, rng_state, set_rng_state
+from unpwc_svdlo.train.config import TrainConfig
+from unpwc_svdlo.train.distributed import DistInfo
+from unpwc_svdlo.train.loss import unsupervised_loss
+from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs
+from unpwc_svdlo.train.validate import validate
+
+__all__ = ["Trainer", "default_model_factory", "seed_everything"]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def default_model_factory(cfg) -> torch.nn.Module:
+    try:
+        from unpwc_svdlo.model import UnPWCSVDLO
+    except ImportError as err:
+        raise ImportError(f"the network unpwc_svdlo.model.UnPWCSVDLO is not available ({err})"
+                          ) from None
+    return UnPWCSVDLO(cfg)
+
+
+class Trainer:
+    """Trains ``model_factory(cfg.model)`` on ``train_pairs``, validating on ``val_seqs``.
+
+    Args:
+        cfg: the resolved configuration (saved as ``run_dir/config.json``).
+        train_pairs: the training pairs; val_seqs: preprocessed validation sequences (with
+            poses); may be empty (no validation, no best.pt).
+        run_dir: the run folder (checkpoints, ``log.jsonl``, ``config.json``).
+        device, dist_info: this process's device and place in the process group.
+        checkpoint: a loaded ``last.pt`` to resume from, or None.
+        time_budget: seconds from ``start_time`` after which training saves last.pt and
+            stops before the next step (None: no limit).
+        clock: the time source of the budget (tests pass a fake one).
+    """
+
+    def __init__(self, cfg: TrainConfig, train_pairs: FramePairs,
+                 val_seqs: list[PreprocessedSequence], run_dir: str | Path,
+                 device: torch.device, dist_info: DistInfo | None = None,
+                 checkpoint: dict | None = None, time_budget: float | None = None,
+                 start_time: float | None = None, clock: Callable[[], float] = time.monotonic,
+                 model_factory: Callable = default_model_factory, console=None):
+        self.cfg, self.pairs, self.val_seqs = cfg, train_pairs, val_seqs
+        self.run_dir, self.device = Path(run_dir), device
+        self.dist = dist_info or DistInfo()
+        self.clock, self.time_budget = clock, time_budget
+        self.start_time = clock() if start_time is None else start_time
+        if cfg.batch_size % self.dist.world:
+            raise ValueError(f"batch_size {cfg.batch_size} (the global batch) must be a "
+                             f"multiple of the number of processes ({self.dist.world})")
+        self.local_batch = cfg.batch_size // self.dist.world
+        if len(train_pairs) < cfg.batch_size:
+            raise ValueError(f"{len(train_pairs)} training pairs are fewer than one batch "
+                             f"(batch_size {cfg.batch_size})")
+        if self.dist.main:
+            from rich.console import Console
+            self.console = console or Console(stderr=True)
+        else:
+            self.console = None
+        seed_everything(cfg.seed)
+        self.raw_model = model_factory(cfg.model).to(device)
+        self.model = self.raw_model
+        if self.dist.active:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            self.model = DDP(self.raw_model,
+                             device_ids=[device.index] if device.type == "cuda" else None,
+                             find_unused_parameters=cfg.find_unused_parameters)
+        self.optimizer = torch.optim.Adam(self.raw_model.parameters(), lr=cfg.lr,
+                                          betas=cfg.betas, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step,
+                                                         gamma=cfg.lr_gamma)
+        self.sampler = DistributedSampler(train_pairs, num_replicas=self.dist.world,
+                                          rank=self.dist.rank, shuffle=True, seed=cfg.seed,
+                                          drop_last=True)
+        self.epoch, self.epoch_step, self.step = 0, 0, 0
+        self.best_t_rel, self.metrics = math.inf, {}
+        self.amp = cfg.amp and device.type == "cuda"
+        if checkpoint is not None:
+            self._restore(checkpoint)
+
+    # state ----------------------------------------------------------------------------
+    def _restore(self, ck: dict) -> None:
+        self.raw_model.load_state_dict(ck["model"])
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.scheduler.load_state_dict(ck["scheduler"])
+        self.epoch, self.epoch_step, self.step = ck["epoch"], ck["epoch_step"], ck["step"]
+        self.best_t_rel, self.metrics = float(ck["best_t_rel"]), dict(ck.get("metrics", {}))
+        set_rng_state(ck["rng"])
+
+    def state(self, kind: str = "last") -> dict:
+        out = {"format": FORMAT, "kind": kind, "config": self.cfg.to_dict(),
+               "model": self.raw_model.state_dict(), "epoch": self.epoch,
+               "epoch_step": self.epoch_step, "step": self.step,
+               "best_t_rel": float(self.best_t_rel), "metrics": self.metrics}
+        if kind == "last":
+            out.update(optimizer=self.optimizer.state_dict(),
+                       scheduler=self.scheduler.state_dict(), rng=rng_state())
+        return out
+
+    def save(self, kind: str = "last") -> None:
+        if self.dist.main:
+            atomic_save(self.state(kind), self.run_dir / f"{kind}.pt")
+
+    # logging --------------------------------------------------------------------------
+    def log(self, record: dict, line: str | None = None) -> None:
+        if not self.dist.main:
+            return
+        record = {"time": time.time(), **record}
+        with open(self.run_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(record, default=_json_default) + "\n")
+        if line:
+            self.console.print(line)
+
+    def _out_of_time(self) -> bool:
+        if self.time_budget is None:
+            return False
+        stop = self.clock() - self.start_time >= self.time_budget
+        if self.dist.active:  # rank 0 decides, everyone follows
+            flag = torch.tensor([float(stop)], device=self._comm_device())
+            dist.broadcast(flag, 0)
+            stop = bool(flag.item())
+        return stop
+
+    def _comm_device(self) -> torch.device:
+        return self.device if dist.get_backend() == "nccl" else torch.device("cpu")
+
+    # the loop -------------------------------------------------------------------------
+    def _batches(self) -> list[list[int]]:
+        self.sampler.set_epoch(self.epoch)
+        batches = list(BatchSampler(self.sampler, self.local_batch, drop_last=True))
+        if self.cfg.max_steps_per_epoch is not None:
+            batches = batches[:self.cfg.max_steps_per_epoch]
+        return batches
+
+    def _loader(self, batches: list[list[int]]) -> DataLoader:
+        on_device = self.cfg.cache_on_device and self.device.type == "cuda"
+        return DataLoader(self.pairs, batch_sampler=batches, collate_fn=collate_pairs,
+                          num_workers=0 if on_device else self.cfg.num_workers,
+                          pin_memory=self.device.type == "cuda" and not on_device)
+
+    def train_step(self, batch: dict):
+        """One optimiser step on a collated batch; returns the detached LossResult."""
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16) if self.amp \
+            else contextlib.nullcontext()
+        with autocast:
+            out = self.model(batch["src_points"], batch["src_normals"], batch["tgt_points"],
+                             batch["tgt_normals"])
+        loss = unsupervised_loss(out.rotations, out.translations, out.levels,
+                                 batch["src_loss"], batch["tgt_loss"],
+                                 batch["tgt_loss_normals"], batch["src_mask"])
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.total.backward()
+        self.optimizer.step()
+        return loss
+
+    def fit(self) -> str:
+        """Train until ``cfg.epochs`` are done ("done") or the time budget runs out
+        ("time_budget"); last.pt is up to date either way."""
+        cfg = self.cfg
+        self.log({"event": "start", "epoch": self.epoch, "epoch_step": self.epoch_step,
+                  "step": self.step, "world_size": self.dist.world, "device": str(self.device),
+                  "pairs": len(self.pairs), "global_batch": cfg.batch_size},
+                 f"[bold]training[/] {len(self.pairs)} pairs on {self.device} x"
+                 f"{self.dist.world}, from epoch {self.epoch + 1} step {self.step}")
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeRemainingColumn)
+        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                            console=self.console, disable=not self.dist.main)
+        reason = "done"
+        with progress:
+            while self.epoch < cfg.epochs:
+                reason = self._epoch(progress)
+                if reason != "done":
+                    break
+        self.log({"event": "stop", "reason": reason, "epoch": self.epoch, "step": self.step},
+                 f"stopped ({reason}) at epoch {self.epoch} step {self.step}; "
+                 f"checkpoint {self.run_dir / 'last.pt'}")
+        return reason
+
+    def _epoch(self, progress) -> str:
+        cfg = self.cfg
+        batches = self._batches()
+        task = progress.add_task(f"epoch {self.epoch + 1}/{cfg.epochs}", total=len(batches),
+                                 completed=self.epoch_step, info="")
+        loader = self._loader(batches[self.epoch_step:])
+        sums, count, tick = None, 0, time.perf_counter()
+        epoch_t0 = time.perf_counter()
+        for batch in loader:
+            if self._out_of_time():
+                self.save("last")
+                return "time_budget"
+            loss = self.train_step(batch)
+            self.step += 1
+            self.epoch_step += 1
+            vals = torch.stack([loss.total.detach()] +
+                               [v.detach() for v in loss.per_level.values()])
+            sums = vals if sums is None else sums + vals
+            count += 1
+            progress.advance(task)
+            if self.step % cfg.log_interval == 0 or self.epoch_step == len(batches):
+                now = time.perf_counter()
+                self._log_train(sums / count, list(loss.per_level), count, now - tick, progress,
+                                task)
+                sums, count, tick = None, 0, now
+        if self._out_of_time():   # e.g. the budget ran out on the last step of the epoch
+            self.save("last")
+            return "time_budget"
+        progress.remove_task(task)
+        self.scheduler.step()
+        self.epoch += 1
+        self.epoch_step = 0
+        self._end_of_epoch(time.perf_counter() - epoch_t0)
+        return "done"
+
+    def _log_train(self, mean: torch.Tensor, levels: list[int], steps: int, seconds: float,
+                   progress, task) -> None:
+        if self.dist.active:
+            mean = mean.to(self._comm_device())
+            dist.all_reduce(mean)
+            mean = mean / self.dist.world
+        vals = mean.double().cpu().tolist()
+        if not all(math.isfinite(v) for v in vals):
+            raise FloatingPointError(f"the loss became non-finite at step {self.step} "
+                                     f"(epoch {self.epoch + 1}): {vals}")
+        lr = self.optimizer.param_groups[0]["lr"]
+        rate = steps * self.cfg.batch_size / max(seconds, 1e-9)
+        per = {str(lv): v for lv, v in zip(levels, vals[1:])}
+        text = " ".join(f"L{lv} {v:.4f}" for lv, v in per.items())
+        if self.dist.main:
+            progress.update(task, info=f"loss {vals[0]:.4f} | {rate:.1f} pairs/s")
+        self.log({"event": "train", "epoch": self.epoch + 1, "step": self.step,
+                  "loss": vals[0], "levels": per, "lr": lr, "pairs_per_s": rate},
+                 f"epoch {self.epoch + 1} step {self.step}: loss {vals[0]:.4f} ({text}) "
+                 f"lr {lr:.2e} {rate:.1f} pairs/s")
+
+    def _end_of_epoch(self, seconds: float) -> None:
+        if self.dist.main:
+            best = False
+            if self.val_seqs:
+                vb = self.cfg.val_batch_size or self.cfg.batch_size
+                self.metrics = validate(self.raw_model, self.val_seqs, vb, self.device,
+                                        self.amp)
+                t_rel = self.metrics["t_rel"]
+                best = math.isfinite(t_rel) and t_rel < self.best_t_rel
+                if best:
+                    self.best_t_rel = t_rel
+                per = ", ".join(f"{k} {m['t_rel']:.2f}%" for k, m in
+                                self.metrics["per_sequence"].items())
+                self.log({"event": "val", "epoch": self.epoch, "step": self.step,
+                          "best": best, **self.metrics},
+                         f"validation after epoch {self.epoch}: t_rel {t_rel:.3f}% r_rel "
+                         f"{self.metrics['r_rel']:.3f} deg/100m ({per})"
+                         + (" [green]best[/]" if best else ""))
+            self.log({"event": "epoch", "epoch": self.epoch, "step": self.step,
+                      "seconds": seconds, "lr": self.optimizer.param_groups[0]["lr"]})
+            if best:   # best first: a crash in between leaves last.pt one epoch behind
+                self.save("best")
+            self.save("last")
+        if self.dist.active:
+            dist.barrier()
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, torch.Tensor):
+        return o.tolist()
+    return str(o)
