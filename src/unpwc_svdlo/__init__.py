@@ -9,4 +9,12 @@ from unpwc_svdlo import ops
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "build_info", "ops"]
+__all__ = ["Odometry", "Trajectory", "__version__", "build_info", "ops"]
+
+
+def __getattr__(name):
+    # Lazy: ``import unpwc_svdlo`` does not import the network until Odometry is asked for.
+    if name in ("Odometry", "Trajectory"):
+        from unpwc_svdlo import odometry
+        return getattr(odometry, name)
+    raise AttributeError(f"module 'unpwc_svdlo' has no attribute {name!r}")

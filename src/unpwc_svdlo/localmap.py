@@ -1,0 +1,131 @@
+"""The hybrid mode's local map: point-to-plane ICP of each scan against its recent past.
+
+``Odometry(refine="p2pl")`` refines every learned pose by a few point-to-plane ICP
+iterations against a small map of the last ``max_frames`` frames, initialised with the
+learned pose. Each frame is kept voxel-downsampled in its own lidar frame together with its
+pose; on every query the map is built in the newest frame's coordinates (so float32 stays
+precise however far the drive goes), averaged again on the voxel grid, capped to the
+``max_points`` cells nearest the sensor, and given normals by plane fitting. Memory is
+bounded by ``max_frames`` clouds of at most ``max_points`` points each.
+
+The ICP loop is the ICP-po2pl baseline's (:func:`unpwc_svdlo.eval.baselines.icp`, our
+kernels ``knn`` and ``p2pl_solve``) and runs on the CPU: the clouds are small. Unlike the
+network's input, the scan keeps its ground points, which pin down height, roll and pitch.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from unpwc_svdlo import ops
+from unpwc_svdlo.eval.baselines import IcpConfig, icp
+
+__all__ = ["LocalMap", "RefineConfig"]
+
+
+@dataclass
+class RefineConfig:
+    """Settings of the hybrid mode's refinement (``Odometry(refine="p2pl")``)."""
+
+    voxel_size: float = 0.5          # m, the scan's and the map's voxel grid
+    max_range: float = 80.0          # m, scan points farther from the sensor are not used
+    max_frames: int = 10             # recent frames held in the map
+    max_points: int = 40000          # map cells kept (those nearest the sensor)
+    iterations: int = 5              # point-to-plane ICP iterations per frame
+    max_correspondence: float = 1.0  # m, nearest neighbours farther away are ignored
+    normal_k: int = 10               # neighbours of the map's plane fits
+
+    def __post_init__(self):
+        for name in ("voxel_size", "max_range", "max_correspondence"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RefineConfig: {name} must be positive, got "
+                                 f"{getattr(self, name)}")
+        for name, low in (("max_frames", 1), ("max_points", 3), ("iterations", 1),
+                          ("normal_k", 3)):
+            if int(getattr(self, name)) < low:
+                raise ValueError(f"RefineConfig: {name} must be >= {low}, got "
+                                 f"{getattr(self, name)}")
+
+
+class LocalMap:
+    """A bounded map of the last ``cfg.max_frames`` frames for scan-to-map refinement.
+
+    Poses are (4, 4) float64 numpy arrays of each frame in a common frame (the first
+    frame's lidar frame in :class:`~unpwc_svdlo.odometry.Odometry`).
+    """
+
+    def __init__(self, cfg: RefineConfig | None = None):
+        self.cfg = cfg or RefineConfig()
+        self._frames: deque[tuple[np.ndarray, torch.Tensor]] = deque(maxlen=self.cfg.max_frames)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def clear(self) -> None:
+        self._frames.clear()
+
+    def downsample(self, points: torch.Tensor) -> torch.Tensor:
+        """A scan's finite points (N, >=3) -> voxel means (V, 3) float32 on the CPU within
+        ``max_range``, at most ``max_points`` (the nearest)."""
+        pts = points[:, :3].detach().to("cpu", torch.float32)
+        pts = pts[torch.isfinite(pts).all(1)]
+        pts = pts[pts.norm(dim=1) <= self.cfg.max_range].contiguous()
+        if pts.shape[0] == 0:
+            return pts
+        centres, _, _ = ops.voxel_mean(pts, self.cfg.voxel_size)
+        return self._nearest(centres)
+
+    def _nearest(self, pts: torch.Tensor) -> torch.Tensor:
+        if pts.shape[0] <= self.cfg.max_points:
+            return pts.contiguous()
+        keep = torch.topk(pts.norm(dim=1), self.cfg.max_points, largest=False).indices
+        return pts[torch.sort(keep).values].contiguous()
+
+    def add(self, points: torch.Tensor, pose: np.ndarray) -> None:
+        """Keep a downsampled cloud (V, 3) (from :meth:`downsample`) with its (4, 4) pose;
+        the oldest frame goes once ``max_frames`` are held."""
+        if points.shape[0] > 0:
+            self._frames.append((np.asarray(pose, dtype=np.float64).copy(), points))
+
+    def build(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The map in the newest frame's coordinates: (points (M, 3), normals (M, 3))
+        float32, or None while it holds too few points for plane fits."""
+        if not self._frames:
+            return None
+        ref_inv = np.linalg.inv(self._frames[-1][0])
+        clouds = []
+        for pose, pts in self._frames:
+            rel = torch.from_numpy(ref_inv @ pose).float()
+            clouds.append(pts @ rel[:3, :3].T + rel[:3, 3])
+        centres, _, _ = ops.voxel_mean(torch.cat(clouds).contiguous(), self.cfg.voxel_size)
+        centres = self._nearest(centres)
+        if centres.shape[0] < max(self.cfg.normal_k, 6):
+            return None
+        normals = ops.estimate_normals(centres[None], self.cfg.normal_k)[0]
+        return centres, normals
+
+    def register(self, points: torch.Tensor, guess: np.ndarray) -> np.ndarray:
+        """Refine the (4, 4) pose ``guess`` of a downsampled scan (V, 3) against the map.
+
+        Returns the refined (4, 4) float64 pose in the common frame; the guess itself when
+        the map is empty, too few points correspond, or the solve is not finite. Along
+        directions the map does not constrain (a tunnel's axis) the pseudo-inverse of the
+        point-to-plane solve keeps the guess.
+        """
+        guess = np.asarray(guess, dtype=np.float64)
+        built = self.build()
+        if built is None or points.shape[0] < 6:
+            return guess
+        ref = self._frames[-1][0]
+        init = np.linalg.inv(ref) @ guess          # the scan's pose in the newest frame
+        icp_cfg = IcpConfig(voxel_size=self.cfg.voxel_size,
+                            max_correspondence=self.cfg.max_correspondence,
+                            max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k)
+        rel = icp(points, built[0], init, "po2pl", icp_cfg, tgt_normals=built[1])
+        if not np.all(np.isfinite(rel)):
+            return guess
+        return ref @ rel

@@ -1,0 +1,388 @@
+"""The user-facing API: ``Odometry`` turns a stream of lidar scans into poses.
+
+Conventions (docs/odometry.md): the network's ``(R, T)`` maps points of frame k into frame
+k+1 (``p_{k+1} = R p_k + T``); the sensor moved by its inverse, so the pose of frame k+1
+in the first frame's lidar frame is ``pose_k @ inv([R | T])``. Poses are float64.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from unpwc_svdlo import ops
+from unpwc_svdlo.data.poses import write_kitti_poses, write_tum_poses
+from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
+from unpwc_svdlo.geometry import to_matrix
+from unpwc_svdlo.localmap import LocalMap, RefineConfig
+from unpwc_svdlo.model.config import ModelConfig
+
+__all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
+           "degeneracy_score", "load_weights", "resolve_device"]
+
+# Frames scoring above this are flagged degenerate: the weakest direction of the level-0
+# point-to-plane system carries under 10^-2.5 (0.3 %) of a unit normal's constraint per
+# point. Calibrated on the simulator (docs/odometry.md).
+DEGENERACY_THRESHOLD = 2.5
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+BAD_FRAMES = ("skip", "raise")
+REFINE = (None, "p2pl")
+_MAX_SCORE = 12.0   # the score of an exactly rank-deficient system (eigenvalue 0)
+
+
+def degeneracy_score(eigvals: torch.Tensor, rows: int) -> float:
+    """``-log10(lambda_min / rows)`` from the ascending eigenvalues (6,) of a point-to-plane
+    system ``AᵀA`` of ``rows`` rows; higher is more degenerate, at most 12."""
+    lam = max(float(eigvals.reshape(-1)[0]) / rows, 10.0 ** -_MAX_SCORE)
+    return -math.log10(lam)
+
+
+def resolve_device(device) -> torch.device:
+    """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device."""
+    if isinstance(device, str) and device == "auto":
+        from unpwc_svdlo import build_info
+        cuda = torch.cuda.is_available() and build_info()["cuda"]
+        return torch.device("cuda" if cuda else "cpu")
+    if not isinstance(device, (str, torch.device)):
+        raise TypeError(f"Odometry: device must be 'auto', 'cpu', 'cuda' or a torch.device, "
+                        f"got {type(device).__name__}")
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise ValueError(f"Odometry: unknown device {device!r} ({err})") from None
+    if dev.type == "cuda":
+        from unpwc_svdlo import build_info
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"Odometry: device {str(dev)!r} asked for, but CUDA is not "
+                               f"available (torch {torch.__version__}, no GPU or a CPU build)")
+        if not build_info()["cuda"]:
+            raise RuntimeError("Odometry: CUDA asked for, but unpwc_svdlo was built without its "
+                               "CUDA kernels (docs/build.md)")
+    elif dev.type != "cpu":
+        raise ValueError(f"Odometry: device must be CPU or CUDA, got {str(dev)!r}")
+    return dev
+
+
+def load_weights(source) -> tuple[ModelConfig, dict]:
+    """``(ModelConfig, float32 state dict)`` from a checkpoint path or a ``(config,
+    state_dict)`` pair (config a ModelConfig or its dict).
+
+    A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
+    state_dict}``, read with ``weights_only=True``; float16 tensors become float32.
+    """
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"Odometry: no checkpoint at {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise ValueError(f"Odometry: {path} is not a loadable checkpoint ({err})") from None
+        try:
+            config, state = ckpt["config"]["model"], ckpt["model"]
+        except (TypeError, KeyError):
+            raise ValueError(f"Odometry: {path} lacks the 'config' -> 'model' and 'model' "
+                             f"entries of a checkpoint") from None
+    elif isinstance(source, (tuple, list)) and len(source) == 2:
+        config, state = source
+    else:
+        raise TypeError(f"Odometry: weights must be a checkpoint path or a (config, "
+                        f"state_dict) pair, got {type(source).__name__}")
+    if isinstance(config, dict):
+        config = ModelConfig.from_dict(config)
+    if not isinstance(config, ModelConfig) or not isinstance(state, dict):
+        raise TypeError("Odometry: weights must hold a ModelConfig (or its dict) and a dict")
+    state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    return config, state
+
+
+@dataclass
+class FrameInfo:
+    """What the last :meth:`Odometry.step` found: the frame's index, seconds taken,
+    degeneracy score (NaN without a solve: the first frame, skipped frames), flag, whether it
+    was skipped (constant-velocity guess) and why."""
+
+    index: int
+    runtime: float
+    score: float = float("nan")
+    degenerate: bool = False
+    skipped: bool = False
+    reason: str = ""
+
+
+@dataclass
+class Trajectory:
+    """Poses (K, 4, 4) float64 of every frame in the first frame's lidar frame (numpy or
+    torch, as the scans were), with per-frame numpy arrays (K,): ``timestamps`` (s),
+    ``runtime`` (s), degeneracy ``score``, ``degenerate`` and ``skipped`` flags."""
+
+    poses: np.ndarray | torch.Tensor
+    timestamps: np.ndarray
+    runtime: np.ndarray
+    score: np.ndarray
+    degenerate: np.ndarray
+    skipped: np.ndarray
+    reasons: dict = field(default_factory=dict)   # frame index -> why it was skipped
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def skipped_frames(self) -> list[int]:
+        return [int(i) for i in np.flatnonzero(self.skipped)]
+
+    def _numpy(self) -> np.ndarray:
+        p = self.poses
+        return p.detach().cpu().numpy() if isinstance(p, torch.Tensor) else np.asarray(p)
+
+    def save_kitti(self, path) -> None:
+        """Write the poses as a KITTI pose file (lidar frame, 12 numbers a line)."""
+        write_kitti_poses(path, self._numpy())
+
+    def save_tum(self, path) -> None:
+        """Write ``timestamp tx ty tz qx qy qz qw`` lines (TUM format)."""
+        write_tum_poses(path, self.timestamps, self._numpy())
+
+
+class _BadFrame(Exception):
+    pass
+
+
+def _as_tensor(scan) -> tuple[torch.Tensor, object]:
+    """A scan -> ((N, C) tensor, how to return poses: "numpy" or a torch.device). Wrong
+    types, dtypes and shapes raise whatever the bad-frame policy."""
+    if isinstance(scan, np.ndarray):
+        if not np.issubdtype(scan.dtype, np.floating):
+            raise TypeError(f"Odometry: a scan must hold floating-point numbers, got {scan.dtype}")
+        kind, scan = "numpy", torch.from_numpy(np.ascontiguousarray(scan))
+    elif isinstance(scan, torch.Tensor):
+        if not scan.is_floating_point():
+            raise TypeError(f"Odometry: a scan must hold floating-point numbers, got {scan.dtype}")
+        kind = scan.device
+    else:
+        raise TypeError(f"Odometry: a scan must be a numpy array or a torch tensor, got "
+                        f"{type(scan).__name__}")
+    if scan.dim() != 2 or scan.shape[1] < 3:
+        raise ValueError(f"Odometry: a scan must have shape (N, 3) or (N, 4), got "
+                         f"{tuple(scan.shape)}")
+    return scan, kind
+
+
+class Odometry:
+    """Lidar odometry with the UnPWC-SVDLO network.
+
+    Args:
+        config: the network's :class:`ModelConfig` (default: the checkpoint's, else the
+            default configuration).
+        weights: a checkpoint path or a ``(config, state_dict)`` pair; without weights (and
+            without ``model``) the network is randomly initialised, with a warning.
+        device: ``"auto"`` (CUDA when there), ``"cpu"``, ``"cuda"`` or a torch.device.
+        refine: None (the network alone) or ``"p2pl"``: the hybrid mode, point-to-plane ICP
+            of each scan against a local map of recent frames, from the learned pose.
+        preprocess: the network side's :class:`PreprocessConfig` (default: the paper's, with
+            ``num_points`` = ``config.num_points[0]``).
+        bad_frames: ``"skip"`` (warn, constant-velocity guess, flagged ``skipped``) or
+            ``"raise"`` (ValueError) for empty, non-finite or too sparse scans and
+            non-finite network outputs. Wrong types and shapes always raise.
+        degeneracy_threshold: frames scoring above it are flagged ``degenerate``.
+        min_points: fewest finite points a usable scan holds (default ``num_points[0] // 4``).
+        refine_config: the hybrid mode's :class:`RefineConfig`.
+        model: a ready module with UnPWCSVDLO's call signature instead of building one
+            (a custom or stand-in network); ``weights``, when given, are loaded into it.
+    """
+
+    def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
+                 refine: str | None = None, preprocess: PreprocessConfig | None = None,
+                 bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
+                 min_points: int | None = None, refine_config: RefineConfig | None = None,
+                 model: torch.nn.Module | None = None):
+        if refine not in REFINE:
+            raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
+        if bad_frames not in BAD_FRAMES:
+            raise ValueError(f"Odometry: bad_frames must be one of {BAD_FRAMES}, got "
+                             f"{bad_frames!r}")
+        if config is not None and not isinstance(config, ModelConfig):
+            raise TypeError(f"Odometry: config must be a ModelConfig, got {type(config).__name__}")
+        state = None
+        if weights is not None:
+            cfg_w, state = load_weights(weights)
+            if config is not None and config != cfg_w:
+                raise ValueError(f"Odometry: config {config} differs from the weights' {cfg_w}")
+            config = cfg_w
+        self.config = config = config or ModelConfig()
+        self.device = resolve_device(device)
+        if model is None:
+            from unpwc_svdlo.model import UnPWCSVDLO
+            model = UnPWCSVDLO(config)
+            if state is None:
+                warnings.warn("Odometry: no weights given; the network is randomly initialised "
+                              "(Odometry.from_pretrained() loads the shipped weights)",
+                              stacklevel=2)
+        if state is not None:
+            model.load_state_dict(state)
+        self.model = model.to(self.device).eval()
+        c0 = config.num_points[0]
+        self.preprocess_config = preprocess or PreprocessConfig(num_points=c0)
+        if self.preprocess_config.num_points != c0:
+            raise ValueError(f"Odometry: preprocess.num_points "
+                             f"({self.preprocess_config.num_points}) must equal the "
+                             f"network's num_points[0] ({c0})")
+        self.min_points = c0 // 4 if min_points is None else int(min_points)
+        self.refine = refine
+        self.bad_frames = bad_frames
+        self.degeneracy_threshold = float(degeneracy_threshold)
+        self.local_map = LocalMap(refine_config) if refine else None
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, device="auto", *, name: str = "default", **kwargs) -> "Odometry":
+        """The shipped weights ``weights/<name>.pt`` ("default", or "lite" where shipped) on
+        ``device``, with the constructor's keyword options."""
+        if "weights" in kwargs:
+            raise TypeError("from_pretrained loads the shipped weights; pass your own "
+                            "checkpoint as Odometry(weights=...)")
+        path = Path(WEIGHTS_DIR) / f"{name}.pt"
+        if not path.is_file():
+            found = sorted(p.stem for p in Path(WEIGHTS_DIR).glob("*.pt"))
+            raise FileNotFoundError(
+                f"Odometry.from_pretrained: no shipped weights {name!r} ({path} is missing; "
+                f"shipped: {found or 'none'}). Train a model (docs/training.md) and pass "
+                f"Odometry(weights='checkpoint.pt').")
+        return cls(weights=path, device=device, **kwargs)
+
+    def reset(self) -> None:
+        """Start a new trajectory: the next scan is frame 0."""
+        self._index = 0
+        self._prev = None                 # (points, normals) of the last good frame
+        self._prev_index = -1
+        self._pose = np.eye(4)            # pose of the newest frame
+        self._prev_pose = np.eye(4)       # pose of the last good frame
+        self._velocity = np.eye(4)        # the sensor's last one-frame motion
+        self.info: FrameInfo | None = None
+        if self.local_map is not None:
+            self.local_map.clear()
+
+    def step(self, scan):
+        """Add the next scan (N, 3) or (N, 4) and return the (4, 4) float64 pose of its frame
+        in the first frame's lidar frame: numpy for a numpy scan, a torch tensor on the scan's
+        device for a torch scan. Frame 0 gives the identity. ``self.info`` tells the rest."""
+        t0 = time.perf_counter()
+        tensor, kind = _as_tensor(scan)
+        with torch.inference_mode():
+            info = self._step(tensor)
+        info.runtime = time.perf_counter() - t0
+        self.info = info
+        pose = self._pose.copy()
+        return pose if kind == "numpy" else torch.from_numpy(pose).to(kind)
+
+    def _step(self, scan: torch.Tensor) -> FrameInfo:
+        info = FrameInfo(index=self._index, runtime=0.0)
+        try:
+            raw, cur = self._prepare(scan)
+            score, motion = float("nan"), None
+            if self._prev is not None:
+                motion, score = self._motion(self._prev, cur)
+        except _BadFrame as bad:
+            if self.bad_frames == "raise":
+                raise ValueError(f"Odometry: frame {self._index}: {bad}") from None
+            warnings.warn(f"Odometry: frame {self._index} skipped ({bad}); constant-velocity "
+                          f"guess", stacklevel=3)
+            self._pose = self._pose @ self._velocity
+            info.skipped, info.reason = True, str(bad)
+            self._index += 1
+            return info
+        pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
+        if self.local_map is not None:
+            down = self.local_map.downsample(raw)
+            if motion is not None:
+                pose = self.local_map.register(down, pose)
+            self.local_map.add(down, pose)
+        if motion is not None and self._index - self._prev_index == 1:
+            self._velocity = np.linalg.inv(self._prev_pose) @ pose
+        self._pose, self._prev_pose = pose, pose
+        self._prev, self._prev_index = cur, self._index
+        info.score, info.degenerate = score, bool(score > self.degeneracy_threshold)
+        self._index += 1
+        return info
+
+    def _prepare(self, scan: torch.Tensor):
+        """Checks and preprocessing of one scan -> (its finite points (N, 3), (points,
+        normals) (C0, 3) each), on the model's device."""
+        if scan.shape[0] == 0:
+            raise _BadFrame("empty scan (0 points)")
+        pts = scan[:, :3].to(self.device, torch.float32)
+        pts = pts[torch.isfinite(pts).all(1)]
+        if pts.shape[0] == 0:
+            raise _BadFrame(f"no finite points among {scan.shape[0]} (all NaN or inf)")
+        if pts.shape[0] < self.min_points:
+            raise _BadFrame(f"{pts.shape[0]} finite points, fewer than min_points="
+                            f"{self.min_points} for the network")
+        try:
+            cur = preprocess(pts.contiguous(), self.preprocess_config)
+        except ValueError as err:
+            raise _BadFrame(str(err)) from None
+        return pts, cur
+
+    def _motion(self, prev, cur) -> tuple[np.ndarray, float]:
+        """The sensor's motion from the last good frame to this one (4, 4) float64, and the
+        degeneracy score of the level-0 system."""
+        (sp, sn), (tp, tn) = prev, cur
+        out = self.model(sp[None], sn[None], tp[None], tn[None])
+        R, T = out.R[0].double(), out.T[0].double()
+        if not (torch.isfinite(R).all() and torch.isfinite(T).all()):
+            raise _BadFrame("the network's pose is not finite")
+        eig = getattr(out, "eigvals", None)
+        if eig is None:   # heads without a point-to-plane system: the same geometry's
+            moved = (sp.double() @ R.T + T).float()
+            _, nn = ops.knn(moved[None], tp[None], 1)
+            _, eig = ops.p2pl_solve(moved[None], tp[nn[0, :, 0]][None], tn[nn[0, :, 0]][None])
+        eig = eig.reshape(-1)
+        if not bool(torch.isfinite(eig).all()):
+            raise _BadFrame("the network's point-to-plane eigenvalues are not finite")
+        m = to_matrix(R, T).cpu().numpy()
+        return np.linalg.inv(m), degeneracy_score(eig, sp.shape[0])
+
+    def run(self, frames, progress: bool = True, timestamps=None) -> Trajectory:
+        """Odometry over an iterable of scans (numpy or torch, (N, 3) or (N, 4); a
+        :class:`~unpwc_svdlo.data.Sequence` too), from a fresh start.
+
+        ``timestamps`` (K,) default to ``frames.timestamps`` where there, else the frame
+        indices. Returns a :class:`Trajectory`; poses are numpy if the first scan was.
+        """
+        self.reset()
+        it = frames
+        if progress:
+            try:
+                from tqdm import tqdm
+                total = len(frames) if hasattr(frames, "__len__") else None
+                it = tqdm(frames, total=total, unit="frame", desc="odometry")
+            except ImportError:
+                pass
+        poses, infos, kind = [], [], None
+        for scan in it:
+            pose = self.step(scan)
+            kind = kind or ("numpy" if isinstance(pose, np.ndarray) else pose.device)
+            poses.append(pose if isinstance(pose, np.ndarray) else pose.cpu().numpy())
+            infos.append(self.info)
+        if not poses:
+            raise ValueError("Odometry.run: no frames")
+        if timestamps is None:
+            timestamps = getattr(frames, "timestamps", None)
+        stamps = np.arange(len(poses), dtype=np.float64) if timestamps is None else \
+            np.asarray(timestamps, dtype=np.float64).reshape(-1)
+        if len(stamps) != len(poses):
+            raise ValueError(f"Odometry.run: {len(stamps)} timestamps for {len(poses)} frames")
+        out = np.stack(poses)
+        return Trajectory(
+            poses=out if kind == "numpy" else torch.from_numpy(out).to(kind), timestamps=stamps,
+            runtime=np.array([i.runtime for i in infos]),
+            score=np.array([i.score for i in infos]),
+            degenerate=np.array([i.degenerate for i in infos]),
+            skipped=np.array([i.skipped for i in infos]),
+            reasons={i.index: i.reason for i in infos if i.skipped})
