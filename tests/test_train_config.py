@@ -1,0 +1,83 @@
+"""TrainConfig: the paper's defaults, JSON round trips, overrides and clear errors."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from unpwc_svdlo.data.preprocess import PreprocessConfig
+from unpwc_svdlo.model import ModelConfig
+from unpwc_svdlo.train import TrainConfig, apply_overrides
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_defaults_are_the_papers():
+    cfg = TrainConfig()
+    assert cfg.betas == (0.9, 0.99) and cfg.weight_decay == 1e-5 and cfg.lr == 1e-3
+    assert cfg.lr_step == 20 and cfg.lr_gamma == 0.5 and cfg.batch_size == 10
+    assert cfg.amp is False
+    assert cfg.model == ModelConfig() and cfg.preprocess == PreprocessConfig()
+    assert cfg.preprocess.num_points == cfg.model.num_points[0] == 8192
+
+
+def test_shipped_configs_load():
+    assert TrainConfig.load(CONFIGS / "default.json") == TrainConfig()
+    lite = TrainConfig.load(CONFIGS / "lite.json")
+    assert lite.model == ModelConfig.lite()
+    assert lite.preprocess.num_points == ModelConfig.lite().num_points[0]
+
+
+def test_json_round_trip(tmp_path):
+    cfg = TrainConfig(model=ModelConfig.lite(head="multi_svd"),
+                      preprocess=PreprocessConfig(num_points=4096, voxel_size=0.4),
+                      batch_size=4, amp=True, max_steps_per_epoch=7, betas=(0.8, 0.9))
+    cfg.save(tmp_path / "c.json")
+    back = TrainConfig.load(tmp_path / "c.json")
+    assert back == cfg and isinstance(back.betas, tuple)
+    assert json.loads((tmp_path / "c.json").read_text())["model"]["head"] == "multi_svd"
+
+
+def test_partial_config_keeps_defaults_and_follows_the_network_size(tmp_path):
+    (tmp_path / "p.json").write_text(json.dumps({"model": {"num_points": [512, 128, 64, 32],
+                                                           "context_points": 16},
+                                                 "epochs": 3}))
+    cfg = TrainConfig.load(tmp_path / "p.json")
+    assert cfg.epochs == 3 and cfg.preprocess.num_points == 512 and cfg.lr == 1e-3
+
+
+def test_unknown_keys_are_named(tmp_path):
+    for bad, names in [({"learning_rate": 1.0}, "learning_rate"),
+                       ({"model": {"widht": 1.0}}, "model.widht"),
+                       ({"preprocess": {"voxel": 0.1}, "foo": 1}, "preprocess.voxel")]:
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="unknown keys") as err:
+            TrainConfig.load(tmp_path / "bad.json")
+        assert names in str(err.value) and "bad.json" in str(err.value)
+
+
+def test_bad_files_and_values(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no config file"):
+        TrainConfig.load(tmp_path / "missing.json")
+    (tmp_path / "x.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        TrainConfig.load(tmp_path / "x.json")
+    with pytest.raises(ValueError, match="preprocess.num_points"):
+        TrainConfig(preprocess=PreprocessConfig(num_points=100))
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="betas"):
+        TrainConfig(betas=(0.9,))
+
+
+def test_overrides():
+    cfg = apply_overrides(TrainConfig(), {"batch_size": 4, "model.width": 0.5,
+                                          "preprocess": {"voxel_size": 0.5}})
+    assert cfg.batch_size == 4 and cfg.model.width == 0.5 and cfg.preprocess.voxel_size == 0.5
+    small = apply_overrides(TrainConfig(), {"model.num_points": [256, 64, 32, 16],
+                                            "model.context_points": 8})
+    assert small.preprocess.num_points == 256
+    with pytest.raises(ValueError, match="unknown keys"):
+        apply_overrides(TrainConfig(), {"model.nope": 1})
+    with pytest.raises(ValueError, match="unknown keys"):
+        apply_overrides(TrainConfig(), {"optimizer.lr": 1})
