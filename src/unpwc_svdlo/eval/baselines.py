@@ -1,7 +1,8 @@
 """Model-based baselines (the paper's ICP-po2po, ICP-po2pl and GICP rows): frame-to-frame
 registration of voxel-downsampled scans with a constant-velocity initial guess. po2po and
 po2pl are built on our kernels (voxel_mean, knn, estimate_normals, p2pl_solve) and a Kabsch
-solve; GICP goes through small_gicp, an optional extra."""
+solve; GICP goes through small_gicp, and KISS-ICP (a scan-to-map odometry, reported as a
+reference, not one of the paper's rows) through kiss-icp: both optional extras."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from unpwc_svdlo import ops
 from unpwc_svdlo.geometry import kabsch, pose_from_x
 
 METHODS = ("po2po", "po2pl", "gicp")
+ALL_METHODS = METHODS + ("kiss_icp",)
 
 
 @dataclass
@@ -107,3 +109,33 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
             times.append(time.perf_counter() - t0)
         prev = cur
     return np.stack(poses), np.asarray(times)
+
+
+def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False):
+    """KISS-ICP (Vizzo et al., 2023; ``pip install kiss-icp``, an optional extra) over an
+    iterable of (N, >=3) scans, with its default adaptive configuration (the voxel size
+    follows ``max_range``); no deskewing by default: simulated scans have no motion
+    distortion.
+
+    Returns ``(poses, seconds)`` as :func:`run_icp_odometry` does.
+    """
+    try:
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.kiss_icp import KissICP
+    except ImportError as err:
+        raise ImportError("the kiss_icp baseline needs kiss-icp: pip install kiss-icp") from err
+    cfg = KISSConfig()
+    cfg.data.max_range, cfg.data.deskew = max_range, deskew
+    cfg.mapping.voxel_size = max_range / 100.0
+    odo = KissICP(cfg)
+    poses, times = [], []
+    for scan in frames:
+        pts = np.asarray(scan)[:, :3].astype(np.float64)
+        t0 = time.perf_counter()
+        odo.register_frame(pts, np.zeros(len(pts)))
+        times.append(time.perf_counter() - t0)
+        poses.append(np.array(odo.last_pose, dtype=np.float64))
+    poses = np.stack(poses)
+    poses = np.linalg.inv(poses[0]) @ poses      # in the first frame's lidar frame
+    times[0] = 0.0
+    return poses, np.asarray(times)

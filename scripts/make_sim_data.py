@@ -1,0 +1,50 @@
+"""Write the simulated analogue of KITTI odometry used for training and the results.
+
+    python scripts/make_sim_data.py ROOT [--workers N] [--only 07,08]
+
+The split (docs/results.md): sequences 00-06 train (300 frames each), 11 validates (150
+frames), 07-10 are held out for testing (400 frames, about 400 m each, so the KITTI metric
+has 100-400 m segments). All are streets; seeds are fixed, so every machine writes the same
+data. 12 (200 frames) is a tunnel, for the degeneracy check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
+         **{f"{i:02d}": (400, "street") for i in range(7, 11)},
+         "11": (150, "street"), "12": (200, "tunnel")}
+TRAIN, VAL, TEST = [f"{i:02d}" for i in range(7)], ["11"], ["07", "08", "09", "10"]
+
+
+def one(args):
+    root, seq = args
+    from unpwc_svdlo.data.simulate import simulate
+    frames, scene = SPLIT[seq]
+    done = Path(root) / "sequences" / seq / "velodyne" / f"{frames - 1:06d}.bin"
+    if not done.exists():
+        simulate(root, seq=seq, frames=frames, seed=1000 + int(seq), scene=scene)
+    return seq
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("root", type=Path)
+    p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--only", default="")
+    a = p.parse_args(argv)
+    seqs = a.only.split(",") if a.only else list(SPLIT)
+    bad = [s for s in seqs if s not in SPLIT]
+    if bad:
+        sys.exit(f"make_sim_data: unknown sequences {bad}; known: {sorted(SPLIT)}")
+    with ProcessPoolExecutor(a.workers) as ex:
+        for seq in ex.map(one, [(a.root, s) for s in seqs]):
+            print("simulated", seq, flush=True)
+
+
+if __name__ == "__main__":
+    main()
