@@ -159,7 +159,11 @@ def apply_overrides(cfg: TrainConfig, overrides: dict | None) -> TrainConfig:
             d[key] = {**d[key], **value}
         else:
             d[key] = value
-    changed_c0 = any(str(k) in ("model.num_points", "model") for k in (overrides or {}))
-    if changed_c0 and not any(str(k).startswith("preprocess") for k in overrides):
+    overrides = overrides or {}
+    changed_c0 = "model.num_points" in overrides or \
+        "num_points" in (overrides.get("model") or {})
+    pinned = "preprocess.num_points" in overrides or \
+        "num_points" in (overrides.get("preprocess") or {})
+    if changed_c0 and not pinned:
         d["preprocess"].pop("num_points", None)   # follow the network's C0
     return TrainConfig.from_dict(d)

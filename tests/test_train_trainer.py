@@ -1,0 +1,163 @@
+"""The trainer on a tiny UnPWCSVDLO: logs, checkpoints, exact resume, budgets, errors."""
+
+import itertools
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from unpwc_svdlo.data import PreprocessConfig
+from unpwc_svdlo.data.simulate import simulate
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+from unpwc_svdlo.train import (PreprocessedSequence, TrainConfig, build_trainer,
+                               load_checkpoint_weights, train_main)
+from unpwc_svdlo.train.__main__ import main as module_main
+from unpwc_svdlo.train.pairs import open_sequences
+from unpwc_svdlo.train.validate import validate
+
+TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
+                  "predictor_k": 8, "context_points": 8},
+        "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, seq="00", frames=7, seed=3)      # 6 pairs: 3 steps an epoch
+    simulate(out, seq="07", frames=5, seed=4)
+    return out
+
+
+def run(root, out, **kw):
+    kw.setdefault("overrides", TINY)
+    return train_main(None, root, ["00"], ["07"], out, device="cpu", **kw)
+
+
+def params(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def same_state(a, b):
+    assert a.keys() == b.keys()
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def straight(root, tmp_path_factory):
+    """Two epochs in one go, the reference for the resume tests."""
+    return run(root, tmp_path_factory.mktemp("straight") / "run", epochs=2)
+
+
+def test_a_run_writes_config_logs_and_checkpoints(straight):
+    cfg = TrainConfig.load(straight / "config.json")
+    assert cfg.epochs == 2 and cfg.model.width == 0.125 and cfg.preprocess.num_points == 256
+    records = [json.loads(line) for line in (straight / "log.jsonl").read_text().splitlines()]
+    train = [r for r in records if r["event"] == "train"]
+    assert [r["step"] for r in train] == list(range(1, 7))
+    assert set(train[0]["levels"]) == {"0", "1", "2", "3"}
+    assert all(np.isfinite(r["loss"]) and r["pairs_per_s"] > 0 for r in train)
+    assert train[0]["lr"] == 1e-3
+    val = [r for r in records if r["event"] == "val"]
+    assert len(val) == 2 and set(val[0]["per_sequence"]) == {"07"}
+    assert np.isfinite(val[0]["t_rel"]) and val[0]["best"]
+    assert records[-1]["event"] == "stop" and records[-1]["reason"] == "done"
+    for name in ("last.pt", "best.pt"):
+        ck = torch.load(straight / name, weights_only=True)
+        assert ck["config"]["model"]["width"] == 0.125
+    last = torch.load(straight / "last.pt", weights_only=True)
+    assert (last["epoch"], last["epoch_step"], last["step"]) == (2, 0, 6)
+    assert set(last) >= {"optimizer", "scheduler", "rng"}
+    assert not list(straight.glob(".*.tmp"))     # atomic writes leave no temporaries
+
+
+def test_checkpoint_weights_rebuild_the_network(straight):
+    mcfg, state = load_checkpoint_weights(straight / "best.pt")
+    assert mcfg == ModelConfig(**TINY["model"])
+    model = UnPWCSVDLO(mcfg)
+    model.load_state_dict(state)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint_weights(straight / "nope.pt")
+    (straight / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_checkpoint_weights(straight / "junk.pt")
+
+
+def test_resume_after_an_epoch_is_bitwise_identical(root, straight, tmp_path):
+    out = run(root, tmp_path / "run", epochs=1)
+    assert torch.load(out / "last.pt", weights_only=True)["epoch"] == 1
+    run(root, out, epochs=2, resume=True)
+    a = torch.load(straight / "last.pt", weights_only=True)
+    b = torch.load(out / "last.pt", weights_only=True)
+    assert same_state(a["model"], b["model"])
+    assert a["step"] == b["step"] and a["best_t_rel"] == b["best_t_rel"]
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+
+
+def test_time_budget_stops_mid_epoch_and_resumes_exactly(root, straight, tmp_path):
+    ticks = itertools.count()                  # a fake clock: one second per look
+    trainer = build_trainer(None, root, ["00"], ["07"], tmp_path / "run", device="cpu",
+                            epochs=2, time_budget=2.5, overrides=TINY,
+                            clock=lambda: float(next(ticks)))
+    assert trainer.fit() == "time_budget"
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert (ck["epoch"], ck["epoch_step"], ck["step"]) == (0, 2, 2)
+    out = run(root, tmp_path / "run", resume=True)
+    assert same_state(params(out / "last.pt"), params(straight / "last.pt"))
+
+
+def test_max_steps_per_epoch_and_the_module_entry_point(root, tmp_path, capsys):
+    argv = ["--data", str(root), "--train-seqs", "00", "--val-seqs", "", "--out",
+            str(tmp_path / "run"), "--device", "cpu", "--epochs", "1",
+            "--set", "max_steps_per_epoch=1"]
+    argv += sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY.items()), [])
+    assert module_main(argv) == 0
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert ck["step"] == 1 and not (tmp_path / "run" / "best.pt").exists()  # no validation
+    assert module_main(argv) == 2                               # the folder holds a run
+    assert "already holds a training run" in capsys.readouterr().err
+
+
+def test_bad_runs_get_clear_errors(root, straight, tmp_path):
+    with pytest.raises(ValueError, match="different model config.*width"):
+        run(root, straight, resume=True, overrides={**TINY, "model.width": 0.25})
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        run(root, tmp_path / "empty", resume=True)
+    with pytest.raises(FileExistsError, match="already holds"):
+        run(root, straight)
+    with pytest.raises(FileNotFoundError, match="training sequence '99'"):
+        train_main(None, root, ["99"], [], tmp_path / "x", device="cpu", overrides=TINY)
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        train_main(None, root, ["07"], [], tmp_path / "y", device="cpu",
+                   overrides={**TINY, "batch_size": 8})
+    with pytest.raises(ValueError, match="unknown keys"):
+        train_main(None, root, ["07"], [], tmp_path / "z", overrides={"bacth_size": 2})
+
+
+class MotionReplay(torch.nn.Module):
+    """Test double: returns the given point motions in call order (checks validation's
+    chaining and direction conventions without a network)."""
+
+    def __init__(self, motions):
+        super().__init__()
+        self.motions, self.k = motions, 0
+
+    def forward(self, sp, sn, tp, tn):
+        m = self.motions[self.k:self.k + sp.shape[0]]
+        self.k += sp.shape[0]
+        R, T = m[:, :3, :3].float(), m[:, :3, 3].float()
+        return SimpleNamespace(R=R, T=T, rotations=[R], translations=[T], levels=[0])
+
+
+def test_validation_scores_the_true_motions_as_perfect(root):
+    (name, seq), = open_sequences(root, ["07"], "validation", need_poses=True)
+    s = PreprocessedSequence(name, seq, PreprocessConfig(num_points=256), with_loss=False)
+    poses = torch.from_numpy(seq.poses)
+    # Point motion k -> k+1 is inv(pose_{k+1}) pose_k.
+    true = torch.linalg.inv(poses[1:]) @ poses[:-1]
+    res = validate(MotionReplay(true), [s], batch_size=3, device=torch.device("cpu"))
+    assert res["t_rel"] < 1e-3 and res["r_rel"] < 1e-3
+    wrong = validate(MotionReplay(torch.linalg.inv(true)), [s], 3, torch.device("cpu"))
+    assert wrong["t_rel"] > 100
