@@ -6,7 +6,6 @@ from hypothesis import given, strategies as st
 
 from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.train import loss_normals, pad_clouds, unsupervised_loss
-from unpwc_svdlo.train.loss import point_to_plane_residuals
 
 
 def naive_loss(R, T, srcs, tgts, nrms):
@@ -115,7 +114,8 @@ def test_pad_clouds_repeats_the_last_point_and_masks_it():
     pts, nrm, mask = pad_clouds([a, b], [na, nb])
     assert pts.shape == (2, 4, 3) and nrm.shape == (2, 4, 3)
     assert mask.tolist() == [[True, True, False, False], [True] * 4]
-    assert torch.equal(pts[0, 2:], a[1].expand(2, 3)) and torch.equal(nrm[0, 2:], na[1].expand(2, 3))
+    assert torch.equal(pts[0, 2:], a[1].expand(2, 3))
+    assert torch.equal(nrm[0, 2:], na[1].expand(2, 3))
     assert torch.equal(pts[1], b)
     with pytest.raises(ValueError, match="empty cloud"):
         pad_clouds([a, torch.zeros(0, 3)])

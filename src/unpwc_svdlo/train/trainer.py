@@ -187,9 +187,11 @@ class Trainer:
         cfg = self.cfg
         self.log({"event": "start", "epoch": self.epoch, "epoch_step": self.epoch_step,
                   "step": self.step, "world_size": self.dist.world, "device": str(self.device),
-                  "pairs": len(self.pairs), "global_batch": cfg.batch_size},
+                  "pairs": len(self.pairs), "global_batch": cfg.batch_size, "amp": self.amp},
                  f"[bold]training[/] {len(self.pairs)} pairs on {self.device} x"
-                 f"{self.dist.world}, from epoch {self.epoch + 1} step {self.step}")
+                 f"{self.dist.world}, from epoch {self.epoch + 1} step {self.step}"
+                 + (", bf16 autocast" if self.amp else "")
+                 + (" (amp is CUDA only: off on the CPU)" if cfg.amp and not self.amp else ""))
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                                    TimeRemainingColumn)
         progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
