@@ -1,0 +1,418 @@
+"""The Odometry API: types, conventions, degeneracy, bad frames, hybrid mode, weights."""
+
+import subprocess
+import sys
+import types
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from unpwc_svdlo import Odometry, Trajectory, ops
+from unpwc_svdlo import odometry as odometry_module
+from unpwc_svdlo.data import open_sequence, read_kitti_poses, read_tum_poses, simulate
+from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
+from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
+from unpwc_svdlo.geometry import euler_to_matrix
+from unpwc_svdlo.localmap import LocalMap, RefineConfig
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+
+TINY = ModelConfig(num_points=(256, 64, 32, 16), width=0.125, conv_k=8, cost_k=8,
+                   predictor_k=8, context_points=8)
+PRE = PreprocessConfig(num_points=256)
+
+
+@pytest.fixture(scope="module")
+def street():
+    scans, poses, stamps = simulate_sequence(SimConfig(frames=8, seed=0, scene="street"))
+    return scans, poses, stamps
+
+
+@pytest.fixture(scope="module")
+def tunnel():
+    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=0, scene="tunnel"))
+    return scans, poses
+
+
+def tiny_model(seed=0, **overrides):
+    torch.manual_seed(seed)
+    return UnPWCSVDLO(ModelConfig(**{**TINY.to_dict(), **overrides}))
+
+
+def make_odo(model=None, config=TINY, **kw):
+    return Odometry(config, model=model if model is not None else tiny_model(),
+                    preprocess=PRE, device="cpu", **kw)
+
+
+class GroundTruthStandIn(torch.nn.Module):
+    """A stand-in network that returns the exact ground-truth motion between the frames it
+    is given (recognised by their preprocessed clouds), in UnPWCSVDLO's output convention:
+    ``(R, T)`` maps points of the source frame into the target frame. No eigenvalues, as
+    the mlp and svd_po2po heads, so the odometry computes them from the geometry."""
+
+    def __init__(self, scans, poses, perturb=None, nan_pairs=()):
+        super().__init__()
+        self.clouds = [preprocess(s, PRE)[0] for s in scans]
+        self.poses, self.perturb, self.nan_pairs = poses, perturb, set(nan_pairs)
+        self.pairs = []
+
+    def frame_of(self, pts):
+        return next(i for i, c in enumerate(self.clouds) if torch.equal(c, pts))
+
+    def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
+        i, j = self.frame_of(src_pts[0]), self.frame_of(tgt_pts[0])
+        self.pairs.append((i, j))
+        m = np.linalg.inv(self.poses[j]) @ self.poses[i]
+        if self.perturb is not None:
+            m = self.perturb @ m
+        m = torch.from_numpy(m).float()[None]
+        if (i, j) in self.nan_pairs:
+            m = m * float("nan")
+        return types.SimpleNamespace(R=m[:, :3, :3], T=m[:, :3, 3], eigvals=None)
+
+
+def rigid(yaw_deg, t):
+    m = np.eye(4)
+    m[:3, :3] = euler_to_matrix(torch.tensor([0.0, 0.0, np.radians(yaw_deg)],
+                                             dtype=torch.float64)).numpy()
+    m[:3, 3] = t
+    return m
+
+
+def relative_errors(est, gt):
+    """Per-frame (translation m, rotation deg) errors of the frame-to-frame motions."""
+    out = []
+    for k in range(1, len(gt)):
+        d = np.linalg.inv(np.linalg.inv(gt[k - 1]) @ gt[k]) @ (np.linalg.inv(est[k - 1]) @ est[k])
+        cos = np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)
+        out.append((np.linalg.norm(d[:3, 3]), np.degrees(np.arccos(cos))))
+    return np.array(out)
+
+
+# -- types, shapes, conventions ------------------------------------------------------------
+
+def test_import_stays_light():
+    code = ("import sys, unpwc_svdlo; assert 'unpwc_svdlo.odometry' not in sys.modules; "
+            "assert 'unpwc_svdlo.model.network' not in sys.modules; "
+            "from unpwc_svdlo import Odometry; assert Odometry.__module__ == "
+            "'unpwc_svdlo.odometry'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_numpy_in_numpy_out_first_frame_identity(street):
+    scans = street[0][:3]
+    odo = make_odo()
+    first = odo.step(scans[0])
+    assert isinstance(first, np.ndarray) and first.dtype == np.float64 and first.shape == (4, 4)
+    np.testing.assert_array_equal(first, np.eye(4))
+    assert np.isnan(odo.info.score) and not odo.info.skipped
+    second = odo.step(scans[1][:, :3])                    # (N, 3) scans work too
+    assert second.shape == (4, 4) and np.all(np.isfinite(second))
+    assert np.isfinite(odo.info.score) and odo.info.runtime > 0
+    traj = odo.run(scans, progress=False)
+    assert isinstance(traj, Trajectory) and len(traj) == 3
+    assert isinstance(traj.poses, np.ndarray) and traj.poses.shape == (3, 4, 4)
+    for name in ("timestamps", "runtime", "score", "degenerate", "skipped"):
+        assert getattr(traj, name).shape == (3,)
+    np.testing.assert_array_equal(traj.timestamps, [0.0, 1.0, 2.0])   # no stamps: indices
+    assert traj.skipped_frames == []
+
+
+def test_torch_in_torch_out(street):
+    scans = [torch.from_numpy(s) for s in street[0][:3]]
+    odo = make_odo()
+    pose = odo.step(scans[0])
+    assert isinstance(pose, torch.Tensor) and pose.dtype == torch.float64
+    assert torch.equal(pose, torch.eye(4, dtype=torch.float64))
+    pose[0, 0] = 2.0        # an ordinary tensor (not an inference-mode one), not our state
+    second = odo.step(scans[1])
+    np.testing.assert_allclose(second.numpy(), make_odo().run([s.numpy() for s in scans[:2]],
+                                                              progress=False).poses[1])
+    traj = odo.run(scans, progress=False)
+    assert isinstance(traj.poses, torch.Tensor) and traj.poses.shape == (3, 4, 4)
+    assert torch.isfinite(traj.poses).all()
+    np.testing.assert_allclose(traj.poses[1].numpy(),
+                               make_odo().run([s.numpy() for s in scans], progress=False).poses[1])
+
+
+def test_step_and_run_agree(street):
+    scans, _, stamps = street
+    traj = make_odo().run(scans[:5], progress=True, timestamps=stamps[:5])
+    odo = make_odo()
+    stepped = np.stack([odo.step(s) for s in scans[:5]])
+    np.testing.assert_allclose(stepped, traj.poses, atol=1e-9)
+    np.testing.assert_array_equal(traj.timestamps, stamps[:5])
+    with pytest.raises(ValueError, match="timestamps"):
+        make_odo().run(scans[:3], progress=False, timestamps=[0.0, 1.0])
+    with pytest.raises(ValueError, match="no frames"):
+        make_odo().run([], progress=False)
+
+
+def test_ground_truth_motion_gives_ground_truth_trajectory(street):
+    scans, poses, _ = street
+    stand_in = GroundTruthStandIn(scans, poses)
+    # The stand-in honours the network's contract: (R, T) carries frame-k points onto frame
+    # k+1, and its inverse does not (point-to-plane gaps on the dense clouds).
+    out = stand_in(stand_in.clouds[0][None], None, stand_in.clouds[1][None], None)
+    src, tgt = (ops.voxel_mean(torch.from_numpy(s[:, :3]), 0.2)[0] for s in scans[:2])
+    normals = ops.estimate_normals(tgt[None], 10)[0]
+    m = torch.eye(4)
+    m[:3, :3], m[:3, 3] = out.R[0], out.T[0]
+
+    def gap(t):
+        moved = src @ t[:3, :3].T + t[:3, 3]
+        nn = ops.knn(moved[None], tgt[None], 1)[1][0, :, 0]
+        return ((moved - tgt[nn]) * normals[nn]).sum(1).abs().median()
+    assert gap(m) < 0.01 < 0.015 < gap(torch.linalg.inv(m))
+    traj = make_odo(model=GroundTruthStandIn(scans, poses)).run(scans, progress=False)
+    np.testing.assert_allclose(traj.poses, poses, atol=1e-4)
+    assert not traj.skipped.any()
+
+
+# -- degeneracy ------------------------------------------------------------------------------
+
+def test_degeneracy_tunnel_raises_street_does_not(street, tunnel):
+    # The eigenvalues depend on geometry only, so an untrained network suffices.
+    odo = make_odo()
+    open_street = odo.run(street[0], progress=False)
+    tube = odo.run(tunnel[0], progress=False)
+    assert np.isnan(open_street.score[0]) and not open_street.degenerate[0]
+    assert np.all(open_street.score[1:] < odometry_module.DEGENERACY_THRESHOLD)
+    assert not open_street.degenerate.any()
+    assert np.all(tube.score[1:] > odometry_module.DEGENERACY_THRESHOLD)
+    assert tube.degenerate[1:].all()
+    # Heads without eigenvalues: the same score from the same geometry.
+    geo = make_odo(model=GroundTruthStandIn(tunnel[0], tunnel[1])).run(tunnel[0], progress=False)
+    assert geo.degenerate[1:].all()
+    geo = make_odo(model=GroundTruthStandIn(*street[:2])).run(street[0], progress=False)
+    assert not geo.degenerate.any()
+
+
+def test_degeneracy_score():
+    assert odometry_module.degeneracy_score(torch.tensor([1.0, 2, 3, 4, 5, 6]), 100) == \
+        pytest.approx(2.0)
+    assert odometry_module.degeneracy_score(torch.zeros(6), 100) == pytest.approx(12.0)
+
+
+# -- bad frames ------------------------------------------------------------------------------
+
+def bad_sequence(scans):
+    """Frames 0-1 good, 2 empty, 3 all NaN, 4 too few points, 5 good, 6 good, 7 half NaN."""
+    nan = np.full((1000, 4), np.nan, dtype=np.float32)
+    half = scans[7].copy()
+    half[::2, :3] = np.nan
+    return [scans[0], scans[1], np.zeros((0, 4), np.float32), nan, scans[4][:10], scans[5],
+            scans[6], half]
+
+
+def test_bad_frames_skip(street):
+    scans, poses, _ = street
+    frames = bad_sequence(scans)
+    stand_in = GroundTruthStandIn(scans[:7] + [frames[7][np.isfinite(frames[7][:, 0])]],
+                                  poses)
+    odo = make_odo(model=stand_in)
+    with pytest.warns(UserWarning, match="skipped") as record:
+        traj = odo.run(frames, progress=False)
+    assert len(record) == 3
+    np.testing.assert_array_equal(traj.skipped, [0, 0, 1, 1, 1, 0, 0, 0])
+    assert traj.skipped_frames == [2, 3, 4]
+    assert "empty" in traj.reasons[2] and "NaN" in traj.reasons[3]
+    assert "min_points" in traj.reasons[4]
+    assert np.isfinite(traj.poses).all()
+    assert np.isnan(traj.score[2:5]).all()
+    # The frame after the gap is registered to the last good one: exact again.
+    assert (1, 5) in stand_in.pairs
+    np.testing.assert_allclose(traj.poses[[0, 1, 5, 6, 7]], poses[[0, 1, 5, 6, 7]], atol=1e-4)
+    # Skipped frames get the constant-velocity guess: close on a smooth drive.
+    cv = traj.poses[1] @ (np.linalg.inv(poses[0]) @ poses[1])
+    np.testing.assert_allclose(traj.poses[2], cv, atol=1e-9)
+    assert np.linalg.norm(traj.poses[4][:3, 3] - poses[4][:3, 3]) < 0.5
+
+
+def test_bad_first_frame_and_non_finite_network(street):
+    scans, poses, _ = street
+    stand_in = GroundTruthStandIn(scans, poses, nan_pairs={(2, 3)})
+    with pytest.warns(UserWarning, match="skipped"):
+        traj = make_odo(model=stand_in).run([np.zeros((0, 3), np.float32)] + scans[1:5],
+                                            progress=False)
+    assert traj.skipped_frames == [0, 3] and "not finite" in traj.reasons[3]
+    np.testing.assert_array_equal(traj.poses[0], np.eye(4))
+    np.testing.assert_array_equal(traj.poses[1], np.eye(4))    # the new reference frame
+    assert np.isfinite(traj.poses).all()
+
+
+@pytest.mark.parametrize("frame, match", [
+    (np.zeros((0, 4), np.float32), "frame 1: empty scan"),
+    (np.full((500, 4), np.nan, np.float32), "frame 1: no finite points"),
+    (np.ones((10, 3), np.float32), "frame 1: 10 finite points, fewer than min_points=64"),
+    (np.zeros((5000, 3), np.float32), "frame 1: .*occupied voxels"),
+])
+def test_bad_frames_raise(street, frame, match):
+    odo = make_odo(bad_frames="raise")
+    odo.step(street[0][0])
+    with pytest.raises(ValueError, match=match):
+        odo.step(frame)
+
+
+@pytest.mark.parametrize("policy", ["skip", "raise"])
+@pytest.mark.parametrize("scan, error, match", [
+    ([[0.0, 0.0, 0.0]], TypeError, "numpy array or a torch tensor"),
+    (np.zeros((100, 3), np.int32), TypeError, "floating-point"),
+    (torch.zeros(100, 3, dtype=torch.bool), TypeError, "floating-point"),
+    (np.zeros((100, 2), np.float32), ValueError, r"shape \(N, 3\) or \(N, 4\)"),
+    (np.zeros((2, 100, 4), np.float32), ValueError, r"shape \(N, 3\) or \(N, 4\)"),
+])
+def test_wrong_types_and_shapes_always_raise(policy, scan, error, match):
+    odo = make_odo(bad_frames=policy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(error, match=match):
+            odo.step(scan)
+
+
+def test_constructor_options_checked():
+    with pytest.raises(ValueError, match="refine"):
+        make_odo(refine="icp")
+    with pytest.raises(ValueError, match="bad_frames"):
+        make_odo(bad_frames="ignore")
+    with pytest.raises(ValueError, match="num_points"):
+        Odometry(TINY, model=tiny_model(), preprocess=PreprocessConfig(), device="cpu")
+    with pytest.raises(TypeError, match="ModelConfig"):
+        Odometry({"head": "mlp"}, model=tiny_model(), device="cpu")
+    with pytest.warns(UserWarning, match="randomly initialised"):
+        Odometry(TINY, preprocess=PRE, device="cpu")
+
+
+# -- devices ---------------------------------------------------------------------------------
+
+def test_devices(monkeypatch):
+    assert odometry_module.resolve_device("cpu") == torch.device("cpu")
+    assert odometry_module.resolve_device(torch.device("cpu")) == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert odometry_module.resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(RuntimeError, match="CUDA is not available"):
+        odometry_module.resolve_device("cuda")
+    with pytest.raises(RuntimeError, match="CUDA is not available"):
+        Odometry(TINY, model=tiny_model(), preprocess=PRE, device="cuda:0")
+    with pytest.raises(ValueError, match="unknown device"):
+        odometry_module.resolve_device("tpu-ish")
+    with pytest.raises(TypeError, match="device"):
+        odometry_module.resolve_device(0)
+
+
+# -- hybrid mode -----------------------------------------------------------------------------
+
+def test_hybrid_refine_beats_a_poor_guess(street):
+    scans, poses, _ = street
+    poor = rigid(1.5, [0.4, -0.3, 0.1])          # every learned motion is off by this
+    plain = make_odo(model=GroundTruthStandIn(scans, poses, perturb=poor))
+    hybrid = make_odo(model=GroundTruthStandIn(scans, poses, perturb=poor), refine="p2pl",
+                      refine_config=RefineConfig(max_frames=3))
+    plain_t, hybrid_t = plain.run(scans, progress=False), hybrid.run(scans, progress=False)
+    e_plain, e_hybrid = relative_errors(plain_t.poses, poses), relative_errors(hybrid_t.poses,
+                                                                               poses)
+    assert e_plain[:, 0].min() > 0.45 and e_plain[:, 1].min() > 1.4
+    assert e_hybrid[:, 0].mean() < 0.1 and e_hybrid[:, 0].max() < 0.25
+    assert e_hybrid[:, 1].max() < 0.5
+    drift = lambda t: np.linalg.norm(t.poses[-1][:3, 3] - poses[-1][:3, 3])   # noqa: E731
+    assert drift(hybrid_t) < 0.5 < 2.0 < drift(plain_t)
+    assert len(hybrid.local_map) == 3           # bounded: the last max_frames frames
+
+
+def test_local_map_recovers_a_known_motion(street):
+    scans, poses, _ = street
+    lmap = LocalMap()
+    first = lmap.downsample(torch.from_numpy(scans[2]))
+    assert lmap.register(first, np.eye(4)) is not None and len(lmap) == 0   # empty: the guess
+    lmap.add(first, poses[2])
+    second = lmap.downsample(torch.from_numpy(scans[3]))
+    guess = poses[3] @ rigid(-2.0, [0.5, 0.3, -0.1])
+    got = lmap.register(second, guess)
+    err = relative_errors(np.stack([poses[3], got]), np.stack([np.eye(4), np.eye(4)]))[0]
+    before = relative_errors(np.stack([poses[3], guess]), np.stack([np.eye(4), np.eye(4)]))[0]
+    assert before[0] > 0.5 and before[1] > 1.9
+    # Within ICP-po2pl's own frame-to-frame error on these scans (4 cm along the road).
+    assert err[0] < 0.1 and err[1] < 0.2
+    assert second.shape[0] <= lmap.cfg.max_points and second.dtype == torch.float32
+
+
+# -- weights ---------------------------------------------------------------------------------
+
+def save_checkpoint(path, model, config, half=False):
+    state = {k: v.half() if half and v.is_floating_point() else v
+             for k, v in model.state_dict().items()}
+    torch.save({"config": {"model": config.to_dict(), "train": {}}, "model": state}, path)
+
+
+def test_weights_round_trip(tmp_path, street):
+    scans = street[0][:3]
+    model = tiny_model(seed=3)
+    save_checkpoint(tmp_path / "tiny.pt", model, TINY)
+    expected = make_odo(model=model).run(scans, progress=False).poses
+    loaded = Odometry(weights=tmp_path / "tiny.pt", preprocess=PRE, device="cpu")
+    assert loaded.config == TINY
+    np.testing.assert_allclose(loaded.run(scans, progress=False).poses, expected, atol=1e-6)
+    pair = Odometry(weights=(TINY.to_dict(), model.state_dict()), preprocess=PRE, device="cpu")
+    np.testing.assert_allclose(pair.run(scans, progress=False).poses, expected, atol=1e-6)
+    # float16-stored weights load as float32 and give the float16-rounded model's output.
+    save_checkpoint(tmp_path / "half.pt", model, TINY, half=True)
+    cfg, state = odometry_module.load_weights(tmp_path / "half.pt")
+    assert all(v.dtype == torch.float32 for v in state.values() if v.is_floating_point())
+    rounded = tiny_model()
+    rounded.load_state_dict({k: v.half().float() if v.is_floating_point() else v
+                             for k, v in model.state_dict().items()})
+    half = Odometry(weights=tmp_path / "half.pt", preprocess=PRE, device="cpu")
+    np.testing.assert_allclose(half.run(scans, progress=False).poses,
+                               make_odo(model=rounded).run(scans, progress=False).poses,
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="differs"):
+        Odometry(ModelConfig.lite(), weights=tmp_path / "tiny.pt", device="cpu")
+
+
+def test_weights_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        odometry_module.load_weights(tmp_path / "missing.pt")
+    torch.save({"something": 1}, tmp_path / "odd.pt")
+    with pytest.raises(ValueError, match="lacks"):
+        odometry_module.load_weights(tmp_path / "odd.pt")
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="not a loadable checkpoint"):
+        odometry_module.load_weights(tmp_path / "junk.pt")
+    with pytest.raises(TypeError, match="checkpoint path"):
+        odometry_module.load_weights(42)
+
+
+def test_from_pretrained(tmp_path, monkeypatch, street):
+    monkeypatch.setattr(odometry_module, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="no shipped weights 'default'.*shipped: none"):
+        Odometry.from_pretrained(device="cpu")
+    model = tiny_model(seed=5)
+    save_checkpoint(tmp_path / "default.pt", model, TINY)
+    odo = Odometry.from_pretrained(device="cpu", preprocess=PRE, refine="p2pl",
+                                   bad_frames="raise")
+    assert odo.refine == "p2pl" and odo.bad_frames == "raise" and odo.config == TINY
+    np.testing.assert_allclose(odo.run(street[0][:2], progress=False).poses,
+                               make_odo(model=model, refine="p2pl").run(street[0][:2],
+                                                                        progress=False).poses)
+    with pytest.raises(FileNotFoundError, match="shipped: \\['default'\\]"):
+        Odometry.from_pretrained(name="lite", device="cpu")
+    with pytest.raises(TypeError, match="from_pretrained"):
+        Odometry.from_pretrained(weights="x.pt")
+
+
+# -- files and sequences ---------------------------------------------------------------------
+
+def test_trajectory_files_and_sequences(tmp_path):
+    folder = simulate(tmp_path / "sim", seq="00", frames=3, seed=1)
+    seq = open_sequence(tmp_path / "sim", "00")
+    traj = make_odo(model=GroundTruthStandIn(list(seq), seq.poses)).run(seq, progress=False)
+    np.testing.assert_array_equal(traj.timestamps, seq.timestamps)
+    np.testing.assert_allclose(traj.poses, seq.poses, atol=1e-4)
+    traj.save_kitti(tmp_path / "est.txt")
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "est.txt"), traj.poses, atol=1e-8)
+    traj.save_tum(tmp_path / "est.tum")
+    stamps, tum = read_tum_poses(tmp_path / "est.tum")
+    np.testing.assert_allclose(stamps, seq.timestamps)
+    np.testing.assert_allclose(tum, traj.poses, atol=1e-8)
+    assert folder.is_dir()
