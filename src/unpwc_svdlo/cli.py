@@ -1,21 +1,37 @@
 """The ``unpwc-svdlo`` command.
 
 Conventions shared by every command: ``--data ROOT --seq NAME`` names a sequence in the
-KITTI layout; ``--out DIR`` receives ``DIR/NAME.txt`` (estimated poses, KITTI format, in
-the cam0 frame of frame 0, one line a frame) and, when ground truth exists,
-``DIR/NAME_metrics.json`` (t_rel, r_rel, frames, frames per second). Heavy imports stay
-inside the commands so that ``--help`` and ``--version`` are quick.
+KITTI layout (``--scans FOLDER`` a folder of scans); ``--out DIR`` receives ``DIR/NAME.txt``
+(estimated poses, KITTI format, in the cam0 frame of frame 0 via the sequence's ``Tr``, one
+line a frame), ``DIR/NAME_tum.txt`` (TUM format, the lidar frame of frame 0, the sequence's
+timestamps), ``DIR/NAME.png`` (top view), ``DIR/NAME_config.json`` (what the run was made
+with) and, when ground truth exists, ``DIR/NAME_metrics.json`` (t_rel, r_rel, ATE, frames,
+frames per second). ``--device`` is ``auto`` (CUDA when usable), ``cpu`` or ``cuda``. Bad
+input ends in one ``error:`` line and exit code 1. Heavy imports stay inside the commands
+so that ``--help`` and ``--version`` are quick; the work is in :mod:`unpwc_svdlo.cli_run`.
 """
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
+from typing import Optional
 
 import typer
 
+from unpwc_svdlo.cli_run import (CliError, check_device, check_refine, open_kitti, reported,
+                                 summary, tracked, write_outputs)
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Deep unsupervised lidar odometry (UnPWC-SVDLO) and its tools.")
+
+DEVICE = typer.Option("auto", callback=check_device, help="auto, cpu, cuda (or cuda:N).")
+REFINE = typer.Option(None, callback=check_refine,
+                      help="p2pl: refine each pose by point-to-plane ICP against a local map.")
+PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
+BENCHES = ("kernels", "model", "odometry")
 
 
 def _version(value: bool):
@@ -52,45 +68,230 @@ def simulate(out: Path = typer.Option(..., help="Root of the KITTI layout to wri
     typer.echo(f"wrote {frames} frames to {folder}")
 
 
-def write_results(out: Path, name: str, poses_lidar, seconds, seq) -> dict | None:
-    """Poses (KITTI format, cam0 frame of frame 0) and, with ground truth, metrics."""
-    import numpy as np
-
-    from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses
-    from unpwc_svdlo.eval import kitti_metrics
-
-    out.mkdir(parents=True, exist_ok=True)
-    tr = getattr(seq, "Tr", None)
-    tr = np.eye(4) if tr is None else tr
-    write_kitti_poses(out / f"{name}.txt", lidar_to_cam(poses_lidar, tr))
-    if getattr(seq, "poses", None) is None:
-        return None
-    m = kitti_metrics(seq.poses, poses_lidar)
-    busy = float(np.sum(seconds))
-    m["fps"] = len(seconds) / busy if busy > 0 else float("inf")
-    (out / f"{name}_metrics.json").write_text(json.dumps(m, indent=1))
-    return m
+def write_results(out: Path, name: str, poses_lidar, seconds, seq, config=None) -> dict | None:
+    """Poses (KITTI: cam0 frame of frame 0; TUM: lidar frame), a plot and, with ground
+    truth, metrics for the frames of ``seq``."""
+    return write_outputs(out, name, poses_lidar, getattr(seq, "timestamps", None), seconds,
+                         getattr(seq, "poses", None), getattr(seq, "Tr", None), config)
 
 
 @app.command()
-def baseline(method: str = typer.Option("po2pl", help="po2po, po2pl or gicp."),
+def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, metrics go."),
+         frames: int = typer.Option(60, min=2, help="Frames to simulate."),
+         seed: int = typer.Option(0, help="Simulator seed (the data is deterministic)."),
+         lite: bool = typer.Option(False, help="Use the shipped 'lite' weights (for CPUs)."),
+         weights: Optional[Path] = typer.Option(None, help="Your own checkpoint instead."),
+         refine: Optional[str] = REFINE, device: str = DEVICE, progress: bool = PROGRESS):
+    """The main job on the built-in data: simulate a short drive, run the odometry on it,
+    score it against the simulator's ground truth."""
+    import numpy as np
+
+    from unpwc_svdlo.cli_run import make_odometry, odometry_config, run_odometry
+    from unpwc_svdlo.data import SimConfig, simulate_sequence
+    from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM
+
+    with reported("demo"):
+        odo = make_odometry(weights, lite, None, device, refine, "demo")
+        sim = SimConfig(frames=frames, seed=seed)
+        scans, gt, stamps = simulate_sequence(sim)
+        typer.echo(f"simulated {frames} frames (seed {seed}, {len(scans[0])} points in frame 0)")
+        traj, wall = run_odometry(odo, scans, stamps, progress)
+        config = odometry_config(odo, command="demo", weights=weights or f"shipped "
+                                 f"{'lite' if lite else 'default'}", simulator=vars(sim))
+        m = write_outputs(out, "demo", traj.poses, traj.timestamps, traj.runtime, gt,
+                          TR_VELO_TO_CAM, config, _frame_stats(traj, wall))
+        from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses
+        write_kitti_poses(out / "demo_gt.txt", lidar_to_cam(gt, TR_VELO_TO_CAM))
+    typer.echo(f"{summary(m)}; {m['fps']:.1f} frames/s on {odo.device} "
+               f"({int(np.sum(traj.degenerate))} degenerate, {len(traj.skipped_frames)} skipped)")
+    typer.echo(f"wrote {out}/demo.txt (KITTI, cam0), demo_tum.txt, demo.png, "
+               f"demo_metrics.json, demo_config.json; ground truth: demo_gt.txt")
+    if odo.device.type == "cpu" and not lite and weights is None:
+        typer.echo("note: on a CPU, --lite runs a smaller network several times faster")
+
+
+def _frame_stats(traj, wall: float) -> dict:
+    import numpy as np
+
+    return {"fps_wall": len(traj) / wall if wall > 0 else float("inf"),
+            "degenerate_frames": [int(i) for i in np.flatnonzero(traj.degenerate)],
+            "skipped_frames": traj.skipped_frames}
+
+
+@app.command()
+def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
+        data: Optional[Path] = typer.Option(None, help="Root of a KITTI layout."),
+        seq: Optional[str] = typer.Option(None, help="Sequence name under --data."),
+        scans: Optional[Path] = typer.Option(None, help="A folder of scans instead."),
+        poses: Optional[Path] = typer.Option(None, help="Ground truth for --scans (KITTI "
+                                             "format, lidar frame)."),
+        weights: Optional[Path] = typer.Option(None, help="Your checkpoint (default: the "
+                                               "shipped weights)."),
+        lite: bool = typer.Option(False, help="The shipped 'lite' weights."),
+        config: Optional[Path] = typer.Option(None, help="Training config JSON whose model "
+                                              "and preprocess sections to use."),
+        refine: Optional[str] = REFINE, device: str = DEVICE, progress: bool = PROGRESS):
+    """Lidar odometry on a KITTI sequence or a folder of scans."""
+    from unpwc_svdlo.cli_run import make_odometry, odometry_config, open_input, run_odometry
+
+    with reported("run"):
+        sequence = open_input(data, seq, scans, poses)
+        odo = make_odometry(weights, lite, config, device, refine, "run")
+        traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
+        name = sequence.name
+        cfg = odometry_config(odo, command="run", weights=weights or
+                              f"shipped {'lite' if lite else 'default'}",
+                              input=str(getattr(sequence, "path", scans or data)))
+        stats = _frame_stats(traj, wall)
+        m = write_outputs(out, name, traj.poses, traj.timestamps, traj.runtime,
+                          sequence.poses, sequence.Tr, cfg, stats)
+    fps = (len(traj) - 1) / max(float(traj.runtime[1:].sum()), 1e-12) if len(traj) > 1 else 0
+    msg = f"{len(traj)} frames -> {out / (name + '.txt')}; {fps:.1f} frames/s on {odo.device}" \
+          f" ({stats['fps_wall']:.1f} with reading)"
+    typer.echo(msg + (f"; {summary(m)}" if m else " (no ground truth: no metrics)"))
+
+
+@app.command("eval")
+def eval_(gt: Path = typer.Option(..., help="Ground-truth pose file."),
+          est: Path = typer.Option(..., help="Estimated pose file."),
+          format: str = typer.Option("kitti", "--format", help="kitti or tum."),
+          max_dt: float = typer.Option(0.01, help="tum: largest timestamp difference (s)."),
+          json_out: Optional[Path] = typer.Option(None, "--json", help="Write the metrics.")):
+    """KITTI metrics (t_rel, r_rel) and ATE between two pose files."""
+    from unpwc_svdlo.cli_run import read_pair
+    from unpwc_svdlo.eval import kitti_metrics
+
+    if format not in ("kitti", "tum"):
+        raise typer.BadParameter("format must be kitti or tum", param_hint="--format")
+    with reported("eval"):
+        a, b, note = read_pair(gt, est, format, max_dt)
+        m = kitti_metrics(a, b)
+        if json_out is not None:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps(m, indent=1) + "\n")
+    typer.echo(f"{note}, {m['length']:.1f} m: {summary(m)}")
+
+
+def _override(text: str) -> tuple[str, object]:
+    from unpwc_svdlo.train.__main__ import _override as parse
+
+    try:
+        return parse(text)
+    except Exception as err:
+        raise typer.BadParameter(str(err), param_hint="--set") from None
+
+
+@app.command()
+def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
+          train_seqs: str = typer.Option(..., help="Comma-separated, e.g. 00,01,02."),
+          out: Path = typer.Option(..., help="Run folder (config.json, log.jsonl, *.pt)."),
+          val_seqs: str = typer.Option("", help="Comma-separated, with ground truth."),
+          config: Optional[Path] = typer.Option(None, help="TrainConfig JSON (configs/*.json; "
+                                                "default: the paper's settings)."),
+          resume: bool = typer.Option(False, help="Continue from OUT/last.pt."),
+          device: str = DEVICE,
+          epochs: Optional[int] = typer.Option(None, min=1, help="Override config epochs."),
+          time_budget: Optional[float] = typer.Option(None, help="Seconds; then save last.pt "
+                                                      "and stop (resume later)."),
+          set_: list[str] = typer.Option([], "--set", help="KEY=VALUE config override, e.g. "
+                                         "--set model.width=0.5 (JSON values).")):
+    """Train UnPWC-SVDLO without ground truth (multi-GPU: torchrun -m unpwc_svdlo.train)."""
+    overrides = dict(_override(s) for s in set_)
+    with reported("train"):
+        if not data.is_dir():
+            raise CliError(f"--data {data}: no such folder")
+        if config is not None and not config.is_file():
+            raise CliError(f"--config {config}: no such file")
+        from unpwc_svdlo.train import train_main
+        folder = train_main(config, data, train_seqs, val_seqs, out, resume=resume,
+                            device=device, epochs=epochs, time_budget=time_budget,
+                            overrides=overrides)
+    val = _last_val(Path(folder) / "log.jsonl")
+    typer.echo(f"run folder {folder} (config.json, log.jsonl, last.pt, best.pt)" +
+               (f"; last validation: t_rel {val['t_rel']:.3f} %" if val else ""))
+
+
+def _last_val(log: Path) -> dict | None:
+    if not log.is_file():
+        return None
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    vals = [r for r in rows if r.get("event") == "val" and "t_rel" in r]
+    return vals[-1] if vals else None
+
+
+@app.command()
+def baseline(method: str = typer.Option("po2pl", help="po2po, po2pl, gicp or kiss_icp."),
              data: Path = typer.Option(..., help="Root of the KITTI layout."),
              seq: str = typer.Option(..., help="Sequence name."),
-             out: Path = typer.Option(..., help="Where poses and metrics go.")):
-    """Frame-to-frame ICP (point-to-point or point-to-plane) on a sequence."""
-    from unpwc_svdlo.data import open_sequence
-    from unpwc_svdlo.eval.baselines import METHODS, run_icp_odometry
+             out: Path = typer.Option(..., help="Where poses and metrics go."),
+             progress: bool = PROGRESS):
+    """Model-based odometry on a sequence: frame-to-frame ICP (po2po, po2pl), GICP
+    (small_gicp) or KISS-ICP (kiss-icp), the latter two optional extras."""
+    import dataclasses
 
-    if method not in METHODS:
-        raise typer.BadParameter(f"method must be one of {', '.join(METHODS)}",
+    from unpwc_svdlo.eval.baselines import ALL_METHODS, IcpConfig, run_icp_odometry
+
+    if method not in ALL_METHODS:
+        raise typer.BadParameter(f"method must be one of {', '.join(ALL_METHODS)}",
                                  param_hint="--method")
-    sequence = open_sequence(data, seq)
-    poses, seconds = run_icp_odometry(sequence, method)
-    m = write_results(out, seq, poses, seconds, sequence)
-    msg = f"{len(poses)} frames -> {out / (seq + '.txt')}"
-    if m is not None:
-        msg += f"; t_rel {m['t_rel']:.3f} %, r_rel {m['r_rel']:.3f} deg/100 m ({m['mode']})"
-    typer.echo(msg)
+    with reported("baseline"):
+        sequence = open_kitti(data, seq)
+        frames = tracked(sequence, len(sequence), method, progress)
+        if method == "kiss_icp":
+            from unpwc_svdlo.eval.baselines import run_kiss_icp
+            try:
+                poses, seconds = run_kiss_icp(frames)
+            except ImportError:
+                raise CliError("--method kiss_icp needs the optional kiss-icp package: "
+                               "pip install kiss-icp") from None
+            settings = {"max_range": 100.0, "deskew": False}
+        else:
+            poses, seconds = run_icp_odometry(frames, method)
+            settings = dataclasses.asdict(IcpConfig())
+        name = sequence.name
+        m = write_results(out, name, poses, seconds, sequence,
+                          {"command": "baseline", "method": method, "settings": settings})
+    msg = f"{len(poses)} frames -> {out / (name + '.txt')}"
+    typer.echo(msg + (f"; {summary(m)}" if m else ""))
+
+
+def _bench_dir() -> Path | None:
+    """``benchmarks/`` of the source checkout this package is imported from, or None."""
+    import unpwc_svdlo
+
+    root = Path(unpwc_svdlo.__file__).resolve().parents[2]
+    folder = root / "benchmarks"
+    return folder if (root / "pyproject.toml").is_file() and folder.is_dir() else None
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def bench(ctx: typer.Context,
+          which: str = typer.Option("all", help="kernels, model, odometry or all."),
+          device: str = DEVICE,
+          quick: bool = typer.Option(False, help="Smaller, faster settings.")):
+    """Run the benchmarks of a source checkout (further arguments go to the scripts)."""
+    names = BENCHES if which == "all" else (which,)
+    if which != "all" and which not in BENCHES:
+        raise typer.BadParameter(f"which must be all or one of {', '.join(BENCHES)}",
+                                 param_hint="--which")
+    with reported("bench"):
+        folder = _bench_dir()
+        if folder is None:
+            raise CliError("the benchmarks ship with the source checkout, not the installed "
+                           "package; clone the repository and install it with pip install -e")
+        if device == "auto":
+            from unpwc_svdlo.odometry import resolve_device
+            device = resolve_device("auto").type
+        for name in names:
+            script = folder / f"bench_{name}.py"
+            if not script.is_file():
+                raise CliError(f"{script}: no such benchmark")
+            cmd = [sys.executable, str(script), "--device", device.split(":")[0]]
+            cmd += (["--quick"] if quick else []) + list(ctx.args)
+            typer.echo(f"$ {' '.join(cmd)}", err=True)
+            rc = subprocess.run(cmd).returncode
+            if rc != 0:
+                raise CliError(f"{script.name} exited with code {rc}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,286 @@
+"""What the ``unpwc-svdlo`` commands share: one-line errors, rich progress bars, opening the
+input, building an :class:`~unpwc_svdlo.odometry.Odometry`, and writing results.
+
+Outputs of a sequence ``NAME`` in ``--out DIR`` (see ``cli.py``'s docstring):
+``NAME.txt`` (KITTI format, cam0 frame of frame 0 via ``Tr``; the identity ``Tr`` where the
+data has no camera), ``NAME_tum.txt`` (TUM format, lidar frame of frame 0, the sequence's
+timestamps), ``NAME.png`` (top view, lidar frame), ``NAME_metrics.json`` (with ground
+truth) and ``NAME_config.json`` (everything the run was made with).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import typer
+
+DEVICES = ("auto", "cpu", "cuda")
+ERRORS = (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError,
+          RuntimeError, ImportError)
+
+
+class CliError(Exception):
+    """A problem with the user's input; shown as one ``error:`` line, exit code 1."""
+
+
+@contextlib.contextmanager
+def reported(command: str):
+    """Turn the library's errors into ``error: COMMAND: message`` and exit code 1
+    (``UNPWC_SVDLO_DEBUG=1`` shows the traceback instead)."""
+    try:
+        yield
+    except (CliError, *ERRORS) as err:
+        if os.environ.get("UNPWC_SVDLO_DEBUG"):
+            raise
+        msg = " ".join(str(err).split()) or type(err).__name__
+        typer.echo(f"error: {command}: {msg}", err=True)
+        raise typer.Exit(1) from None
+
+
+def check_device(value: str) -> str:
+    """typer callback: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``."""
+    base, _, index = value.partition(":")
+    if base not in DEVICES or (index and (base != "cuda" or not index.isdigit())):
+        raise typer.BadParameter(f"device must be auto, cpu, cuda or cuda:N, got {value!r}")
+    return value
+
+
+def check_refine(value: str | None) -> str | None:
+    if value not in (None, "none", "p2pl"):
+        raise typer.BadParameter(f"refine must be p2pl (or none), got {value!r}")
+    return None if value in (None, "none") else value
+
+
+def console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def tracked(frames, total: int | None, what: str, enabled: bool = True):
+    """Yield ``frames`` under a rich progress bar on stderr."""
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    columns = (TextColumn(what), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console(), disable=not enabled) as bar:
+        task = bar.add_task(what, total=total)
+        for frame in frames:
+            yield frame
+            bar.advance(task)
+
+
+# ---- input -------------------------------------------------------------------------------
+def open_input(data: Path | None, seq: str | None, scans: Path | None, poses: Path | None):
+    """The sequence named by ``--data ROOT --seq NAME`` or ``--scans FOLDER`` (with an
+    optional ``--poses FILE`` of lidar-frame ground truth)."""
+    from unpwc_svdlo.data import open_sequence
+
+    if (scans is None) == (data is None):
+        raise CliError("give either --data ROOT --seq NAME (KITTI layout) or --scans FOLDER")
+    if scans is not None:
+        if seq is not None:
+            raise CliError("--seq goes with --data, not with --scans")
+        if not scans.is_dir():
+            raise CliError(f"--scans {scans}: no such folder")
+        if poses is not None and not poses.is_file():
+            raise CliError(f"--poses {poses}: no such file")
+        return open_sequence(scans, None, poses=poses)
+    if poses is not None:
+        raise CliError("--poses goes with --scans; a KITTI layout has ROOT/poses/NAME.txt")
+    return open_kitti(data, seq)
+
+
+def open_kitti(data: Path, seq: str | None):
+    """``open_sequence(data, seq)`` with errors that name the folder or the sequence."""
+    from unpwc_svdlo.data import open_sequence
+    from unpwc_svdlo.data.kitti import seq_name
+
+    if seq is None:
+        raise CliError("--data needs --seq NAME")
+    if not data.is_dir():
+        raise CliError(f"--data {data}: no such folder")
+    seqs = data / "sequences"
+    if seqs.is_dir() and not (seqs / seq_name(seq)).is_dir():
+        found = sorted(p.name for p in seqs.iterdir() if p.is_dir())
+        raise CliError(f"unknown sequence {seq!r} under {seqs} (found: "
+                       f"{', '.join(found) or 'none'})")
+    return open_sequence(data, seq)
+
+
+def load_train_config(path: Path | None):
+    """A TrainConfig JSON (``configs/*.json``, a run's ``config.json``) or None."""
+    if path is None:
+        return None
+    from unpwc_svdlo.train.config import TrainConfig
+
+    return TrainConfig.load(path)
+
+
+def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
+                  refine: str | None, command: str):
+    """Odometry from ``--weights`` (one's own checkpoint) or else the shipped weights."""
+    import warnings
+
+    from unpwc_svdlo import odometry
+
+    cfg = load_train_config(config)
+    kw = dict(device=device, refine=refine)
+    if cfg is not None:
+        kw.update(config=cfg.model, preprocess=cfg.preprocess)
+    if weights is not None:
+        if lite:
+            raise CliError("--lite picks the shipped lite weights; it does not go with --weights")
+        if not weights.is_file():
+            raise CliError(f"--weights {weights}: no such checkpoint file")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return odometry.Odometry(weights=weights, **kw)
+    name = "lite" if lite else "default"
+    try:
+        return odometry.Odometry.from_pretrained(name=name, **kw)
+    except FileNotFoundError:
+        path = Path(odometry.WEIGHTS_DIR) / f"{name}.pt"
+        raise CliError(f"the shipped {name!r} weights are not installed ({path} is missing); "
+                       f"train a model (unpwc-svdlo train, docs/training.md) and pass it with "
+                       f"`unpwc-svdlo {command} --weights CHECKPOINT`") from None
+
+
+def odometry_config(odo, **extra) -> dict:
+    """What a run was made with, for ``NAME_config.json``."""
+    import torch
+
+    import unpwc_svdlo
+
+    d = {"version": unpwc_svdlo.__version__, "torch": torch.__version__,
+         "cuda_kernels": bool(unpwc_svdlo.build_info()["cuda"]), "device": str(odo.device),
+         "model": odo.config.to_dict(),
+         "preprocess": dataclasses.asdict(odo.preprocess_config), "refine": odo.refine,
+         "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold}
+    if odo.local_map is not None:
+        d["refine_config"] = dataclasses.asdict(odo.local_map.cfg)
+    d.update({k: str(v) if isinstance(v, Path) else v for k, v in extra.items()})
+    return d
+
+
+def run_odometry(odo, frames, timestamps, progress: bool):
+    """``(Trajectory, wall seconds)`` over ``frames`` under a progress bar; the wall time
+    includes reading the scans."""
+    import warnings
+
+    total = len(frames) if hasattr(frames, "__len__") else None
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        traj = odo.run(tracked(frames, total, "odometry", progress), progress=False,
+                       timestamps=timestamps)
+    wall = time.perf_counter() - t0
+    for w in caught[:5]:
+        typer.echo(f"warning: {w.message}", err=True)
+    if len(caught) > 5:
+        typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
+    return traj, wall
+
+
+# ---- output ------------------------------------------------------------------------------
+def _plot(path: Path, gt, est, title: str) -> None:
+    from unpwc_svdlo.eval import plot_trajectory
+
+    if gt is not None:
+        plot_trajectory(path, gt, est, title=title)
+        return
+    from unpwc_svdlo.eval.plots import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    p = est[:, :3, 3]
+    ax.plot(p[:, 0], p[:, 1], "r-", lw=1.2, label="estimate")
+    ax.plot(p[:1, 0], p[:1, 1], "bo", ms=4, label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=title)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_outputs(out: Path, name: str, poses_lidar, timestamps, seconds, gt_lidar, tr,
+                  config: dict | None = None, extra: dict | None = None,
+                  plot: bool = True) -> dict | None:
+    """Write the files of the module docstring; returns the metrics (None without ground
+    truth). ``seconds`` (K,) are the per-frame processing times (frame 0 counts 0)."""
+    import numpy as np
+
+    from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses, write_tum_poses
+    from unpwc_svdlo.eval import kitti_metrics
+
+    poses_lidar = np.asarray(poses_lidar, dtype=np.float64)
+    out.mkdir(parents=True, exist_ok=True)
+    tr = np.eye(4) if tr is None else np.asarray(tr, dtype=np.float64)
+    write_kitti_poses(out / f"{name}.txt", lidar_to_cam(poses_lidar, tr))
+    if timestamps is None:
+        timestamps = 0.1 * np.arange(len(poses_lidar))
+    write_tum_poses(out / f"{name}_tum.txt", timestamps, poses_lidar)
+    if config is not None:
+        (out / f"{name}_config.json").write_text(json.dumps(config, indent=1) + "\n")
+    if gt_lidar is not None and len(gt_lidar) != len(poses_lidar):
+        raise CliError(f"{len(gt_lidar)} ground-truth poses for {len(poses_lidar)} frames")
+    if plot:
+        _plot(out / f"{name}.png", gt_lidar, poses_lidar, name)
+    if gt_lidar is None:
+        return None
+    m = kitti_metrics(gt_lidar, poses_lidar)
+    busy = float(np.sum(seconds[1:])) if len(seconds) > 1 else 0.0
+    m["fps"] = (len(seconds) - 1) / busy if busy > 0 else float("inf")
+    m.update(extra or {})
+    (out / f"{name}_metrics.json").write_text(json.dumps(m, indent=1) + "\n")
+    return m
+
+
+def summary(m: dict | None) -> str:
+    """``t_rel ... %, r_rel ... deg/100 m (mode), ATE ... m`` or '' without metrics."""
+    if m is None:
+        return ""
+    note = "" if m["mode"] == "kitti" else ", under 100 m: not comparable to KITTI figures"
+    return (f"t_rel {m['t_rel']:.3f} %, r_rel {m['r_rel']:.3f} deg/100 m ({m['mode']}{note}), "
+            f"ATE {m['ate']:.3f} m")
+
+
+# ---- eval --------------------------------------------------------------------------------
+def read_pair(gt: Path, est: Path, fmt: str, max_dt: float):
+    """``(gt poses, est poses, note)`` of two pose files; TUM files are matched by timestamp
+    (nearest within ``max_dt`` seconds), KITTI files line by line."""
+    import numpy as np
+
+    from unpwc_svdlo.data import read_kitti_poses, read_tum_poses
+
+    for flag, path in (("--gt", gt), ("--est", est)):
+        if not path.is_file():
+            raise CliError(f"{flag} {path}: no such pose file")
+    if fmt == "kitti":
+        a, b = read_kitti_poses(gt), read_kitti_poses(est)
+        if len(a) != len(b):
+            raise CliError(f"{gt} holds {len(a)} poses but {est} holds {len(b)}; KITTI files "
+                           f"are matched line by line (use --format tum to match timestamps)")
+        return a, b, f"{len(a)} poses"
+    (ta, a), (tb, b) = read_tum_poses(gt), read_tum_poses(est)
+    order = np.argsort(ta, kind="stable")
+    ta, a = ta[order], a[order]
+    j = np.clip(np.searchsorted(ta, tb), 1, len(ta) - 1) if len(ta) > 1 else np.zeros(
+        len(tb), dtype=np.int64)
+    if len(ta) > 1:
+        j = np.where(np.abs(ta[j - 1] - tb) <= np.abs(ta[j] - tb), j - 1, j)
+    ok = np.abs(ta[j] - tb) <= max_dt
+    if ok.sum() < 2:
+        raise CliError(f"only {int(ok.sum())} of {len(tb)} timestamps of {est} lie within "
+                       f"{max_dt} s of one in {gt}; need at least 2 (see --max-dt)")
+    # Both in the frame of the first matched pose, as KITTI files are.
+    a, b = a[j[ok]], b[ok]
+    a, b = np.linalg.inv(a[0]) @ a, np.linalg.inv(b[0]) @ b
+    return a, b, f"{int(ok.sum())} of {len(tb)} poses matched by timestamp"
