@@ -87,7 +87,16 @@ def build_trainer(config: str | Path | None, data: str | Path, train_seqs, val_s
     opened and preprocessed, run folder with ``config.json``; returns the :class:`Trainer`."""
     start = clock()
     info, dev = setup_distributed(device)
-    out = Path(out)
+    try:
+        return _build(config, data, train_seqs, val_seqs, Path(out), resume, epochs,
+                      time_budget, overrides, model_factory, clock, start, info, dev)
+    except BaseException:
+        teardown_distributed(info)
+        raise
+
+
+def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget, overrides,
+           model_factory, clock, start, info, dev) -> Trainer:
     train_names, val_names = _names(train_seqs), _names(val_seqs)
     if not train_names:
         raise ValueError("no training sequences given")

@@ -136,7 +136,7 @@ class Trainer:
         with open(self.run_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(record, default=_json_default) + "\n")
         if line:
-            self.console.print(line)
+            self.console.print(line, soft_wrap=True)   # one line each, also in log files
 
     def _out_of_time(self) -> bool:
         if self.time_budget is None:
