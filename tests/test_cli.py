@@ -1,38 +1,337 @@
+"""The ``unpwc-svdlo`` command through typer's CliRunner, on tiny models and short simulated
+sequences: outputs and their conventions, the wiring of each command, and error messages."""
+
 import json
+import shutil
+import sys
 
 import numpy as np
+import pytest
+import torch
 from typer.testing import CliRunner
 
+import unpwc_svdlo.cli as cli
+import unpwc_svdlo.odometry as odometry
 from unpwc_svdlo.cli import app
-from unpwc_svdlo.data import KittiSequence, read_kitti_poses
+from unpwc_svdlo.data import (KittiSequence, lidar_to_cam, read_kitti_poses, read_tum_poses,
+                              simulate, write_kitti_poses, write_tum_poses)
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
 
 runner = CliRunner()
+TINY = dict(num_points=[256, 64, 32, 16], width=0.125, conv_k=8, cost_k=8, predictor_k=8,
+            context_points=8)
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def failed(r, *words):
+    """Exit code 1 with one ``error:`` line holding every word."""
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1, r.output
+    assert len(lines) == 1 and all(w in lines[0] for w in words), r.output
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """A folder standing in for the shipped weights: a randomly initialised tiny network
+    saved as ``default.pt``."""
+    folder = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY)
+    torch.save({"config": {"model": cfg.to_dict()}, "model": UnPWCSVDLO(cfg).state_dict()},
+               folder / "default.pt")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, seq="00", frames=6, seed=3)
+    return out
 
 
 def test_version_says_whether_cuda_kernels_are_built():
-    r = runner.invoke(app, ["--version"])
+    r = invoke("--version")
     assert r.exit_code == 0 and "unpwc-svdlo" in r.output and "CUDA" in r.output
 
 
 def test_simulate_then_baseline_follow_the_conventions(tmp_path):
-    r = runner.invoke(app, ["simulate", "--out", str(tmp_path / "root"), "--seq", "03",
-                            "--frames", "5", "--seed", "2"])
+    r = invoke("simulate", "--out", tmp_path / "root", "--seq", "03", "--frames", 5,
+               "--seed", 2)
     assert r.exit_code == 0, r.output
     seq = KittiSequence(tmp_path / "root", "03")
     assert len(seq) == 5
-    r = runner.invoke(app, ["baseline", "--method", "po2pl", "--data", str(tmp_path / "root"),
-                            "--seq", "03", "--out", str(tmp_path / "out")])
+    r = invoke("baseline", "--method", "po2pl", "--data", tmp_path / "root", "--seq", "03",
+               "--out", tmp_path / "out")
     assert r.exit_code == 0, r.output
     est_cam = read_kitti_poses(tmp_path / "out" / "03.txt")
     assert est_cam.shape == (5, 4, 4)
     np.testing.assert_allclose(est_cam[0], np.eye(4), atol=1e-9)   # cam0 frame of frame 0
     m = json.loads((tmp_path / "out" / "03_metrics.json").read_text())
     assert {"t_rel", "r_rel", "frames", "fps"} <= set(m) and m["frames"] == 5
+    stamps, est_lidar = read_tum_poses(tmp_path / "out" / "03_tum.txt")
+    np.testing.assert_allclose(stamps, seq.timestamps, atol=1e-6)
+    np.testing.assert_allclose(lidar_to_cam(est_lidar, seq.Tr), est_cam, atol=1e-6)
+    cfg = json.loads((tmp_path / "out" / "03_config.json").read_text())
+    assert cfg["method"] == "po2pl" and cfg["settings"]["voxel_size"] == 0.3
+    assert (tmp_path / "out" / "03.png").stat().st_size > 0
+
+
+def test_kiss_icp_baseline(root, tmp_path):
+    pytest.importorskip("kiss_icp")
+    r = invoke("baseline", "--method", "kiss_icp", "--data", root, "--seq", "00",
+               "--out", tmp_path, "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert read_kitti_poses(tmp_path / "00.txt").shape == (6, 4, 4)
+    m = json.loads((tmp_path / "00_metrics.json").read_text())
+    # Only the wiring: like ICP-po2po, KISS-ICP's point-to-point ICP stalls on the simulated
+    # streets (docs/results.md), so no accuracy is asserted.
+    assert m["frames"] == 6 and np.isfinite(m["t_rel"])
+    assert json.loads((tmp_path / "00_config.json").read_text())["method"] == "kiss_icp"
+
+
+def test_kiss_icp_baseline_without_the_package(root, tmp_path, monkeypatch):
+    for name in ("kiss_icp", "kiss_icp.config", "kiss_icp.kiss_icp"):
+        monkeypatch.setitem(sys.modules, name, None)    # import kiss_icp... -> ImportError
+    r = invoke("baseline", "--method", "kiss_icp", "--data", root, "--seq", "00",
+               "--out", tmp_path)
+    failed(r, "kiss-icp", "pip install kiss-icp")
+
+
+def test_demo_writes_poses_plot_metrics_and_config(weights, tmp_path, monkeypatch):
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", weights)
+    out = tmp_path / "demo"
+    r = invoke("demo", "--out", out, "--frames", 8, "--seed", 1, "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    assert "t_rel" in r.output and "r_rel" in r.output and "frames/s" in r.output
+    est_cam, gt_cam = read_kitti_poses(out / "demo.txt"), read_kitti_poses(out / "demo_gt.txt")
+    assert est_cam.shape == gt_cam.shape == (8, 4, 4)
+    np.testing.assert_allclose(est_cam[0], np.eye(4), atol=1e-9)
+    stamps, _ = read_tum_poses(out / "demo_tum.txt")
+    np.testing.assert_allclose(stamps, np.arange(8) / 10.0, atol=1e-9)
+    m = json.loads((out / "demo_metrics.json").read_text())
+    assert m["frames"] == 8 and np.isfinite(m["t_rel"]) and m["fps"] > 0
+    assert m["mode"] == "frame_to_frame" and "under 100 m" in r.output
+    cfg = json.loads((out / "demo_config.json").read_text())
+    assert cfg["model"]["num_points"] == TINY["num_points"] and cfg["device"] == "cpu"
+    assert cfg["simulator"]["seed"] == 1 and cfg["weights"] == "shipped default"
+    assert (out / "demo.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_demo_without_shipped_weights_says_so_in_one_line(tmp_path, monkeypatch):
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path / "none")
+    r = invoke("demo", "--out", tmp_path / "d", "--frames", 3, "--device", "cpu")
+    line = failed(r, "'default' weights are not installed", "default.pt", "--weights")
+    assert "Traceback" not in r.output and line.count("error") == 1
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path)
+    failed(invoke("demo", "--lite", "--frames", 3, "--device", "cpu"), "'lite'", "lite.pt")
+    assert not (tmp_path / "d").exists()
+
+
+def test_run_on_a_kitti_layout(weights, root, tmp_path):
+    seq = KittiSequence(root, "00")
+    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--device", "cpu",
+               "--weights", weights / "default.pt", "--refine", "p2pl", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert "6 frames" in r.output and "t_rel" in r.output
+    est_cam = read_kitti_poses(tmp_path / "00.txt")
+    stamps, est_lidar = read_tum_poses(tmp_path / "00_tum.txt")
+    np.testing.assert_allclose(est_cam[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(lidar_to_cam(est_lidar, seq.Tr), est_cam, atol=1e-6)
+    np.testing.assert_allclose(stamps, seq.timestamps, atol=1e-6)
+    m = json.loads((tmp_path / "00_metrics.json").read_text())
+    assert m["frames"] == 6 and {"t_rel", "r_rel", "ate", "fps", "fps_wall"} <= set(m)
+    cfg = json.loads((tmp_path / "00_config.json").read_text())
+    assert cfg["refine"] == "p2pl" and cfg["refine_config"]["max_frames"] > 0
+    assert cfg["weights"].endswith("default.pt") and cfg["preprocess"]["num_points"] == 256
+
+
+def test_run_on_a_folder_of_scans_without_ground_truth(weights, root, tmp_path, monkeypatch):
+    scans = tmp_path / "drive"
+    scans.mkdir()
+    for f in sorted((root / "sequences" / "00" / "velodyne").glob("*.bin"))[:3]:
+        shutil.copy(f, scans / f.name)
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", weights)
+    r = invoke("run", "--scans", scans, "--out", tmp_path / "out", "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    assert "no ground truth" in r.output
+    assert read_kitti_poses(tmp_path / "out" / "drive.txt").shape == (3, 4, 4)
+    assert not (tmp_path / "out" / "drive_metrics.json").exists()
+    assert (tmp_path / "out" / "drive.png").is_file()
+
+
+def test_run_reports_bad_input(weights, root, tmp_path):
+    ckpt = weights / "default.pt"
+    failed(invoke("run", "--data", tmp_path / "nowhere", "--seq", "00", "--out", tmp_path),
+           "--data", "nowhere", "no such folder")
+    failed(invoke("run", "--data", root, "--seq", "42", "--out", tmp_path, "--weights", ckpt),
+           "unknown sequence '42'", "found: 00")
+    failed(invoke("run", "--out", tmp_path), "either --data ROOT --seq NAME", "--scans")
+    failed(invoke("run", "--data", root, "--seq", "00", "--scans", root, "--out", tmp_path),
+           "either")
+    failed(invoke("run", "--scans", tmp_path / "none", "--out", tmp_path), "--scans",
+           "no such folder")
+    failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",
+                  tmp_path / "x.pt"), "--weights", "x.pt", "no such checkpoint")
+    (tmp_path / "bad.pt").write_text("not a checkpoint")
+    failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",
+                  tmp_path / "bad.pt"), "bad.pt", "not a loadable checkpoint")
+    (tmp_path / "empty").mkdir()
+    failed(invoke("run", "--scans", tmp_path / "empty", "--out", tmp_path, "--weights", ckpt),
+           "no scans")
+    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--device", "tpu")
+    assert r.exit_code == 2 and "device must be auto, cpu, cuda" in r.output
+    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--refine", "icp")
+    assert r.exit_code == 2 and "refine must be p2pl" in r.output
+    if not torch.cuda.is_available():
+        failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",
+                      ckpt, "--device", "cuda"), "CUDA")
+
+
+def _poses(k=130, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (k, 1, 1))
+    for i in range(1, k):
+        step = np.eye(4)
+        a = rng.normal(0, 0.02)
+        step[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        step[:3, 3] = [1.0 + rng.normal(0, 0.1), rng.normal(0, 0.05), 0.0]
+        poses[i] = poses[i - 1] @ step
+    return poses
+
+
+def test_eval_of_identical_files_is_zero(tmp_path):
+    poses = _poses()
+    write_kitti_poses(tmp_path / "gt.txt", poses)
+    write_kitti_poses(tmp_path / "est.txt", poses)
+    r = invoke("eval", "--gt", tmp_path / "gt.txt", "--est", tmp_path / "est.txt",
+               "--json", tmp_path / "m" / "m.json")
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "m" / "m.json").read_text())
+    assert m["t_rel"] == pytest.approx(0, abs=1e-6) and m["ate"] == pytest.approx(0, abs=1e-6)
+    assert m["r_rel"] == pytest.approx(0, abs=1e-3) and m["frames"] == 130
+    assert m["mode"] == "kitti"
+    assert "t_rel 0.000 %" in r.output
+
+
+def test_eval_tum_matches_timestamps(tmp_path):
+    poses = _poses()
+    stamps = 100.0 + 0.1 * np.arange(130)
+    write_tum_poses(tmp_path / "gt.txt", stamps, poses)
+    # Every other frame, time-shifted by 2 ms, in another world frame: still error 0.
+    shift = np.eye(4)
+    shift[:3, 3] = [5.0, -2.0, 1.0]
+    write_tum_poses(tmp_path / "est.txt", stamps[::2] + 0.002, shift @ poses[::2])
+    r = invoke("eval", "--gt", tmp_path / "gt.txt", "--est", tmp_path / "est.txt",
+               "--format", "tum", "--json", tmp_path / "m.json")
+    assert r.exit_code == 0, r.output
+    assert "65 of 65 poses matched" in r.output
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["frames"] == 65 and m["t_rel"] == pytest.approx(0, abs=1e-6)
+    failed(invoke("eval", "--gt", tmp_path / "gt.txt", "--est", tmp_path / "est.txt",
+                  "--format", "tum", "--max-dt", "0.001"), "only 0 of 65", "--max-dt")
+
+
+def test_eval_reports_bad_pose_files(tmp_path):
+    poses = _poses()
+    write_kitti_poses(tmp_path / "gt.txt", poses)
+    write_kitti_poses(tmp_path / "short.txt", poses[:10])
+    gt = tmp_path / "gt.txt"
+    failed(invoke("eval", "--gt", gt, "--est", tmp_path / "nope.txt"), "--est", "nope.txt")
+    failed(invoke("eval", "--gt", gt, "--est", tmp_path / "short.txt"),
+           "holds 130 poses", "holds 10")
+    (tmp_path / "bad.txt").write_text("1 2 3 4 5 6 7 8 9 10 11\n")
+    failed(invoke("eval", "--gt", gt, "--est", tmp_path / "bad.txt"), "bad.txt", "line 1",
+           "expected 12")
+    (tmp_path / "nan.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 nan\n" * 130)
+    failed(invoke("eval", "--gt", gt, "--est", tmp_path / "nan.txt"), "nan.txt", "NaN")
+    failed(invoke("eval", "--gt", gt, "--est", gt, "--format", "tum"), "gt.txt", "expected 8")
+    r = invoke("eval", "--gt", gt, "--est", gt, "--format", "euroc")
+    assert r.exit_code == 2 and "format must be kitti or tum" in r.output
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "tiny.json"
+    path.write_text(json.dumps({"model": TINY, "batch_size": 2, "log_interval": 1,
+                                "epochs": 5, "preprocess": {"ransac_sample": 1024}}))
+    return path
+
+
+def test_train_wires_train_main(root, tiny_config, tmp_path):
+    out = tmp_path / "run"
+    r = invoke("train", "--config", tiny_config, "--data", root, "--train-seqs", "00",
+               "--val-seqs", "00", "--out", out, "--device", "cpu", "--epochs", 1,
+               "--set", "lr=0.0005")
+    assert r.exit_code == 0, r.output
+    assert "run folder" in r.output and "last validation: t_rel" in r.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["epochs"] == 1 and cfg["lr"] == 0.0005 and cfg["model"]["width"] == 0.125
+    assert (out / "last.pt").is_file() and (out / "best.pt").is_file()
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in log if r["event"] == "train"]
+    assert steps and steps[0] == 1 and [r["event"] for r in log].count("val") == 1
+    # The folder now holds a run: a second fresh run is refused, with the way out named.
+    failed(invoke("train", "--config", tiny_config, "--data", root, "--train-seqs", "00",
+                  "--out", out, "--device", "cpu"), "already holds a training run",
+           "--resume")
+    # Its checkpoint runs through `run --weights`.
+    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path / "res",
+               "--weights", out / "best.pt", "--config", out / "config.json",
+               "--device", "cpu", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "res" / "00_metrics.json").read_text())["frames"] == 6
+
+
+def test_train_reports_bad_input(root, tiny_config, tmp_path):
+    base = ["train", "--data", root, "--out", tmp_path / "r", "--device", "cpu"]
+    failed(invoke(*base, "--train-seqs", "99", "--config", tiny_config),
+           "training sequence '99' not found")
+    failed(invoke("train", "--data", tmp_path / "no", "--train-seqs", "00", "--out", tmp_path),
+           "--data", "no such folder")
+    failed(invoke(*base, "--train-seqs", "00", "--config", tmp_path / "none.json"),
+           "--config", "none.json")
+    failed(invoke(*base, "--train-seqs", "00", "--config", tiny_config, "--set", "wings=2"),
+           "unknown keys", "wings")
+    failed(invoke(*base, "--train-seqs", "00", "--resume"), "no checkpoint", "last.pt")
+    r = invoke(*base, "--train-seqs", "00", "--set", "novalue")
+    assert r.exit_code == 2 and "KEY=VALUE" in r.output
+
+
+def test_bench_runs_the_checkout_scripts(tmp_path, monkeypatch):
+    folder = tmp_path / "benchmarks"
+    folder.mkdir()
+    for name in ("kernels", "model", "odometry"):
+        (folder / f"bench_{name}.py").write_text(
+            "import pathlib, sys\n"
+            f"pathlib.Path(r'{tmp_path}', '{name}.args').write_text(' '.join(sys.argv[1:]))\n")
+    monkeypatch.setattr(cli, "_bench_dir", lambda: folder)
+    r = invoke("bench", "--which", "odometry", "--device", "cpu", "--quick", "--frames", 5)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "odometry.args").read_text() == "--device cpu --quick --frames 5"
+    assert not (tmp_path / "kernels.args").exists()
+    assert invoke("bench", "--device", "cpu").exit_code == 0
+    assert (tmp_path / "kernels.args").read_text() == "--device cpu"
+    assert (tmp_path / "model.args").is_file()
+    (folder / "bench_model.py").write_text("import sys; sys.exit(3)\n")
+    failed(invoke("bench", "--which", "model", "--device", "cpu"), "exited with code 3")
+    r = invoke("bench", "--which", "gpu")
+    assert r.exit_code == 2 and "which must be all or one of" in r.output
+    monkeypatch.setattr(cli, "_bench_dir", lambda: None)
+    failed(invoke("bench", "--device", "cpu"), "source checkout")
+
+
+def test_bench_finds_this_checkout():
+    folder = cli._bench_dir()
+    assert folder is not None and (folder / "bench_odometry.py").is_file()
 
 
 def test_bad_options_are_reported():
-    r = runner.invoke(app, ["simulate", "--out", "/tmp/x", "--scene", "moon"])
+    r = invoke("simulate", "--out", "/tmp/x", "--scene", "moon")
     assert r.exit_code != 0 and "scene must be one of" in r.output
-    r = runner.invoke(app, ["baseline", "--method", "ndt", "--data", "/tmp", "--seq", "00",
-                            "--out", "/tmp/y"])
+    r = invoke("baseline", "--method", "ndt", "--data", "/tmp", "--seq", "00", "--out", "/tmp/y")
     assert r.exit_code != 0 and "method must be one of" in r.output
+    assert "kiss_icp" in r.output

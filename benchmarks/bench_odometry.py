@@ -1,0 +1,209 @@
+"""Odometry throughput on 120k-point scans, reading and preprocessing included, beside
+KISS-ICP; and a long stream through ``Odometry.step`` that shows memory staying flat.
+
+    python benchmarks/bench_odometry.py [--device cpu|cuda] [--frames 30] [--models default,lite]
+                                        [--refine p2pl] [--no-kiss] [--quick] [--json out.json]
+    python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
+
+Throughput: a simulated street (about 118k points a scan) is written to a temporary KITTI
+layout and read back through ``open_sequence``, so every frame pays for reading its ``.bin``,
+the preprocessing (U-drop, voxel means, C0 points, normals) and the network. Frames per
+second = frames / wall time of ``Odometry.run`` after a warm-up on three frames. KISS-ICP
+(``pip install kiss-icp``) runs on the same sequence, on the CPU, with its own threads.
+
+Stream: a handful of simulated scans are replayed back and forth, each with a small random
+rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step``; the
+resident set (VmRSS) and its peak (VmHWM) are printed every 1000 frames.
+
+Without shipped weights (``src/unpwc_svdlo/weights/*.pt``) the networks are randomly
+initialised: the speed does not depend on the values, the accuracy does (none is shown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_kernels import cpu_model  # noqa: E402
+
+from unpwc_svdlo import build_info  # noqa: E402
+from unpwc_svdlo import odometry as odo_mod  # noqa: E402
+from unpwc_svdlo.data import SimConfig, open_sequence, simulate, simulate_sequence  # noqa
+from unpwc_svdlo.model import ModelConfig  # noqa: E402
+
+TARGETS = {("cuda", "default"): (200.0, "one H100 with the CUDA kernels, default model"),
+           ("cpu", "lite"): (5.0, "a 2-core CPU, lite model")}
+
+
+def memory_mib() -> tuple[float, float]:
+    """(current RSS, peak RSS) of this process in MiB (/proc/self/status, else getrusage)."""
+    try:
+        fields = dict(line.split(":", 1) for line in
+                      Path("/proc/self/status").read_text().splitlines() if ":" in line)
+        return (int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024)
+    except (OSError, KeyError, ValueError):
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # KiB on Linux
+        return float("nan"), peak
+
+
+def make_odometry(name: str, device: str, refine: str | None):
+    """``(Odometry, weights note)``: the shipped weights when there, else random ones."""
+    path = Path(odo_mod.WEIGHTS_DIR) / f"{name}.pt"
+    if path.is_file():
+        return odo_mod.Odometry(weights=path, device=device, refine=refine), "shipped"
+    cfg = ModelConfig.lite() if name == "lite" else ModelConfig()
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return odo_mod.Odometry(cfg, device=device, refine=refine), "random (not shipped yet)"
+
+
+def throughput(args, device: str) -> list[dict]:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_odometry_") as tmp:
+        t0 = time.perf_counter()
+        simulate(tmp, seq="00", frames=args.frames, seed=5)
+        seq = open_sequence(tmp, "00")
+        print(f"simulated {len(seq)} frames in {time.perf_counter() - t0:.1f} s "
+              f"({len(seq[0])} points in frame 0), written to a KITTI layout", flush=True)
+        t0 = time.perf_counter()
+        for _ in seq:
+            pass
+        read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
+        print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
+        for name in args.models:
+            odo, note = make_odometry(name, device, args.refine)
+            odo.run([seq[i] for i in range(min(3, len(seq)))], progress=False)   # warm-up
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t0 = time.perf_counter()
+                traj = odo.run(seq, progress=False)
+                wall = time.perf_counter() - t0
+            step_ms = float(np.median(traj.runtime[1:])) * 1e3
+            rows.append(dict(method=f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if
+                                                               args.refine else ""),
+                             model=name, device=device, weights=note, frames=len(seq),
+                             fps=round(len(seq) / wall, 2), step_ms=round(step_ms, 1)))
+            print(json.dumps(rows[-1]), flush=True)
+        if args.kiss:
+            from unpwc_svdlo.eval.baselines import run_kiss_icp
+            try:
+                t0 = time.perf_counter()
+                _, secs = run_kiss_icp(seq)
+                wall = time.perf_counter() - t0
+                rows.append(dict(method="KISS-ICP", model="", device="cpu", weights="",
+                                 frames=len(seq), fps=round(len(seq) / wall, 2),
+                                 step_ms=round(float(np.median(secs[1:])) * 1e3, 1)))
+                print(json.dumps(rows[-1]), flush=True)
+            except ImportError:
+                print("KISS-ICP skipped: pip install kiss-icp", flush=True)
+    return rows
+
+
+def stream_frames(n: int, seed: int = 0):
+    """``n`` scans: 8 simulated ones replayed back and forth (0..7..0), each moved by a
+    small random rigid motion (up to ~0.3 deg of yaw, a few cm) and copied."""
+    scans, _, _ = simulate_sequence(SimConfig(frames=8, seed=seed))
+    order = list(range(8)) + list(range(6, 0, -1))
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        base = scans[order[i % len(order)]]
+        a = rng.uniform(-0.005, 0.005)
+        rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0, 0, 1]],
+                       dtype=np.float32)
+        out = base.copy()
+        out[:, :3] = base[:, :3] @ rot.T + rng.normal(0, 0.02, 3).astype(np.float32)
+        yield out
+
+
+def stream(args, device: str) -> list[dict]:
+    odo, note = make_odometry(args.model, device, args.refine)
+    print(f"stream of {args.stream} frames through Odometry.step, model {args.model} "
+          f"({note} weights), device {device}", flush=True)
+    rows, every = [], min(1000, args.stream)
+    t0 = last = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for i, scan in enumerate(stream_frames(args.stream), 1):
+            odo.step(scan)
+            if i % every == 0 or i == args.stream or i == 100:
+                now = time.perf_counter()
+                rss, peak = memory_mib()
+                row = dict(frames=i, rss_mib=round(rss, 1), peak_rss_mib=round(peak, 1),
+                           seconds=round(now - t0, 1))
+                if i != 100:
+                    row["fps_recent"] = round(every / (now - last), 2)
+                    last = now
+                if device == "cuda":
+                    row["cuda_peak_mib"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    first = next(r for r in rows if r["frames"] == every)
+    end = rows[-1]
+    print(f"\nRSS at {first['frames']} frames {first['rss_mib']} MiB, at {end['frames']} "
+          f"{end['rss_mib']} MiB ({end['rss_mib'] - first['rss_mib']:+.1f} MiB); peak RSS "
+          f"(VmHWM) {first['peak_rss_mib']} -> {end['peak_rss_mib']} MiB")
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--frames", type=int, default=60, help="throughput: frames of the drive")
+    p.add_argument("--models", default="default,lite", help="throughput: comma-separated")
+    p.add_argument("--refine", default=None, choices=["p2pl"], help="the hybrid mode")
+    p.add_argument("--no-kiss", dest="kiss", action="store_false", help="skip KISS-ICP")
+    p.add_argument("--stream", type=int, default=None, nargs="?", const=10000,
+                   help="long-stream mode over N frames (default 10000)")
+    p.add_argument("--model", default="lite", choices=["default", "lite"], help="stream model")
+    p.add_argument("--quick", action="store_true", help="10 frames, lite model only")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    args.models = [m.strip() for m in args.models.split(",") if m.strip()]
+    if args.quick:
+        args.frames, args.models = min(args.frames, 10), ["lite"]
+    if any(m not in ("default", "lite") for m in args.models):
+        sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
+    if args.frames < 4:
+        sys.exit("bench_odometry: --frames must be at least 4")
+    if args.device == "cuda" and not (torch.cuda.is_available() and build_info()["cuda"]):
+        sys.exit("bench_odometry: --device cuda needs a GPU and a build with CUDA kernels")
+    machine = torch.cuda.get_device_name() if args.device == "cuda" else cpu_model()
+    head = f"{machine}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+    print(head, flush=True)
+    if args.stream is not None:
+        if args.stream < 1:
+            sys.exit("bench_odometry: --stream must be at least 1")
+        result = dict(machine=machine, stream=stream(args, args.device))
+    else:
+        rows = throughput(args, args.device)
+        print(f"\n{head}\n")
+        print("| method | device | weights | frames | frames/s (reading included) | "
+              "median step ms | target |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for r in rows:
+            target = TARGETS.get((r["device"], r["model"]))
+            t = f">= {target[0]:g} on {target[1]}" if target else ""
+            if target and r["device"] == args.device:
+                t += ": met" if r["fps"] >= target[0] else ": missed"
+            print(f"| {r['method']} | {r['device']} | {r['weights']} | {r['frames']} | "
+                  f"{r['fps']} | {r['step_ms']} | {t} |")
+        print("\ntargets: >= 200 frames/s on one H100 with the CUDA kernels; >= 5 frames/s on a "
+              "2-core CPU with the lite model")
+        result = dict(machine=machine, rows=rows)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
