@@ -64,8 +64,8 @@ def test_simulate_then_baseline_follow_the_conventions(tmp_path):
     assert r.exit_code == 0, r.output
     seq = KittiSequence(tmp_path / "root", "03")
     assert len(seq) == 5
-    r = invoke("baseline", "--method", "po2pl", "--data", tmp_path / "root", "--seq", "03",
-               "--out", tmp_path / "out")
+    r = invoke("baseline", "--method", "po2pl", "--data", tmp_path / "root", "--seq", "3",
+               "--out", tmp_path / "out")                      # 3 means sequence 03
     assert r.exit_code == 0, r.output
     est_cam = read_kitti_poses(tmp_path / "out" / "03.txt")
     assert est_cam.shape == (5, 4, 4)

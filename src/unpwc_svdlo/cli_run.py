@@ -107,6 +107,8 @@ def open_kitti(data: Path, seq: str | None):
     if not data.is_dir():
         raise CliError(f"--data {data}: no such folder")
     seqs = data / "sequences"
+    if seq.isdigit() and not (seqs / seq).is_dir() and (seqs / f"{int(seq):02d}").is_dir():
+        seq = f"{int(seq):02d}"                   # --seq 7 means sequence 07
     if seqs.is_dir() and not (seqs / seq_name(seq)).is_dir():
         found = sorted(p.name for p in seqs.iterdir() if p.is_dir())
         raise CliError(f"unknown sequence {seq!r} under {seqs} (found: "
