@@ -25,8 +25,8 @@ TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=7, seed=3)      # 6 pairs: 3 steps an epoch
-    simulate(out, seq="07", frames=5, seed=4)
+    simulate(out, seq="00", frames=5, seed=3)      # 4 pairs: 2 steps an epoch
+    simulate(out, seq="07", frames=4, seed=4)
     return out
 
 
@@ -55,7 +55,7 @@ def test_a_run_writes_config_logs_and_checkpoints(straight):
     assert cfg.epochs == 2 and cfg.model.width == 0.125 and cfg.preprocess.num_points == 256
     records = [json.loads(line) for line in (straight / "log.jsonl").read_text().splitlines()]
     train = [r for r in records if r["event"] == "train"]
-    assert [r["step"] for r in train] == list(range(1, 7))
+    assert [r["step"] for r in train] == list(range(1, 5))
     assert set(train[0]["levels"]) == {"0", "1", "2", "3"}
     assert all(np.isfinite(r["loss"]) and r["pairs_per_s"] > 0 for r in train)
     assert train[0]["lr"] == 1e-3
@@ -67,7 +67,7 @@ def test_a_run_writes_config_logs_and_checkpoints(straight):
         ck = torch.load(straight / name, weights_only=True)
         assert ck["config"]["model"]["width"] == 0.125
     last = torch.load(straight / "last.pt", weights_only=True)
-    assert (last["epoch"], last["epoch_step"], last["step"]) == (2, 0, 6)
+    assert (last["epoch"], last["epoch_step"], last["step"]) == (2, 0, 4)
     assert set(last) >= {"optimizer", "scheduler", "rng"}
     assert not list(straight.glob(".*.tmp"))     # atomic writes leave no temporaries
 
@@ -99,11 +99,11 @@ def test_resume_after_an_epoch_is_bitwise_identical(root, straight, tmp_path):
 def test_time_budget_stops_mid_epoch_and_resumes_exactly(root, straight, tmp_path):
     ticks = itertools.count()                  # a fake clock: one second per look
     trainer = build_trainer(None, root, ["00"], ["07"], tmp_path / "run", device="cpu",
-                            epochs=2, time_budget=2.5, overrides=TINY,
+                            epochs=2, time_budget=1.5, overrides=TINY,
                             clock=lambda: float(next(ticks)))
     assert trainer.fit() == "time_budget"
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
-    assert (ck["epoch"], ck["epoch_step"], ck["step"]) == (0, 2, 2)
+    assert (ck["epoch"], ck["epoch_step"], ck["step"]) == (0, 1, 1)
     out = run(root, tmp_path / "run", resume=True)
     assert same_state(params(out / "last.pt"), params(straight / "last.pt"))
 
@@ -131,7 +131,7 @@ def test_bad_runs_get_clear_errors(root, straight, tmp_path):
         train_main(None, root, ["99"], [], tmp_path / "x", device="cpu", overrides=TINY)
     with pytest.raises(ValueError, match="fewer than one batch"):
         train_main(None, root, ["07"], [], tmp_path / "y", device="cpu",
-                   overrides={**TINY, "batch_size": 8})
+                   overrides={**TINY, "batch_size": 4})
     with pytest.raises(ValueError, match="unknown keys"):
         train_main(None, root, ["07"], [], tmp_path / "z", overrides={"bacth_size": 2})
 
@@ -157,7 +157,7 @@ def test_validation_scores_the_true_motions_as_perfect(root):
     poses = torch.from_numpy(seq.poses)
     # Point motion k -> k+1 is inv(pose_{k+1}) pose_k.
     true = torch.linalg.inv(poses[1:]) @ poses[:-1]
-    res = validate(MotionReplay(true), [s], batch_size=3, device=torch.device("cpu"))
+    res = validate(MotionReplay(true), [s], batch_size=2, device=torch.device("cpu"))
     assert res["t_rel"] < 1e-3 and res["r_rel"] < 1e-3
-    wrong = validate(MotionReplay(torch.linalg.inv(true)), [s], 3, torch.device("cpu"))
+    wrong = validate(MotionReplay(torch.linalg.inv(true)), [s], 2, torch.device("cpu"))
     assert wrong["t_rel"] > 100
