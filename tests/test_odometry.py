@@ -366,6 +366,9 @@ def test_weights_round_trip(tmp_path, street):
     np.testing.assert_allclose(half.run(scans, progress=False).poses,
                                make_odo(model=rounded).run(scans, progress=False).poses,
                                atol=1e-6)
+    prefixed = {"module." + k: v for k, v in model.state_dict().items()}     # saved from DDP
+    ddp = Odometry(weights=(TINY, prefixed), preprocess=PRE, device="cpu")
+    np.testing.assert_allclose(ddp.run(scans, progress=False).poses, expected, atol=1e-6)
     with pytest.raises(ValueError, match="differs"):
         Odometry(ModelConfig.lite(), weights=tmp_path / "tiny.pt", device="cpu")
 

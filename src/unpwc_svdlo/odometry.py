@@ -74,7 +74,8 @@ def load_weights(source) -> tuple[ModelConfig, dict]:
     state_dict)`` pair (config a ModelConfig or its dict).
 
     A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
-    state_dict}``, read with ``weights_only=True``; float16 tensors become float32.
+    state_dict}``, read with ``weights_only=True``; float16 tensors become float32, and a
+    ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is dropped.
     """
     if isinstance(source, (str, Path)):
         path = Path(source)
@@ -98,7 +99,11 @@ def load_weights(source) -> tuple[ModelConfig, dict]:
         config = ModelConfig.from_dict(config)
     if not isinstance(config, ModelConfig) or not isinstance(state, dict):
         raise TypeError("Odometry: weights must hold a ModelConfig (or its dict) and a dict")
-    state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    for prefix in ("module.", "_orig_mod."):      # saved from DDP or torch.compile wrappers
+        if state and all(k.startswith(prefix) for k in state):
+            state = {k[len(prefix):]: v for k, v in state.items()}
+    state = {k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+             for k, v in state.items()}
     return config, state
 
 
