@@ -153,6 +153,10 @@ class FlowPredictor(nn.Module):
         self.convs = nn.ModuleList(convs)
         self.mlp = mlp([ch, *mlp_ch])
         self.fc = nn.Linear(mlp_ch[-1] if mlp_ch else ch, 3)
+        # Start near zero flow (the identity motion), not at PyTorch's default init's metres of
+        # random flow; small rather than zero so gradients reach every layer from step one.
+        nn.init.normal_(self.fc.weight, std=1e-3)
+        nn.init.zeros_(self.fc.bias)
 
     def forward(self, points, feats, cost, flow, idx):
         parts = [feats, cost] + ([flow.to(feats.dtype)] if self.with_flow else [])
