@@ -10,14 +10,24 @@ export PYTHONUNBUFFERED=1
 DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-330}; DEV=${DEV:-cuda}
 TRAIN=${SEQS:-00,01,02,03,04,05,06}; VAL=11; TEST=${TEST_SEQS:-07,08,09,10}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-if [ "$DEV" = cuda ]; then source scripts/gpu_build.sh || exit 1; fi
+if [ "$DEV" = cuda ]; then
+  if [ -f .carry/_C.so ]; then   # the CUDA build of an earlier call: skip the 65 s build
+    cp .carry/_C.so src/unpwc_svdlo/_C.so && export PYTHONPATH=$PWD/src
+  fi
+  source scripts/gpu_build.sh || exit 1
+  so=$(python -c "import unpwc_svdlo._C as c; print(c.__file__)")
+  [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT/_C.so"
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+fi
 stamp built
 if [ "${TESTS:-0}" = 1 ]; then
-  python -m pytest -q -p no:cacheprovider tests -x 2>&1 | tail -n 15 | tee "$OUT/tests.log"
+  mkdir -p runs
+  python -m pytest -q -p no:cacheprovider tests 2>&1 | tail -n 25 | tee runs/tests.log
   stamp tested
 fi
+mkdir -p runs
 python scripts/make_sim_data.py "$DATA" --workers "${WORKERS:-14}" ${SIM_ONLY:+--only $SIM_ONLY} \
-  > "$OUT/sim.log" 2>&1 || { tail "$OUT/sim.log"; exit 1; }
+  > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
 stamp simulated
 mkdir -p runs; pids=(); names=()
 for spec in $RUNS; do
@@ -35,5 +45,10 @@ exports=(); for n in ${EXPORT:-}; do exports+=("runs/$n:$OUT/$n.pt"); done
 python scripts/eval_sim.py "$DATA" --runs $(for n in "${names[@]}"; do echo "runs/$n"; done) \
   --seqs "$TEST" --out runs/eval --device "$DEV" --export "${exports[@]}" 2>&1 | tail -n 40
 stamp evaluated
+for n in ${EXPORT32:-}; do   # float32 weights for a warm restart elsewhere, in 15 MB parts
+  python -c "import torch,sys; from unpwc_svdlo.train import load_checkpoint_weights as l
+c, s = l(sys.argv[1]); torch.save({'config': {'model': c.to_dict()}, 'model': s}, sys.argv[2])" \
+    "runs/$n/best.pt" "runs/$n.fp32.pt" && split -b 15000000 -d "runs/$n.fp32.pt" "$OUT/$n.fp32.part"
+done
 tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval
 ls -la "$OUT"
