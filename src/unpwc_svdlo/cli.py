@@ -87,7 +87,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
     import numpy as np
 
     from unpwc_svdlo.cli_run import make_odometry, odometry_config, run_odometry
-    from unpwc_svdlo.data import SimConfig, simulate_sequence
+    from unpwc_svdlo.data import SimConfig, lidar_to_cam, simulate_sequence, write_kitti_poses
     from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM
 
     with reported("demo"):
@@ -100,14 +100,14 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
                                  f"{'lite' if lite else 'default'}", simulator=vars(sim))
         m = write_outputs(out, "demo", traj.poses, traj.timestamps, traj.runtime, gt,
                           TR_VELO_TO_CAM, config, _frame_stats(traj, wall))
-        from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses
         write_kitti_poses(out / "demo_gt.txt", lidar_to_cam(gt, TR_VELO_TO_CAM))
     typer.echo(f"{summary(m)}; {m['fps']:.1f} frames/s on {odo.device} "
                f"({int(np.sum(traj.degenerate))} degenerate, {len(traj.skipped_frames)} skipped)")
     typer.echo(f"wrote {out}/demo.txt (KITTI, cam0), demo_tum.txt, demo.png, "
                f"demo_metrics.json, demo_config.json; ground truth: demo_gt.txt")
     if odo.device.type == "cpu" and not lite and weights is None:
-        typer.echo("note: on a CPU, --lite runs a smaller network several times faster")
+        typer.echo("note: on a CPU, --lite (where shipped) runs the smaller network about "
+                   "10x faster")
 
 
 def _frame_stats(traj, wall: float) -> dict:
