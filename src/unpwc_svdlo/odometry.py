@@ -290,9 +290,16 @@ class Odometry:
         info = FrameInfo(index=self._index, runtime=0.0)
         try:
             raw, cur = self._prepare(scan)
-            score, motion = float("nan"), None
+            score, motion, down = float("nan"), None, None
             if self._prev is not None:
                 motion, score = self._motion(self._prev, cur)
+            pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
+            if self.local_map is not None:
+                down = self.local_map.downsample(raw)
+                if motion is not None:
+                    pose = self.local_map.register(down, pose)
+            if not np.all(np.isfinite(pose)):
+                raise _BadFrame("the estimated pose is not finite")
         except _BadFrame as bad:
             if self.bad_frames == "raise":
                 raise ValueError(f"Odometry: frame {self._index}: {bad}") from None
@@ -302,11 +309,7 @@ class Odometry:
             info.skipped, info.reason = True, str(bad)
             self._index += 1
             return info
-        pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
-        if self.local_map is not None:
-            down = self.local_map.downsample(raw)
-            if motion is not None:
-                pose = self.local_map.register(down, pose)
+        if down is not None:
             self.local_map.add(down, pose)
         if motion is not None and self._index - self._prev_index == 1:
             self._velocity = np.linalg.inv(self._prev_pose) @ pose
