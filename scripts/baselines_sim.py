@@ -22,7 +22,7 @@ def main(argv=None):
     p.add_argument("root", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seqs", default="07,08,09,10")
-    p.add_argument("--methods", default="po2po,po2pl,gicp,kiss_icp")
+    p.add_argument("--methods", default="po2po,po2pl,gicp,kiss_icp,kiss_icp_u50")
     a = p.parse_args(argv)
     results = json.loads(a.out.read_text()) if a.out.exists() else {}
     for seq in a.seqs.split(","):
@@ -31,8 +31,9 @@ def main(argv=None):
             key = f"{method}/{seq}"
             if key in results:
                 continue
-            if method == "kiss_icp":
-                poses, secs = run_kiss_icp(iter(s))
+            if method.startswith("kiss_icp"):
+                poses, secs = run_kiss_icp(iter(s), drop_lowest=0.5 if method.endswith("u50")
+                                           else 0.0)
             else:
                 poses, secs = run_icp_odometry(iter(s), method)
             m = kitti_metrics(s.poses, poses)

@@ -19,7 +19,7 @@ NAMES = {"default": "UnPWC-SVDLO (shipped default, multi-SVD-po2pl w/ refine)",
          "abl_multi_svd": "multi-SVD-po2pl w/o refine",
          "abl_multi_svd_refine": "multi-SVD-po2pl w/ refine",
          "po2po": "ICP-po2po", "po2pl": "ICP-po2pl", "gicp": "GICP (small_gicp)",
-         "kiss_icp": "KISS-ICP"}
+         "kiss_icp": "KISS-ICP (raw scans)", "kiss_icp_u50": "KISS-ICP (lowest 50 % dropped)"}
 
 
 def table(metrics: dict, names: list[str], seqs: list[str]) -> str:

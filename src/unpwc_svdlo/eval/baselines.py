@@ -111,11 +111,15 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
     return np.stack(poses), np.asarray(times)
 
 
-def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False):
+def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
+                 drop_lowest: float = 0.0):
     """KISS-ICP (Vizzo et al., 2023; ``pip install kiss-icp``, an optional extra) over an
     iterable of (N, >=3) scans, with its default adaptive configuration (the voxel size
     follows ``max_range``); no deskewing by default: simulated scans have no motion
-    distortion.
+    distortion. ``drop_lowest`` removes that fraction of each scan's lowest points first (the
+    paper's U-drop; 0.5 is what the network sees). On the simulator's flat ground the ring
+    pattern of ground returns moves with the sensor, and point-to-point registration locks
+    onto it at zero motion unless the ground is dropped (docs/results.md).
 
     Returns ``(poses, seconds)`` as :func:`run_icp_odometry` does.
     """
@@ -130,8 +134,11 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False):
     odo = KissICP(cfg)
     poses, times = [], []
     for scan in frames:
-        pts = np.asarray(scan)[:, :3].astype(np.float64)
         t0 = time.perf_counter()
+        pts = np.asarray(scan)[:, :3].astype(np.float64)
+        if drop_lowest > 0:
+            keep = np.argsort(pts[:, 2], kind="stable")[int(len(pts) * drop_lowest):]
+            pts = pts[np.sort(keep)]
         odo.register_frame(pts, np.zeros(len(pts)))
         times.append(time.perf_counter() - t0)
         poses.append(np.array(odo.last_pose, dtype=np.float64))
