@@ -13,7 +13,8 @@ second = frames / wall time of ``Odometry.run`` after a warm-up on three frames.
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step``; the
-resident set (VmRSS) and its peak (VmHWM) are printed every 1000 frames.
+resident set (VmRSS) and its peak (VmHWM) are printed after 100, 200, 500 frames and every
+1000 frames.
 
 Without shipped weights (``src/unpwc_svdlo/weights/*.pt``) the networks are randomly
 initialised: the speed does not depend on the values, the accuracy does (none is shown).
@@ -130,29 +131,32 @@ def stream(args, device: str) -> list[dict]:
     odo, note = make_odometry(args.model, device, args.refine)
     print(f"stream of {args.stream} frames through Odometry.step, model {args.model} "
           f"({note} weights), device {device}", flush=True)
-    rows, every = [], min(1000, args.stream)
-    t0 = last = time.perf_counter()
+    marks = {m for m in (100, 200, 500) if m < args.stream} | \
+        set(range(1000, args.stream + 1, 1000)) | {args.stream}
+    rows = []
+    t0 = time.perf_counter()
+    last = (0, t0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for i, scan in enumerate(stream_frames(args.stream), 1):
             odo.step(scan)
-            if i % every == 0 or i == args.stream or i == 100:
+            if i in marks:
                 now = time.perf_counter()
                 rss, peak = memory_mib()
                 row = dict(frames=i, rss_mib=round(rss, 1), peak_rss_mib=round(peak, 1),
-                           seconds=round(now - t0, 1))
-                if i != 100:
-                    row["fps_recent"] = round(every / (now - last), 2)
-                    last = now
+                           seconds=round(now - t0, 1),
+                           fps_recent=round((i - last[0]) / (now - last[1]), 2))
+                last = (i, now)
                 if device == "cuda":
                     row["cuda_peak_mib"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    first = next(r for r in rows if r["frames"] == every)
-    end = rows[-1]
-    print(f"\nRSS at {first['frames']} frames {first['rss_mib']} MiB, at {end['frames']} "
-          f"{end['rss_mib']} MiB ({end['rss_mib'] - first['rss_mib']:+.1f} MiB); peak RSS "
-          f"(VmHWM) {first['peak_rss_mib']} -> {end['peak_rss_mib']} MiB")
+    for a, b in ((rows[0], rows[-1]), (next((r for r in rows if r["frames"] == 1000), None),
+                                       rows[-1])):
+        if a is not None and a is not b:
+            print(f"RSS at {a['frames']} frames {a['rss_mib']} MiB, at {b['frames']} "
+                  f"{b['rss_mib']} MiB ({b['rss_mib'] - a['rss_mib']:+.1f} MiB); peak RSS "
+                  f"(VmHWM) {a['peak_rss_mib']} -> {b['peak_rss_mib']} MiB")
     return rows
 
 
