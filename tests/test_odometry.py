@@ -61,14 +61,18 @@ class GroundTruthStandIn(torch.nn.Module):
         return next(i for i, c in enumerate(self.clouds) if torch.equal(c, pts))
 
     def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
-        i, j = self.frame_of(src_pts[0]), self.frame_of(tgt_pts[0])
-        self.pairs.append((i, j))
-        m = np.linalg.inv(self.poses[j]) @ self.poses[i]
-        if self.perturb is not None:
-            m = self.perturb @ m
-        m = torch.from_numpy(m).float()[None]
-        if (i, j) in self.nan_pairs:
-            m = m * float("nan")
+        ms = []
+        for b in range(src_pts.shape[0]):
+            i, j = self.frame_of(src_pts[b]), self.frame_of(tgt_pts[b])
+            self.pairs.append((i, j))
+            m = np.linalg.inv(self.poses[j]) @ self.poses[i]
+            if self.perturb is not None:
+                m = self.perturb @ m
+            m = torch.from_numpy(m).float()
+            if (i, j) in self.nan_pairs:
+                m = m * float("nan")
+            ms.append(m)
+        m = torch.stack(ms)
         return types.SimpleNamespace(R=m[:, :3, :3], T=m[:, :3, 3], eigvals=None)
 
 
@@ -147,6 +151,30 @@ def test_step_and_run_agree(street):
         make_odo().run(scans[:3], progress=False, timestamps=[0.0, 1.0])
     with pytest.raises(ValueError, match="no frames"):
         make_odo().run([], progress=False)
+
+
+@pytest.mark.parametrize("batch", [3, 8])
+def test_batched_run_equals_frame_by_frame(street, batch):
+    """run() sends chunks of pairs through the network at once; the trajectory, the skips
+    and the scores are those of frame-by-frame stepping, bad frames and a non-finite network
+    output (which changes the reference frame of the pair after it) included."""
+    scans, poses, _ = street
+    frames = bad_sequence(scans)
+    with pytest.warns(UserWarning, match="skipped"):
+        one = make_odo(batch_size=1).run(frames, progress=False)
+    with pytest.warns(UserWarning, match="skipped"):
+        many = make_odo(batch_size=batch).run(frames, progress=False)
+    np.testing.assert_allclose(many.poses, one.poses, atol=1e-5)
+    np.testing.assert_array_equal(many.skipped, one.skipped)
+    np.testing.assert_allclose(many.score, one.score, rtol=1e-4)
+    stand_in = GroundTruthStandIn(scans, poses, nan_pairs={(2, 3)})
+    with pytest.warns(UserWarning, match="skipped"):
+        traj = make_odo(model=stand_in, batch_size=batch).run(scans, progress=False)
+    assert traj.skipped_frames == [3] and (2, 4) in stand_in.pairs
+    np.testing.assert_allclose(traj.poses[[0, 1, 2, 4, 5, 6, 7]], poses[[0, 1, 2, 4, 5, 6, 7]],
+                               atol=1e-4)
+    with pytest.raises(ValueError, match="batch_size"):
+        make_odo(batch_size=0)
 
 
 def test_ground_truth_motion_gives_ground_truth_trajectory(street):

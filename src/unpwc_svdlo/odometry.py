@@ -200,13 +200,16 @@ class Odometry:
         refine_config: the hybrid mode's :class:`RefineConfig`.
         model: a ready module with UnPWCSVDLO's call signature instead of building one
             (a custom or stand-in network); ``weights``, when given, are loaded into it.
+        batch_size: frame pairs ``run`` sends through the network at once (default 16 on
+            CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
+            hybrid mode always goes frame by frame.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
                  refine: str | None = None, preprocess: PreprocessConfig | None = None,
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
-                 model: torch.nn.Module | None = None):
+                 model: torch.nn.Module | None = None, batch_size: int | None = None):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -243,6 +246,11 @@ class Odometry:
         self.bad_frames = bad_frames
         self.degeneracy_threshold = float(degeneracy_threshold)
         self.local_map = LocalMap(refine_config) if refine else None
+        if batch_size is None:
+            batch_size = 16 if self.device.type == "cuda" else 1
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"Odometry: batch_size must be a positive int, got {batch_size!r}")
+        self.batch_size = batch_size
         self.reset()
 
     @classmethod
@@ -277,21 +285,31 @@ class Odometry:
         """Add the next scan (N, 3) or (N, 4) and return the (4, 4) float64 pose of its frame
         in the first frame's lidar frame: numpy for a numpy scan, a torch tensor on the scan's
         device for a torch scan. Frame 0 gives the identity. ``self.info`` tells the rest."""
+        return self._step_timed(scan)
+
+    def _step_timed(self, scan, prepared=None, ahead=None, shared: float = 0.0):
         t0 = time.perf_counter()
         tensor, kind = _as_tensor(scan)
         with torch.inference_mode():
-            info = self._step(tensor)
-        info.runtime = time.perf_counter() - t0
+            info = self._step(tensor, prepared, ahead)
+        info.runtime = time.perf_counter() - t0 + shared
         self.info = info
         pose = self._pose.copy()
         return pose if kind == "numpy" else torch.from_numpy(pose).to(kind)
 
-    def _step(self, scan: torch.Tensor) -> FrameInfo:
+    def _step(self, scan: torch.Tensor, prepared=None, ahead: dict | None = None) -> FrameInfo:
         info = FrameInfo(index=self._index, runtime=0.0)
         try:
-            raw, cur = self._prepare(scan)
+            if isinstance(prepared, _BadFrame):
+                raise prepared
+            raw, cur = self._prepare(scan) if prepared is None else prepared
             score, motion, down = float("nan"), None, None
-            if self._prev is not None:
+            hit = (ahead or {}).get(id(cur[0]))
+            if self._prev is not None and hit is not None and hit[0] is self._prev[0]:
+                motion, score, bad = hit[1]
+                if bad:
+                    raise _BadFrame(bad)
+            elif self._prev is not None:
                 motion, score = self._motion(self._prev, cur)
             pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
             if self.local_map is not None:
@@ -340,21 +358,77 @@ class Odometry:
     def _motion(self, prev, cur) -> tuple[np.ndarray, float]:
         """The sensor's motion from the last good frame to this one (4, 4) float64, and the
         degeneracy score of the level-0 system."""
-        (sp, sn), (tp, tn) = prev, cur
-        out = self.model(sp[None], sn[None], tp[None], tn[None])
-        R, T = out.R[0].double(), out.T[0].double()
-        if not (torch.isfinite(R).all() and torch.isfinite(T).all()):
-            raise _BadFrame("the network's pose is not finite")
+        motion, score, bad = self._motions([prev], [cur])[0]
+        if bad:
+            raise _BadFrame(bad)
+        return motion, score
+
+    def _motions(self, prevs, curs) -> list[tuple[np.ndarray | None, float, str | None]]:
+        """Motions of several pairs in one batch: ``(motion, score, None)`` each, or
+        ``(None, nan, reason)`` where the network's output is not finite."""
+        sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
+        tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
+        out = self.model(sp, sn, tp, tn)
+        R, T = out.R.double(), out.T.double()
+        ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)
         if eig is None:   # heads without a point-to-plane system: the same geometry's
-            moved = (sp.double() @ R.T + T).float()
-            _, nn = ops.knn(moved[None], tp[None], 1)
-            _, eig = ops.p2pl_solve(moved[None], tp[nn[0, :, 0]][None], tn[nn[0, :, 0]][None])
-        eig = eig.reshape(-1)
-        if not bool(torch.isfinite(eig).all()):
-            raise _BadFrame("the network's point-to-plane eigenvalues are not finite")
-        m = to_matrix(R, T).cpu().numpy()
-        return np.linalg.inv(m), degeneracy_score(eig, sp.shape[0])
+            # (rows with a non-finite pose are reported bad below; solve them at identity)
+            Rs = torch.where(ok_pose[:, None, None], R, torch.eye(3, dtype=R.dtype,
+                                                                  device=R.device))
+            Ts = torch.where(ok_pose[:, None], T, torch.zeros_like(T))
+            moved = (sp.double() @ Rs.transpose(1, 2) + Ts[:, None]).float()
+            _, nn = ops.knn(moved, tp, 1)
+            pick = lambda t: torch.gather(t, 1, nn.expand(-1, -1, 3))   # noqa: E731
+            _, eig = ops.p2pl_solve(moved, pick(tp), pick(tn))
+        mats = to_matrix(R, T).cpu().numpy()
+        ok_pose = ok_pose.cpu()
+        ok_eig = torch.isfinite(eig).all(1).cpu()
+        eig = eig.cpu()
+        res = []
+        for j in range(len(prevs)):
+            if not bool(ok_pose[j]):
+                res.append((None, math.nan, "the network's pose is not finite"))
+            elif not bool(ok_eig[j]):
+                res.append((None, math.nan,
+                            "the network's point-to-plane eigenvalues are not finite"))
+            else:
+                res.append((np.linalg.inv(mats[j]), degeneracy_score(eig[j], sp.shape[1]),
+                            None))
+        return res
+
+    def _lookahead(self, preps) -> dict:
+        """Network motions for a chunk of prepared frames in one batch, each against the
+        good frame before it (the same pairs ``step`` would form, as long as no frame turns
+        out bad on the network's side; ``_step`` checks that the reference matches)."""
+        prev, pairs = self._prev, []
+        for p in preps:
+            if isinstance(p, _BadFrame):
+                continue
+            if prev is not None:
+                pairs.append((prev, p[1]))
+            prev = p[1]
+        if not pairs:
+            return {}
+        res = self._motions([a for a, _ in pairs], [b for _, b in pairs])
+        return {id(b[0]): (a[0], r) for (a, b), r in zip(pairs, res)}
+
+    def _try_prepare(self, scan: torch.Tensor):
+        try:
+            return self._prepare(scan)
+        except _BadFrame as bad:
+            return bad
+
+    def _chunks(self, it):
+        size = 1 if self.local_map is not None else self.batch_size
+        chunk = []
+        for scan in it:
+            chunk.append(scan)
+            if len(chunk) == size:
+                yield chunk
+                chunk = []
+        if chunk:
+            yield chunk
 
     def run(self, frames, progress: bool = True, timestamps=None) -> Trajectory:
         """Odometry over an iterable of scans (numpy or torch, (N, 3) or (N, 4); a
@@ -373,11 +447,19 @@ class Odometry:
             except ImportError:
                 pass
         poses, infos, kind = [], [], None
-        for scan in it:
-            pose = self.step(scan)
-            kind = kind or ("numpy" if isinstance(pose, np.ndarray) else pose.device)
-            poses.append(pose if isinstance(pose, np.ndarray) else pose.cpu().numpy())
-            infos.append(self.info)
+        for chunk in self._chunks(it):
+            t0 = time.perf_counter()
+            preps, ahead = [None] * len(chunk), None
+            if len(chunk) > 1:
+                with torch.inference_mode():
+                    preps = [self._try_prepare(_as_tensor(s)[0]) for s in chunk]
+                    ahead = self._lookahead(preps)
+            shared = (time.perf_counter() - t0) / len(chunk)
+            for scan, prep in zip(chunk, preps):
+                pose = self._step_timed(scan, prep, ahead, shared)
+                kind = kind or ("numpy" if isinstance(pose, np.ndarray) else pose.device)
+                poses.append(pose if isinstance(pose, np.ndarray) else pose.cpu().numpy())
+                infos.append(self.info)
         if not poses:
             raise ValueError("Odometry.run: no frames")
         if timestamps is None:
