@@ -2,7 +2,8 @@
 KISS-ICP; and a long stream through ``Odometry.step`` that shows memory staying flat.
 
     python benchmarks/bench_odometry.py [--device cpu|cuda] [--frames 30] [--models default,lite]
-                                        [--refine p2pl] [--no-kiss] [--quick] [--json out.json]
+                                        [--refine p2pl] [--no-kiss] [--threads N] [--quick]
+                                        [--json out.json]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
 
 Throughput: a simulated street (about 118k points a scan) is written to a temporary KITTI
@@ -10,6 +11,8 @@ layout and read back through ``open_sequence``, so every frame pays for reading 
 the preprocessing (U-drop, voxel means, C0 points, normals) and the network. Frames per
 second = frames / wall time of ``Odometry.run`` after a warm-up on three frames. KISS-ICP
 (``pip install kiss-icp``) runs on the same sequence, on the CPU, with its own threads.
+``--threads`` sets torch's CPU threads: on a loaded machine fewer threads than cores can be
+much faster (OpenMP threads wait for each other when a core is taken).
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step``; the
@@ -171,8 +174,14 @@ def main(argv=None):
                    help="long-stream mode over N frames (default 10000)")
     p.add_argument("--model", default="lite", choices=["default", "lite"], help="stream model")
     p.add_argument("--quick", action="store_true", help="10 frames, lite model only")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            sys.exit("bench_odometry: --threads must be at least 1")
+        torch.set_num_threads(args.threads)
     args.models = [m.strip() for m in args.models.split(",") if m.strip()]
     if args.quick:
         args.frames, args.models = min(args.frames, 10), ["lite"]
