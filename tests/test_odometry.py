@@ -416,8 +416,11 @@ def test_weights_errors(tmp_path):
 
 def test_from_pretrained(tmp_path, monkeypatch, street):
     monkeypatch.setattr(odometry_module, "WEIGHTS_DIR", tmp_path)
-    with pytest.raises(FileNotFoundError, match="no shipped weights 'default'.*shipped: none"):
-        Odometry.from_pretrained(device="cpu")
+    with pytest.raises(FileNotFoundError, match="no shipped weights 'lite'.*shipped: none"):
+        Odometry.from_pretrained(device="cpu")          # neither default nor lite shipped
+    save_checkpoint(tmp_path / "lite.pt", tiny_model(seed=6), TINY)
+    assert Odometry.from_pretrained(device="cpu", preprocess=PRE).config == TINY  # lite
+    (tmp_path / "lite.pt").unlink()
     model = tiny_model(seed=5)
     save_checkpoint(tmp_path / "default.pt", model, TINY)
     odo = Odometry.from_pretrained(device="cpu", preprocess=PRE, refine="p2pl",

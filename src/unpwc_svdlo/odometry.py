@@ -254,12 +254,16 @@ class Odometry:
         self.reset()
 
     @classmethod
-    def from_pretrained(cls, device="auto", *, name: str = "default", **kwargs) -> "Odometry":
-        """The shipped weights ``weights/<name>.pt`` ("default", or "lite" where shipped) on
-        ``device``, with the constructor's keyword options."""
+    def from_pretrained(cls, device="auto", *, name: str | None = None, **kwargs
+                        ) -> "Odometry":
+        """The shipped weights ``weights/<name>.pt`` on ``device``, with the constructor's
+        keyword options. ``name``: "default" (PointPWC sizes) or "lite"; None takes
+        "default" where shipped, else "lite" (docs/results.md says which are shipped)."""
         if "weights" in kwargs:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
                             "checkpoint as Odometry(weights=...)")
+        if name is None:
+            name = "default" if (Path(WEIGHTS_DIR) / "default.pt").is_file() else "lite"
         path = Path(WEIGHTS_DIR) / f"{name}.pt"
         if not path.is_file():
             found = sorted(p.stem for p in Path(WEIGHTS_DIR).glob("*.pt"))
