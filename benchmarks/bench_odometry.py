@@ -60,16 +60,19 @@ def memory_mib() -> tuple[float, float]:
         return float("nan"), peak
 
 
-def make_odometry(name: str, device: str, refine: str | None):
+def make_odometry(name: str, device: str, refine: str | None, batch_size: int | None = None):
     """``(Odometry, weights note)``: the shipped weights when there, else random ones."""
     path = Path(odo_mod.WEIGHTS_DIR) / f"{name}.pt"
+    kw = dict(device=device, refine=refine)
+    if batch_size is not None:
+        kw["batch_size"] = batch_size
     if path.is_file():
-        return odo_mod.Odometry(weights=path, device=device, refine=refine), "shipped"
+        return odo_mod.Odometry(weights=path, **kw), "shipped"
     cfg = ModelConfig.lite() if name == "lite" else ModelConfig()
     torch.manual_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return odo_mod.Odometry(cfg, device=device, refine=refine), "random (not shipped yet)"
+        return odo_mod.Odometry(cfg, **kw), "random (not shipped yet)"
 
 
 def throughput(args, device: str) -> list[dict]:
@@ -86,7 +89,7 @@ def throughput(args, device: str) -> list[dict]:
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
         for name in args.models:
-            odo, note = make_odometry(name, device, args.refine)
+            odo, note = make_odometry(name, device, args.refine, args.batch_size)
             odo.run([seq[i] for i in range(min(3, len(seq)))], progress=False)   # warm-up
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -97,7 +100,8 @@ def throughput(args, device: str) -> list[dict]:
             rows.append(dict(method=f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if
                                                                args.refine else ""),
                              model=name, device=device, weights=note, frames=len(seq),
-                             fps=round(len(seq) / wall, 2), step_ms=round(step_ms, 1)))
+                             batch=odo.batch_size, fps=round(len(seq) / wall, 2),
+                             step_ms=round(step_ms, 1)))
             print(json.dumps(rows[-1]), flush=True)
         if args.kiss:
             from unpwc_svdlo.eval.baselines import run_kiss_icp
@@ -105,7 +109,7 @@ def throughput(args, device: str) -> list[dict]:
                 t0 = time.perf_counter()
                 _, secs = run_kiss_icp(seq)
                 wall = time.perf_counter() - t0
-                rows.append(dict(method="KISS-ICP", model="", device="cpu", weights="",
+                rows.append(dict(method="KISS-ICP", model="", device="cpu", weights="", batch="",
                                  frames=len(seq), fps=round(len(seq) / wall, 2),
                                  step_ms=round(float(np.median(secs[1:])) * 1e3, 1)))
                 print(json.dumps(rows[-1]), flush=True)
@@ -174,6 +178,8 @@ def main(argv=None):
                    help="long-stream mode over N frames (default 10000)")
     p.add_argument("--model", default="lite", choices=["default", "lite"], help="stream model")
     p.add_argument("--quick", action="store_true", help="10 frames, lite model only")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="frame pairs per network call in Odometry.run (default: 16 on CUDA)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice)")
     p.add_argument("--json", type=Path)
@@ -201,15 +207,16 @@ def main(argv=None):
     else:
         rows = throughput(args, args.device)
         print(f"\n{head}\n")
-        print("| method | device | weights | frames | frames/s (reading included) | "
+        print("| method | device | weights | batch | frames | frames/s (reading included) | "
               "median step ms | target |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in rows:
             target = TARGETS.get((r["device"], r["model"]))
             t = f">= {target[0]:g} on {target[1]}" if target else ""
             if target and r["device"] == args.device:
                 t += ": met" if r["fps"] >= target[0] else ": missed"
-            print(f"| {r['method']} | {r['device']} | {r['weights']} | {r['frames']} | "
+            print(f"| {r['method']} | {r['device']} | {r['weights']} | {r['batch']} | "
+                  f"{r['frames']} | "
                   f"{r['fps']} | {r['step_ms']} | {t} |")
         print("\ntargets: >= 200 frames/s on one H100 with the CUDA kernels; >= 5 frames/s on a "
               "2-core CPU with the lite model")

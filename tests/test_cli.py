@@ -124,11 +124,23 @@ def test_demo_writes_poses_plot_metrics_and_config(weights, tmp_path, monkeypatc
 def test_demo_without_shipped_weights_says_so_in_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path / "none")
     r = invoke("demo", "--out", tmp_path / "d", "--frames", 3, "--device", "cpu")
-    line = failed(r, "'default' weights are not installed", "default.pt", "--weights")
+    line = failed(r, "shipped weights are not installed", "default.pt", "lite.pt",
+                  "--weights")
     assert "Traceback" not in r.output and line.count("error") == 1
     monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path)
-    failed(invoke("demo", "--lite", "--frames", 3, "--device", "cpu"), "'lite'", "lite.pt")
+    failed(invoke("demo", "--lite", "--frames", 3, "--device", "cpu"), "lite.pt is missing")
     assert not (tmp_path / "d").exists()
+
+
+def test_demo_takes_the_lite_weights_when_only_those_are_shipped(weights, tmp_path,
+                                                                 monkeypatch):
+    shutil.copy(weights / "default.pt", tmp_path / "lite.pt")
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path)
+    r = invoke("demo", "--out", tmp_path / "d", "--frames", 3, "--device", "cpu",
+               "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "d" / "demo_config.json").read_text())["weights"] == \
+        "shipped lite"
 
 
 def test_run_on_a_kitti_layout(weights, root, tmp_path):
@@ -155,9 +167,11 @@ def test_run_on_a_folder_of_scans_without_ground_truth(weights, root, tmp_path, 
     for f in sorted((root / "sequences" / "00" / "velodyne").glob("*.bin"))[:3]:
         shutil.copy(f, scans / f.name)
     monkeypatch.setattr(odometry, "WEIGHTS_DIR", weights)
-    r = invoke("run", "--scans", scans, "--out", tmp_path / "out", "--device", "cpu")
+    r = invoke("run", "--scans", scans, "--out", tmp_path / "out", "--device", "cpu",
+               "--batch-size", 2)
     assert r.exit_code == 0, r.output
     assert "no ground truth" in r.output
+    assert json.loads((tmp_path / "out" / "drive_config.json").read_text())["batch_size"] == 2
     assert read_kitti_poses(tmp_path / "out" / "drive.txt").shape == (3, 4, 4)
     assert not (tmp_path / "out" / "drive_metrics.json").exists()
     assert (tmp_path / "out" / "drive.png").is_file()

@@ -31,6 +31,8 @@ DEVICE = typer.Option("auto", callback=check_device, help="auto, cpu, cuda (or c
 REFINE = typer.Option(None, callback=check_refine,
                       help="p2pl: refine each pose by point-to-plane ICP against a local map.")
 PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
+BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
+                     "1 on the CPU).")
 BENCHES = ("kernels", "model", "odometry")
 
 
@@ -81,7 +83,8 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
          seed: int = typer.Option(0, help="Simulator seed (the data is deterministic)."),
          lite: bool = typer.Option(False, help="Use the shipped 'lite' weights (for CPUs)."),
          weights: Optional[Path] = typer.Option(None, help="Your own checkpoint instead."),
-         refine: Optional[str] = REFINE, device: str = DEVICE, progress: bool = PROGRESS):
+         refine: Optional[str] = REFINE, device: str = DEVICE,
+         batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
     """The main job on the built-in data: simulate a short drive, run the odometry on it,
     score it against the simulator's ground truth."""
     import numpy as np
@@ -91,13 +94,12 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
     from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM
 
     with reported("demo"):
-        odo = make_odometry(weights, lite, None, device, refine, "demo")
+        odo, used = make_odometry(weights, lite, None, device, refine, "demo", batch_size)
         sim = SimConfig(frames=frames, seed=seed)
         scans, gt, stamps = simulate_sequence(sim)
         typer.echo(f"simulated {frames} frames (seed {seed}, {len(scans[0])} points in frame 0)")
         traj, wall = run_odometry(odo, scans, stamps, progress)
-        config = odometry_config(odo, command="demo", weights=weights or f"shipped "
-                                 f"{'lite' if lite else 'default'}", simulator=vars(sim))
+        config = odometry_config(odo, command="demo", weights=used, simulator=vars(sim))
         m = write_outputs(out, "demo", traj.poses, traj.timestamps, traj.runtime, gt,
                           TR_VELO_TO_CAM, config, _frame_stats(traj, wall))
         write_kitti_poses(out / "demo_gt.txt", lidar_to_cam(gt, TR_VELO_TO_CAM))
@@ -105,7 +107,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
                f"({int(np.sum(traj.degenerate))} degenerate, {len(traj.skipped_frames)} skipped)")
     typer.echo(f"wrote {out}/demo.txt (KITTI, cam0), demo_tum.txt, demo.png, "
                f"demo_metrics.json, demo_config.json; ground truth: demo_gt.txt")
-    if odo.device.type == "cpu" and not lite and weights is None:
+    if odo.device.type == "cpu" and used == "shipped default":
         typer.echo("note: on a CPU, --lite (where shipped) runs the smaller network about "
                    "10x faster")
 
@@ -130,17 +132,17 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         lite: bool = typer.Option(False, help="The shipped 'lite' weights."),
         config: Optional[Path] = typer.Option(None, help="Training config JSON whose model "
                                               "and preprocess sections to use."),
-        refine: Optional[str] = REFINE, device: str = DEVICE, progress: bool = PROGRESS):
+        refine: Optional[str] = REFINE, device: str = DEVICE,
+        batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
     """Lidar odometry on a KITTI sequence or a folder of scans."""
     from unpwc_svdlo.cli_run import make_odometry, odometry_config, open_input, run_odometry
 
     with reported("run"):
         sequence = open_input(data, seq, scans, poses)
-        odo = make_odometry(weights, lite, config, device, refine, "run")
+        odo, used = make_odometry(weights, lite, config, device, refine, "run", batch_size)
         traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
         name = sequence.name
-        cfg = odometry_config(odo, command="run", weights=weights or
-                              f"shipped {'lite' if lite else 'default'}",
+        cfg = odometry_config(odo, command="run", weights=used,
                               input=str(getattr(sequence, "path", scans or data)))
         stats = _frame_stats(traj, wall)
         m = write_outputs(out, name, traj.poses, traj.timestamps, traj.runtime,

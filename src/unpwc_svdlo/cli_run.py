@@ -126,14 +126,18 @@ def load_train_config(path: Path | None):
 
 
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
-                  refine: str | None, command: str):
-    """Odometry from ``--weights`` (one's own checkpoint) or else the shipped weights."""
+                  refine: str | None, command: str, batch_size: int | None = None):
+    """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
+    shipped weights: ``lite`` with ``--lite``, otherwise ``default`` where shipped, else
+    ``lite`` (as :meth:`Odometry.from_pretrained` picks)."""
     import warnings
 
     from unpwc_svdlo import odometry
 
     cfg = load_train_config(config)
     kw = dict(device=device, refine=refine)
+    if batch_size is not None:
+        kw["batch_size"] = batch_size
     if cfg is not None:
         kw.update(config=cfg.model, preprocess=cfg.preprocess)
     if weights is not None:
@@ -143,14 +147,16 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
             raise CliError(f"--weights {weights}: no such checkpoint file")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return odometry.Odometry(weights=weights, **kw)
-    name = "lite" if lite else "default"
+            return odometry.Odometry(weights=weights, **kw), str(weights)
+    folder = Path(odometry.WEIGHTS_DIR)
+    name = "lite" if lite or not (folder / "default.pt").is_file() else "default"
     try:
-        return odometry.Odometry.from_pretrained(name=name, **kw)
+        return odometry.Odometry.from_pretrained(name=name, **kw), f"shipped {name}"
     except FileNotFoundError:
-        path = Path(odometry.WEIGHTS_DIR) / f"{name}.pt"
-        raise CliError(f"the shipped {name!r} weights are not installed ({path} is missing); "
-                       f"train a model (unpwc-svdlo train, docs/training.md) and pass it with "
+        what = f"{folder / 'lite.pt'} is missing" if lite else \
+            f"neither {folder / 'default.pt'} nor lite.pt is there"
+        raise CliError(f"the shipped weights are not installed ({what}); train a model "
+                       f"(unpwc-svdlo train, docs/training.md) and pass it with "
                        f"`unpwc-svdlo {command} --weights CHECKPOINT`") from None
 
 
@@ -164,7 +170,8 @@ def odometry_config(odo, **extra) -> dict:
          "cuda_kernels": bool(unpwc_svdlo.build_info()["cuda"]), "device": str(odo.device),
          "model": odo.config.to_dict(),
          "preprocess": dataclasses.asdict(odo.preprocess_config), "refine": odo.refine,
-         "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold}
+         "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold,
+         "batch_size": getattr(odo, "batch_size", 1)}
     if odo.local_map is not None:
         d["refine_config"] = dataclasses.asdict(odo.local_map.cfg)
     d.update({k: str(v) if isinstance(v, Path) else v for k, v in extra.items()})
