@@ -11,8 +11,9 @@ layout and read back through ``open_sequence``, so every frame pays for reading 
 the preprocessing (U-drop, voxel means, C0 points, normals) and the network. Frames per
 second = frames / wall time of ``Odometry.run`` after a warm-up on three frames. KISS-ICP
 (``pip install kiss-icp``) runs on the same sequence, on the CPU, with its own threads.
-``--threads`` sets torch's CPU threads: on a loaded machine fewer threads than cores can be
-much faster (OpenMP threads wait for each other when a core is taken).
+``--threads`` sets torch's CPU threads. On a machine whose cores other processes share,
+OpenMP's spinning barriers can make a 2-thread run 20x slower (measured on the 2-core VM);
+``OMP_WAIT_POLICY=PASSIVE`` in the environment or ``--threads 1`` avoids it.
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step``; the
