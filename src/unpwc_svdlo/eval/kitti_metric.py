@@ -4,7 +4,10 @@ For every start frame a multiple of 10 and every length L in 100, 200, ..., 800 
 along the ground truth), the segment ends at the first frame whose ground-truth path length
 from the start exceeds L. The error of a segment is ``E = inv(inv(est_a) est_b) @
 inv(gt_a) gt_b``; its translational error is ``|t(E)| / L`` and its rotational error
-``acos(clip((trace(R(E)) - 1) / 2, -1, 1)) / L``. A sequence's figures pool all its
+its rotation angle / L. The devkit takes the angle as ``acos((trace(R) - 1) / 2)``; we take
+the same angle as ``atan2(|R - R^T| / (2 sqrt 2), (trace(R) - 1) / 2)``, which agrees
+wherever acos is well conditioned and does not turn rounding near the identity into
+spurious error (acos of 1 - 1e-12 is 1.4e-6 rad). A sequence's figures pool all its
 segments: ``t_rel`` in percent and ``r_rel`` in degrees per 100 m (what papers report).
 
 Sequences shorter than the shortest segment (100 m) fall back to frame-to-frame relative
@@ -58,8 +61,10 @@ def _segment_errors(gt: np.ndarray, est: np.ndarray, pairs: list[tuple[int, int,
     d_est = _inv(est[a]) @ est[b]
     err = _inv(d_est) @ d_gt
     t_err = np.linalg.norm(err[:, :3, 3], axis=1)
-    cos = 0.5 * (np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1.0)
-    r_err = np.arccos(np.clip(cos, -1.0, 1.0))
+    rot = err[:, :3, :3]
+    cos = 0.5 * (np.trace(rot, axis1=1, axis2=2) - 1.0)
+    sin = np.linalg.norm(rot - rot.transpose(0, 2, 1), axis=(1, 2)) / (2.0 * np.sqrt(2.0))
+    r_err = np.arctan2(sin, cos)
     return np.stack([t_err / length, r_err / length, length], axis=1)
 
 
