@@ -45,7 +45,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             traj = odo.run(s, progress=False)
             wall = time.perf_counter() - t0
-            m = kitti_metrics(s.poses, traj.poses)
+            m = kitti_metrics(np.linalg.inv(s.poses[0]) @ s.poses, traj.poses)
             m.update(fps=len(s) / wall, skipped=len(traj.skipped_frames),
                      degenerate=int(np.sum(traj.degenerate)))
             results[key] = m
