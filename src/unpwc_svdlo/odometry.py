@@ -10,18 +10,18 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from unpwc_svdlo import ops
-from unpwc_svdlo.data.poses import write_kitti_poses, write_tum_poses
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
 from unpwc_svdlo.geometry import to_matrix
+from unpwc_svdlo.loading import load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
+from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
            "degeneracy_score", "load_weights", "resolve_device"]
@@ -41,118 +41,6 @@ def degeneracy_score(eigvals: torch.Tensor, rows: int) -> float:
     system ``AᵀA`` of ``rows`` rows; higher is more degenerate, at most 12."""
     lam = max(float(eigvals.reshape(-1)[0]) / rows, 10.0 ** -_MAX_SCORE)
     return -math.log10(lam)
-
-
-def resolve_device(device) -> torch.device:
-    """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device."""
-    if isinstance(device, str) and device == "auto":
-        from unpwc_svdlo import build_info
-        cuda = torch.cuda.is_available() and build_info()["cuda"]
-        return torch.device("cuda" if cuda else "cpu")
-    if not isinstance(device, (str, torch.device)):
-        raise TypeError(f"Odometry: device must be 'auto', 'cpu', 'cuda' or a torch.device, "
-                        f"got {type(device).__name__}")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as err:
-        raise ValueError(f"Odometry: unknown device {device!r} ({err})") from None
-    if dev.type == "cuda":
-        from unpwc_svdlo import build_info
-        if not torch.cuda.is_available():
-            raise RuntimeError(f"Odometry: device {str(dev)!r} asked for, but CUDA is not "
-                               f"available (torch {torch.__version__}, no GPU or a CPU build)")
-        if not build_info()["cuda"]:
-            raise RuntimeError("Odometry: CUDA asked for, but unpwc_svdlo was built without its "
-                               "CUDA kernels (docs/build.md)")
-    elif dev.type != "cpu":
-        raise ValueError(f"Odometry: device must be CPU or CUDA, got {str(dev)!r}")
-    return dev
-
-
-def load_weights(source) -> tuple[ModelConfig, dict]:
-    """``(ModelConfig, float32 state dict)`` from a checkpoint path or a ``(config,
-    state_dict)`` pair (config a ModelConfig or its dict).
-
-    A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
-    state_dict}``, read with ``weights_only=True``; float16 tensors become float32, and a
-    ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is dropped.
-    """
-    if isinstance(source, (str, Path)):
-        path = Path(source)
-        if not path.is_file():
-            raise FileNotFoundError(f"Odometry: no checkpoint at {path}")
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise ValueError(f"Odometry: {path} is not a loadable checkpoint ({err})") from None
-        try:
-            config, state = ckpt["config"]["model"], ckpt["model"]
-        except (TypeError, KeyError):
-            raise ValueError(f"Odometry: {path} lacks the 'config' -> 'model' and 'model' "
-                             f"entries of a checkpoint") from None
-    elif isinstance(source, (tuple, list)) and len(source) == 2:
-        config, state = source
-    else:
-        raise TypeError(f"Odometry: weights must be a checkpoint path or a (config, "
-                        f"state_dict) pair, got {type(source).__name__}")
-    if isinstance(config, dict):
-        config = ModelConfig.from_dict(config)
-    if not isinstance(config, ModelConfig) or not isinstance(state, dict):
-        raise TypeError("Odometry: weights must hold a ModelConfig (or its dict) and a dict")
-    for prefix in ("module.", "_orig_mod."):      # saved from DDP or torch.compile wrappers
-        if state and all(k.startswith(prefix) for k in state):
-            state = {k[len(prefix):]: v for k, v in state.items()}
-    state = {k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
-             for k, v in state.items()}
-    return config, state
-
-
-@dataclass
-class FrameInfo:
-    """What the last :meth:`Odometry.step` found: the frame's index, seconds taken,
-    degeneracy score (NaN without a solve: the first frame, skipped frames), flag, whether it
-    was skipped (constant-velocity guess) and why."""
-
-    index: int
-    runtime: float
-    score: float = float("nan")
-    degenerate: bool = False
-    skipped: bool = False
-    reason: str = ""
-
-
-@dataclass
-class Trajectory:
-    """Poses (K, 4, 4) float64 of every frame in the first frame's lidar frame (numpy or
-    torch, as the scans were), with per-frame numpy arrays (K,): ``timestamps`` (s),
-    ``runtime`` (s), degeneracy ``score``, ``degenerate`` and ``skipped`` flags."""
-
-    poses: np.ndarray | torch.Tensor
-    timestamps: np.ndarray
-    runtime: np.ndarray
-    score: np.ndarray
-    degenerate: np.ndarray
-    skipped: np.ndarray
-    reasons: dict = field(default_factory=dict)   # frame index -> why it was skipped
-
-    def __len__(self) -> int:
-        return len(self.poses)
-
-    @property
-    def skipped_frames(self) -> list[int]:
-        return [int(i) for i in np.flatnonzero(self.skipped)]
-
-    def _numpy(self) -> np.ndarray:
-        p = self.poses
-        return p.detach().cpu().numpy() if isinstance(p, torch.Tensor) else np.asarray(p)
-
-    def save_kitti(self, path) -> None:
-        """Write the poses as a KITTI pose file (lidar frame, 12 numbers a line)."""
-        write_kitti_poses(path, self._numpy())
-
-    def save_tum(self, path) -> None:
-        """Write ``timestamp tx ty tz qx qy qz qw`` lines (TUM format)."""
-        write_tum_poses(path, self.timestamps, self._numpy())
 
 
 class _BadFrame(Exception):

@@ -1,0 +1,76 @@
+"""Devices and weights for inference: ``resolve_device`` and ``load_weights`` (checkpoints
+read with ``weights_only=True``, never unpickled blindly)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from unpwc_svdlo.model.config import ModelConfig
+
+__all__ = ["load_weights", "resolve_device"]
+
+
+def resolve_device(device) -> torch.device:
+    """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device."""
+    if isinstance(device, str) and device == "auto":
+        from unpwc_svdlo import build_info
+        cuda = torch.cuda.is_available() and build_info()["cuda"]
+        return torch.device("cuda" if cuda else "cpu")
+    if not isinstance(device, (str, torch.device)):
+        raise TypeError(f"Odometry: device must be 'auto', 'cpu', 'cuda' or a torch.device, "
+                        f"got {type(device).__name__}")
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise ValueError(f"Odometry: unknown device {device!r} ({err})") from None
+    if dev.type == "cuda":
+        from unpwc_svdlo import build_info
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"Odometry: device {str(dev)!r} asked for, but CUDA is not "
+                               f"available (torch {torch.__version__}, no GPU or a CPU build)")
+        if not build_info()["cuda"]:
+            raise RuntimeError("Odometry: CUDA asked for, but unpwc_svdlo was built without its "
+                               "CUDA kernels (docs/build.md)")
+    elif dev.type != "cpu":
+        raise ValueError(f"Odometry: device must be CPU or CUDA, got {str(dev)!r}")
+    return dev
+
+
+def load_weights(source) -> tuple[ModelConfig, dict]:
+    """``(ModelConfig, float32 state dict)`` from a checkpoint path or a ``(config,
+    state_dict)`` pair (config a ModelConfig or its dict).
+
+    A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
+    state_dict}``, read with ``weights_only=True``; float16 tensors become float32, and a
+    ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is dropped.
+    """
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"Odometry: no checkpoint at {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise ValueError(f"Odometry: {path} is not a loadable checkpoint ({err})") from None
+        try:
+            config, state = ckpt["config"]["model"], ckpt["model"]
+        except (TypeError, KeyError):
+            raise ValueError(f"Odometry: {path} lacks the 'config' -> 'model' and 'model' "
+                             f"entries of a checkpoint") from None
+    elif isinstance(source, (tuple, list)) and len(source) == 2:
+        config, state = source
+    else:
+        raise TypeError(f"Odometry: weights must be a checkpoint path or a (config, "
+                        f"state_dict) pair, got {type(source).__name__}")
+    if isinstance(config, dict):
+        config = ModelConfig.from_dict(config)
+    if not isinstance(config, ModelConfig) or not isinstance(state, dict):
+        raise TypeError("Odometry: weights must hold a ModelConfig (or its dict) and a dict")
+    for prefix in ("module.", "_orig_mod."):      # saved from DDP or torch.compile wrappers
+        if state and all(k.startswith(prefix) for k in state):
+            state = {k[len(prefix):]: v for k, v in state.items()}
+    state = {k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+             for k, v in state.items()}
+    return config, state
