@@ -15,6 +15,8 @@ from pathlib import Path
 
 NAMES = {"default": "UnPWC-SVDLO (shipped default, multi-SVD-po2pl w/ refine)",
          "lite": "UnPWC-SVDLO lite (shipped)",
+         "lite_cpu": "UnPWC-SVDLO lite (shipped; 50 min of CPU training)",
+         "lite+p2pl": "lite + hybrid p2pl refinement (Odometry refine='p2pl')",
          "abl_mlp": "MLP", "abl_svd_po2po": "SVD-po2po", "abl_svd_po2pl": "SVD-po2pl (level 0)",
          "abl_multi_svd": "multi-SVD-po2pl w/o refine",
          "abl_multi_svd_refine": "multi-SVD-po2pl w/ refine",
