@@ -258,12 +258,16 @@ def baseline(method: str = typer.Option("po2pl", help="po2po, po2pl, gicp or kis
 
 
 def _bench_dir() -> Path | None:
-    """``benchmarks/`` of the source checkout this package is imported from, or None."""
+    """``benchmarks/`` of the source checkout: the one this package is imported from (an
+    editable install), else the current directory's (a regular install run from the
+    checkout); None when neither is one."""
     import unpwc_svdlo
 
-    root = Path(unpwc_svdlo.__file__).resolve().parents[2]
-    folder = root / "benchmarks"
-    return folder if (root / "pyproject.toml").is_file() and folder.is_dir() else None
+    for root in (Path(unpwc_svdlo.__file__).resolve().parents[2], Path.cwd()):
+        folder = root / "benchmarks"
+        if (root / "pyproject.toml").is_file() and (folder / "bench_kernels.py").is_file():
+            return folder
+    return None
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
