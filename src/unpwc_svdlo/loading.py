@@ -12,29 +12,30 @@ from unpwc_svdlo.model.config import ModelConfig
 __all__ = ["load_weights", "resolve_device"]
 
 
-def resolve_device(device) -> torch.device:
-    """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device."""
+def resolve_device(device, what: str = "Odometry") -> torch.device:
+    """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device;
+    ``what`` names the caller in the error messages."""
     if isinstance(device, str) and device == "auto":
         from unpwc_svdlo import build_info
         cuda = torch.cuda.is_available() and build_info()["cuda"]
         return torch.device("cuda" if cuda else "cpu")
     if not isinstance(device, (str, torch.device)):
-        raise TypeError(f"Odometry: device must be 'auto', 'cpu', 'cuda' or a torch.device, "
+        raise TypeError(f"{what}: device must be 'auto', 'cpu', 'cuda' or a torch.device, "
                         f"got {type(device).__name__}")
     try:
         dev = torch.device(device)
     except RuntimeError as err:
-        raise ValueError(f"Odometry: unknown device {device!r} ({err})") from None
+        raise ValueError(f"{what}: unknown device {device!r} ({err})") from None
     if dev.type == "cuda":
         from unpwc_svdlo import build_info
         if not torch.cuda.is_available():
-            raise RuntimeError(f"Odometry: device {str(dev)!r} asked for, but CUDA is not "
+            raise RuntimeError(f"{what}: device {str(dev)!r} asked for, but CUDA is not "
                                f"available (torch {torch.__version__}, no GPU or a CPU build)")
         if not build_info()["cuda"]:
-            raise RuntimeError("Odometry: CUDA asked for, but unpwc_svdlo was built without its "
+            raise RuntimeError(f"{what}: CUDA asked for, but unpwc_svdlo was built without its "
                                "CUDA kernels (docs/build.md)")
     elif dev.type != "cpu":
-        raise ValueError(f"Odometry: device must be CPU or CUDA, got {str(dev)!r}")
+        raise ValueError(f"{what}: device must be CPU or CUDA, got {str(dev)!r}")
     return dev
 
 

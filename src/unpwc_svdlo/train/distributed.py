@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from unpwc_svdlo.loading import resolve_device as _resolve
+
 __all__ = ["DistInfo", "resolve_device", "setup_distributed", "teardown_distributed"]
 
 
@@ -33,20 +35,11 @@ class DistInfo:
 
 
 def resolve_device(device: str | torch.device, local_rank: int = 0) -> torch.device:
-    """"auto" -> CUDA when available, else CPU; a bare "cuda" -> ``cuda:LOCAL_RANK``."""
-    if isinstance(device, torch.device):
-        device = str(device)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(device)
-    except RuntimeError as err:
-        raise ValueError(f"unknown device {device!r} ({err})") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} asked for, but CUDA is not available")
-        if dev.index is None:
-            dev = torch.device("cuda", local_rank)
+    """:func:`unpwc_svdlo.loading.resolve_device`, with a bare "cuda" meaning
+    ``cuda:LOCAL_RANK``."""
+    dev = _resolve(device, what="train")
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", local_rank)
     return dev
 
 
