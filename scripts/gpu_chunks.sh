@@ -1,0 +1,82 @@
+#!/usr/bin/env bash
+# Training in resumable chunks on one warm GPU machine, one call a chunk (call the next within
+# the machine's idle window, so runs/ and /tmp/sim are still there).
+#   PHASE=1 BUDGET=300 scripts/gpu_chunks.sh   build, CUDA tests beside the simulation, train
+#   PHASE=2 BUDGET=480 scripts/gpu_chunks.sh   resume every run for BUDGET more seconds
+#   PHASE=3 BUDGET=0   scripts/gpu_chunks.sh   (optional training,) score all runs on 07-10,
+#                                              export, benchmark Odometry on CUDA
+# Every phase writes the shippable float16 weights of default and lite to $OUT first.
+# The runs: the default model (the paper's sizes, batch 10) and the five heads of the
+# ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
+# the lite model under bf16 autocast (the AMP check).
+set -uo pipefail
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
+DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-300}; PHASE=${PHASE:-1}; DEV=${DEV:-cuda}
+TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11}; TEST=${TEST:-07,08,09,10}
+t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
+H='model.head='
+RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"
+for h in multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
+
+if [ -f .carry/_C.so ] && ! python -c "import unpwc_svdlo" 2>/dev/null; then
+  cp .carry/_C.so src/unpwc_svdlo/_C.so && export PYTHONPATH=$PWD/src
+fi
+if [ "$DEV" = cuda ]; then
+  source scripts/gpu_build.sh || exit 1
+  nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv,noheader
+fi
+stamp built
+
+export_weights() {
+  python - "$OUT" <<'EOF'
+import sys
+from pathlib import Path
+sys.path.insert(0, "scripts")
+from eval_sim import export
+for name in ("default", "lite"):
+    run = Path("runs") / name
+    if (run / "best.pt").exists() or (run / "last.pt").exists():
+        export(run, Path(sys.argv[1]) / f"{name}.pt")
+EOF
+  tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
+}
+
+if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ]; then
+  so=$(python -c "import unpwc_svdlo._C as c; print(c.__file__)")
+  [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT/_C.so"
+  timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > runs/tests_cuda.log 2>&1 &
+  tests=$!
+fi
+[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers 12 --only "$TRAIN,$VAL,$TEST" \
+  > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
+stamp simulated
+
+if [ "$BUDGET" -gt 0 ]; then
+  pids=(); names=()
+  for spec in $RUNS; do
+    IFS=: read -r name config sets <<< "$spec"
+    args=(); for kv in ${sets//;/ }; do args+=(--set "$kv"); done
+    if [ -f "runs/$name/last.pt" ]; then args=(--resume); else args=(--config "$config" "${args[@]}"); fi
+    python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
+      --val-seqs "$VAL" --out "runs/$name" --device "$DEV" --time-budget "$BUDGET" \
+      >> "runs/$name.log" 2>&1 &
+    pids+=($!); names+=("$name")
+  done
+  sleep 90; [ "$DEV" = cuda ] && nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+  for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "${names[$i]} exit $?"; done
+  stamp trained
+  for n in default lite lite_amp; do grep -E "validation|stopped" "runs/$n.log" | tail -n 3; done
+fi
+if [ -n "${tests:-}" ]; then wait $tests; tail -n 12 runs/tests_cuda.log; cp runs/tests_cuda.log "$OUT/"; stamp "cuda tests"; fi
+export_weights; stamp exported
+
+if [ "$PHASE" = 3 ]; then
+  python scripts/eval_sim.py "$DATA" --runs $(for s in $RUNS; do echo "runs/${s%%:*}"; done) \
+    --seqs "$TEST" --out runs/eval --device "$DEV" 2>&1 | tail -n 30
+  export_weights; stamp evaluated
+  [ "$DEV" = cuda ] && timeout 150 python benchmarks/bench_odometry.py --device cuda --frames 200 --models default,lite \
+    --no-kiss --json runs/eval/bench_odometry_cuda.json 2>&1 | tail -n 6
+  export_weights; stamp benchmarked
+fi
+ls -la "$OUT"

@@ -1,0 +1,112 @@
+"""The network, the Odometry API and the trainer on CUDA, against their CPU runs. Every test
+is marked `cuda` and skips without a GPU build (the kernels themselves: test_cuda.py)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from unpwc_svdlo import Odometry
+from unpwc_svdlo.data import PreprocessConfig
+from unpwc_svdlo.data.simulate import SimConfig, simulate, simulate_sequence
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+from unpwc_svdlo.train import load_checkpoint_weights, train_main
+
+pytestmark = pytest.mark.cuda
+
+TINY = ModelConfig(num_points=(256, 64, 32, 16), width=0.125, conv_k=8, cost_k=8,
+                   predictor_k=8, context_points=8)
+PRE = PreprocessConfig(num_points=256)
+TRAIN_TINY = {"model": TINY.to_dict(), "batch_size": 2, "log_interval": 1,
+              "preprocess.ransac_sample": 1024}
+
+
+@pytest.fixture(scope="module")
+def street():
+    scans, poses, _ = simulate_sequence(SimConfig(frames=6, seed=0, scene="street"))
+    return scans, poses
+
+
+def odometry(device, **kw):
+    torch.manual_seed(0)
+    return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PRE, device=device, **kw)
+
+
+def test_odometry_on_cuda_matches_cpu(street):
+    """Same weights, same scans: the CUDA trajectory is the CPU one to float rounding (the
+    preprocessing picks the same points; knn/FPS ties aside), numpy in and out."""
+    scans, _ = street
+    cpu = odometry("cpu").run(scans, progress=False)
+    gpu = odometry("cuda").run(scans, progress=False)
+    assert isinstance(gpu.poses, np.ndarray) and gpu.poses.shape == (6, 4, 4)
+    np.testing.assert_allclose(gpu.poses[:, :3, 3], cpu.poses[:, :3, 3], atol=2e-3)
+    np.testing.assert_allclose(gpu.poses[:, :3, :3], cpu.poses[:, :3, :3], atol=2e-4)
+    np.testing.assert_allclose(gpu.score, cpu.score, rtol=1e-2)
+
+
+def test_cuda_batched_run_equals_stepping_and_torch_stays_on_device(street):
+    scans, _ = street
+    stepper = odometry("cuda")
+    stepped = np.stack([stepper.step(s) for s in scans])
+    batched = odometry("cuda", batch_size=4).run(scans, progress=False)
+    np.testing.assert_allclose(batched.poses, stepped, atol=1e-4)
+    out = odometry("cuda").step(torch.from_numpy(scans[0]).cuda())
+    assert isinstance(out, torch.Tensor) and out.shape == (4, 4)
+
+
+def test_hybrid_refine_on_cuda_matches_cpu(street):
+    scans, _ = street
+    cpu = odometry("cpu", refine="p2pl").run(scans, progress=False)
+    gpu = odometry("cuda", refine="p2pl").run(scans, progress=False)
+    np.testing.assert_allclose(gpu.poses[:, :3, 3], cpu.poses[:, :3, 3], atol=5e-3)
+
+
+def test_full_size_network_cuda_forward_matches_cpu():
+    """The default configuration (8192 points) agrees across devices on a simulated pair."""
+    from unpwc_svdlo.data.preprocess import preprocess
+    scans, _, _ = simulate_sequence(SimConfig(frames=2, seed=1))
+    cfg = ModelConfig()
+    pre = PreprocessConfig()
+    (p0, n0), (p1, n1) = (preprocess(s, pre) for s in scans)
+    torch.manual_seed(0)
+    model = UnPWCSVDLO(cfg).eval()
+    args = [t[None] for t in (p0, n0, p1, n1)]
+    with torch.no_grad():
+        a = model(*args)
+        b = model.cuda()(*[t.cuda() for t in args])
+    torch.testing.assert_close(b.R.cpu(), a.R, atol=1e-4, rtol=0)
+    torch.testing.assert_close(b.T.cpu(), a.T, atol=1e-3, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, seq="00", frames=5, seed=3)
+    simulate(out, seq="07", frames=4, seed=4)
+    return out
+
+
+def records(run):
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("amp", [False, True])
+def test_trainer_on_cuda_trains_resumes_and_its_weights_load_on_cpu(root, tmp_path, amp):
+    overrides = {**TRAIN_TINY, "amp": amp}
+    run = train_main(None, root, ["00"], ["07"], tmp_path / "run", device="cuda", epochs=1,
+                     overrides=overrides)
+    start = next(r for r in records(run) if r["event"] == "start")
+    assert start["device"].startswith("cuda") and start["amp"] is amp
+    train_main(None, root, ["00"], ["07"], run, device="cuda", epochs=2, resume=True)
+    log = records(run)
+    steps = [r for r in log if r["event"] == "train"]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["loss"]) for r in steps)
+    assert sum(r["event"] == "val" for r in log) == 2
+    last = torch.load(run / "last.pt", weights_only=True, map_location="cpu")
+    assert last["step"] == 4 and last["epoch"] == 2
+    cfg, state = load_checkpoint_weights(run / "best.pt")
+    model = UnPWCSVDLO(cfg)
+    model.load_state_dict(state)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
