@@ -18,6 +18,10 @@ TORCH_LIBRARY(unpwc_svdlo, m) {
   m.def("group_backward(Tensor grad, Tensor idx, SymInt n) -> Tensor");
   // points (N, C>=3) -> centres (V, C), counts (V,) int64, inverse (N,) int64.
   m.def("voxel_mean(Tensor points, float voxel_size) -> (Tensor, Tensor, Tensor)");
+  // points (N, C>=3), drop -> the xyz (N - drop, 3) of the rows left after dropping the
+  // `drop` lowest by z (stable: ties drop the lower index first). CPU only: the
+  // preprocessing's U-drop (data/preprocess.py uses torch ops on other devices).
+  m.def("drop_lowest(Tensor points, int drop) -> Tensor");
   // points (B, N, 3) -> unit normals (B, N, 3) oriented toward the origin.
   m.def("estimate_normals(Tensor points, int k) -> Tensor");
   // src, tgt, normals (B, N, 3), weights (B, N)? -> x (B, 6), eigvals (B, 6) ascending,

@@ -45,7 +45,8 @@ class PreprocessConfig:
                              f"{self.num_points}")
 
 
-def _as_points(scan, what: str) -> torch.Tensor:
+def _raw(scan, what: str) -> torch.Tensor:
+    """The scan as an (N, >=3) tensor, float32 unless float64, without copying when it can."""
     if isinstance(scan, np.ndarray):
         scan = torch.from_numpy(np.ascontiguousarray(scan))
     if not isinstance(scan, torch.Tensor):
@@ -53,42 +54,34 @@ def _as_points(scan, what: str) -> torch.Tensor:
                         f"{type(scan).__name__}")
     if scan.dim() != 2 or scan.shape[1] < 3:
         raise ValueError(f"{what}: scan must have shape (N, >=3), got {tuple(scan.shape)}")
-    return scan[:, :3].to(torch.float32).contiguous()
+    return scan
+
+
+def _as_points(scan, what: str) -> torch.Tensor:
+    return _raw(scan, what)[:, :3].to(torch.float32).contiguous()
 
 
 def drop_lowest(pts: torch.Tensor, fraction: float) -> torch.Tensor:
-    """The points without the ``fraction`` lowest by z, in their original order: exactly what
-    a stable sort by z and dropping its first floor(N * fraction) entries keeps, found with a
-    selection (O(N)) instead of a sort."""
-    n = pts.shape[0]
-    drop = int(n * fraction)
-    if drop == 0:
-        return pts
-    z = pts[:, 2]
-    if z.device.type == "cpu":  # numpy's introselect: the same order statistic, ~10x faster
-        thr = torch.tensor(np.partition(z.contiguous().numpy(), drop - 1)[drop - 1])
-    else:
-        thr = torch.kthvalue(z, drop).values
-    keep = z > thr
-    extra = (n - drop) - int(keep.sum())
-    if extra > 0:  # points tied at the threshold: the stable sort drops the lower indices
-        ties = torch.nonzero(z == thr).flatten()
-        keep[ties[len(ties) - extra:]] = True
-    return pts[keep]
+    """The xyz of the points without the ``fraction`` lowest by z, in their original order:
+    exactly what a stable sort by z and dropping its first floor(N * fraction) entries keeps
+    (:func:`unpwc_svdlo.ops.drop_lowest`: a selection, O(N), instead of a sort)."""
+    return ops.drop_lowest(pts, int(pts.shape[0] * fraction))
 
 
 def preprocess(scan, cfg: PreprocessConfig | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """A raw scan (N, >=3) -> what the network eats: points (C0, 3) and unit normals (C0, 3),
     float32, on the scan's device."""
     cfg = cfg or PreprocessConfig()
-    pts = _as_points(scan, "preprocess")
-    n = pts.shape[0]
-    if n - int(n * cfg.drop_lowest) < 3:
+    raw = _raw(scan, "preprocess")
+    n = raw.shape[0]
+    drop = int(n * cfg.drop_lowest)
+    if n - drop < 3:
         raise ValueError(f"preprocess: {n} points leave fewer than 3 after dropping the lowest "
                          f"{cfg.drop_lowest:.0%}")
-    if bool(torch.isnan(pts[:, 2]).any()):
-        raise ValueError("preprocess: scan has non-finite coordinates")
-    pts = drop_lowest(pts, cfg.drop_lowest)
+    try:   # on the CPU one C++ pass: xyz, finiteness and the U-drop together
+        pts = ops.drop_lowest(raw if raw.dtype == torch.float32 else raw.to(torch.float32), drop)
+    except ValueError as err:
+        raise ValueError(f"preprocess: scan has non-finite coordinates ({err})") from None
     try:
         centres, counts, _ = ops.voxel_mean(pts, cfg.voxel_size)
     except ValueError as err:   # the kernel checks finiteness on the way

@@ -16,7 +16,7 @@ from unpwc_svdlo.ops import _registrations  # noqa: F401  (fake kernels, autogra
 
 _ops = torch.ops.unpwc_svdlo
 
-__all__ = ["estimate_normals", "farthest_point_sample", "group", "knn", "p2pl_solve",
+__all__ = ["drop_lowest", "estimate_normals", "farthest_point_sample", "group", "knn", "p2pl_solve",
            "voxel_mean"]
 
 
@@ -121,6 +121,46 @@ def voxel_mean(points: torch.Tensor, voxel_size: float
         raise ValueError(f"{op}: voxel_size must be a positive finite number, got {voxel_size}")
     chk.device_supported(op, points)
     return _ops.voxel_mean(points, float(voxel_size))
+
+
+def drop_lowest(points: torch.Tensor, drop: int) -> torch.Tensor:
+    """The preprocessing's U-drop: the xyz of the points left after dropping the ``drop``
+    lowest by z, in their original order.
+
+    Args:
+        points: (N, C) float32/float64, C >= 3, finite x, y, z.
+        drop: how many points to drop, 0 <= drop < N.
+
+    Returns:
+        (N - drop, 3): exactly the rows a stable sort by z keeps after its first ``drop``
+        entries (points tied at the threshold are dropped lowest index first), found by
+        selection (O(N)). CPU tensors go through one C++ pass (threshold, finiteness check,
+        copy); others through torch ops (``kthvalue``). Not differentiable.
+    """
+    op = "drop_lowest"
+    chk.floating(op, "points", points)
+    if points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"{op}: points must have shape (N, C) with C >= 3, "
+                         f"got {tuple(points.shape)}")
+    n = points.shape[0]
+    if n == 0:
+        raise ValueError(f"{op}: points is empty")
+    chk.integer(op, "drop", drop, 0, n - 1)
+    if points.device.type == "cpu":
+        return _ops.drop_lowest(points, int(drop))
+    pts = points[:, :3]
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError(f"{op}: points has a non-finite coordinate")
+    if drop == 0:
+        return pts.contiguous()
+    z = pts[:, 2]
+    thr = torch.kthvalue(z, drop).values
+    keep = z > thr
+    extra = (n - drop) - int(keep.sum())
+    if extra > 0:  # points tied at the threshold: the stable sort drops the lower indices
+        ties = torch.nonzero(z == thr).flatten()
+        keep[ties[len(ties) - extra:]] = True
+    return pts[keep].contiguous()
 
 
 def estimate_normals(points: torch.Tensor, k: int) -> torch.Tensor:

@@ -54,6 +54,13 @@ def voxel_mean(points: torch.Tensor, voxel_size: float
     return (sums / counts[:, None]).to(points.dtype), counts, inverse
 
 
+def drop_lowest(points: torch.Tensor, drop: int) -> torch.Tensor:
+    """A stable sort by z, its first ``drop`` rows dropped, the rest back in input order."""
+    order = torch.sort(points[:, 2], stable=True).indices
+    keep = torch.sort(order[drop:]).values
+    return points[keep, :3]
+
+
 def estimate_normals(points: torch.Tensor, k: int) -> torch.Tensor:
     """Smallest eigenvector (torch.linalg.eigh, float64) of each k-neighbourhood's covariance,
     signed so that n . p <= 0."""

@@ -48,6 +48,11 @@ def _voxel_mean_fake(points, voxel_size):
             points.new_empty((points.shape[0],), dtype=torch.int64))
 
 
+@register_fake("unpwc_svdlo::drop_lowest")
+def _drop_lowest_fake(points, drop):
+    return points.new_empty((points.shape[0] - drop, 3))
+
+
 @register_fake("unpwc_svdlo::estimate_normals")
 def _normals_fake(points, k):
     return torch.empty_like(points)
