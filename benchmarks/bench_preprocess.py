@@ -1,0 +1,104 @@
+"""The network-side preprocessing of one raw scan (issue 4's target: a 120k-point scan in at
+most 10 ms on the 2-core VM), with its stages, on simulated street scans.
+
+    python benchmarks/bench_preprocess.py [--scans 10] [--repeats 15] [--threads N]
+                                          [--device cpu|cuda] [--json out.json]
+
+Stages, each timed alone on the same scans: the U-drop (``ops.drop_lowest``; beside it the
+torch ops it replaced: an xyz copy, a NaN scan, ``np.partition`` and a boolean mask), the
+voxel means, the normals on the distinct cell means, and the whole ``preprocess`` call.
+Medians over every scan and repeat after a warm-up. Not a test: nothing asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_kernels import cpu_model  # noqa: E402
+
+from unpwc_svdlo import ops  # noqa: E402
+from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess  # noqa: E402
+from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence  # noqa: E402
+
+
+def torch_ops_drop(scan: torch.Tensor, drop: int) -> torch.Tensor:
+    """The U-drop as written in torch/numpy ops (what preprocess did before drop_lowest)."""
+    pts = scan[:, :3].to(torch.float32).contiguous()
+    if bool(torch.isnan(pts[:, 2]).any()):
+        raise ValueError("non-finite")
+    z = pts[:, 2]
+    thr = torch.tensor(np.partition(z.numpy(), drop - 1)[drop - 1])
+    keep = z > thr
+    extra = (pts.shape[0] - drop) - int(keep.sum())
+    if extra > 0:
+        ties = torch.nonzero(z == thr).flatten()
+        keep[ties[len(ties) - extra:]] = True
+    return pts[keep]
+
+
+def median_ms(fn, inputs, repeats: int, sync) -> float:
+    for x in inputs[:2]:
+        fn(x)
+    times = []
+    for _ in range(repeats):
+        for x in inputs:
+            sync()
+            t0 = time.perf_counter()
+            fn(x)
+            sync()
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1e3
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scans", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--json", type=Path)
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    dev = torch.device(a.device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    cfg = PreprocessConfig()
+    raw, _, _ = simulate_sequence(SimConfig(frames=a.scans, seed=7))
+    scans = [torch.from_numpy(s).to(dev) for s in raw]
+    drops = [int(len(s) * cfg.drop_lowest) for s in scans]
+    dropped = [ops.drop_lowest(s, d) for s, d in zip(scans, drops)]
+    cells = [ops.voxel_mean(d, cfg.voxel_size)[0][None] for d in dropped]
+    name = torch.cuda.get_device_name() if dev.type == "cuda" else cpu_model()
+    print(f"{name}, {torch.get_num_threads()} threads, torch {torch.__version__}; "
+          f"{a.scans} simulated scans, {np.mean([len(s) for s in scans]):.0f} points, "
+          f"{np.mean([c.shape[1] for c in cells]):.0f} occupied cells on average")
+    pairs = list(zip(scans, drops))
+    rows = {"drop_lowest (ours)": median_ms(lambda x: ops.drop_lowest(*x), pairs, a.repeats, sync)}
+    if dev.type == "cpu":
+        rows["U-drop in torch/numpy ops"] = median_ms(lambda x: torch_ops_drop(*x), pairs,
+                                                      a.repeats, sync)
+    rows["voxel_mean 0.3 m"] = median_ms(lambda x: ops.voxel_mean(x, cfg.voxel_size), dropped,
+                                         a.repeats, sync)
+    rows["estimate_normals k=16 (cells)"] = median_ms(
+        lambda x: ops.estimate_normals(x, cfg.normal_k), cells, a.repeats, sync)
+    rows["preprocess (all)"] = median_ms(lambda x: preprocess(x, cfg), scans, a.repeats, sync)
+    for k, v in rows.items():
+        print(f"{k:34s} {v:8.2f} ms")
+    target = rows["preprocess (all)"]
+    print(f"target <= 10 ms on the 2-core VM: {target:.2f} ms "
+          f"({'met' if target <= 10 else 'missed'})")
+    if a.json:
+        a.json.write_text(json.dumps({"machine": name, "threads": torch.get_num_threads(),
+                                      "device": a.device, "ms": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
