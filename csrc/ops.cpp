@@ -24,6 +24,9 @@ TORCH_LIBRARY(unpwc_svdlo, m) {
   m.def("drop_lowest(Tensor points, int drop) -> Tensor");
   // points (B, N, 3) -> unit normals (B, N, 3) oriented toward the origin.
   m.def("estimate_normals(Tensor points, int k) -> Tensor");
+  // The same for the rows idx (B, M) only -> (B, M, 3): estimate_normals(points)[b, idx[b]].
+  // CPU kernel; other devices index the full result (ops.estimate_normals_at).
+  m.def("estimate_normals_at(Tensor points, Tensor idx, int k) -> Tensor");
   // src, tgt, normals (B, N, 3), weights (B, N)? -> x (B, 6), eigvals (B, 6) ascending,
   // normal_eqs (B, 27) float64: the upper triangle of A^T W A and A^T W b, for the backward.
   m.def(

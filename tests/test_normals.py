@@ -1,7 +1,8 @@
+import pytest
 import torch
 from hypothesis import given, strategies as st
 
-from strategies import clouds, make_cloud
+from strategies import clouds, dtypes, make_cloud
 from unpwc_svdlo import ops
 from unpwc_svdlo.ops import _reference as ref
 
@@ -56,3 +57,36 @@ def test_normals_of_a_plane_and_a_line():
 def test_normals_of_coincident_points_are_finite_units():
     pts = torch.ones(1, 10, 3)
     check_common(pts, ops.estimate_normals(pts, 5))
+
+
+# ---------------------------------------------------------------- estimate_normals_at
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+@given(data=st.data(), dtype=dtypes)
+def test_normals_at_equals_indexing_the_full_result(device, data, dtype):
+    pts = data.draw(clouds(dtype=dtype, min_n=3, max_n=80)).to(device)
+    b, n = pts.shape[:2]
+    k = data.draw(st.integers(3, n))
+    m = data.draw(st.integers(0, 2 * n))
+    idx = torch.randint(0, n, (b, m), generator=torch.Generator().manual_seed(m)).to(device)
+    full = ops.estimate_normals(pts, k)
+    at = ops.estimate_normals_at(pts, idx, k)
+    assert at.shape == (b, m, 3)
+    assert torch.equal(at, torch.gather(full, 1, idx[..., None].expand(-1, -1, 3)))
+
+
+def test_normals_at_bad_input():
+    pts = torch.randn(2, 10, 3)
+    with pytest.raises(TypeError, match="idx must be int64"):
+        ops.estimate_normals_at(pts, torch.zeros(2, 3, dtype=torch.int32), 4)
+    with pytest.raises(ValueError, match="idx must have shape"):
+        ops.estimate_normals_at(pts, torch.zeros(1, 3, dtype=torch.int64), 4)
+    with pytest.raises(ValueError, match=r"idx must be in \[0, N=10\)"):
+        ops.estimate_normals_at(pts, torch.full((2, 3), 10), 4)
+    with pytest.raises(ValueError, match=r"idx must be in \[0, N=10\)"):
+        ops.estimate_normals_at(pts, torch.full((2, 3), -1), 4)
+    with pytest.raises(ValueError, match="k must be in"):
+        ops.estimate_normals_at(pts, torch.zeros(2, 3, dtype=torch.int64), 11)
+    bad = pts.clone()
+    bad[1, 4, 2] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        ops.estimate_normals_at(bad, torch.zeros(2, 3, dtype=torch.int64), 4)

@@ -18,6 +18,7 @@ OPCHECK = {
                                     torch.randint(0, 32, (2, 7, 3)))),
     "voxel_mean": (_ops.voxel_mean.default, (P[0], 0.5)),
     "estimate_normals": (_ops.estimate_normals.default, (P, 6)),
+    "estimate_normals_at": (_ops.estimate_normals_at.default, (P, torch.randint(0, 32, (2, 9)), 6)),
     "drop_lowest": (_ops.drop_lowest.default, (torch.randn(40, 4, dtype=torch.float64), 20)),
     "p2pl_solve": (_ops.p2pl_solve.default,
                    (P.clone().requires_grad_(), (P + 0.01).requires_grad_(),

@@ -7,6 +7,7 @@
 #include <ATen/ops/empty_like.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <vector>
 
 #include "common.h"
@@ -18,6 +19,7 @@ namespace unpwc_svdlo {
 namespace {
 
 constexpr const char* kOp = "estimate_normals";
+constexpr const char* kOpAt = "estimate_normals_at";
 
 Tensor estimate_normals_cpu(const Tensor& points, int64_t k) {
   check_normals_args(points, k);
@@ -47,8 +49,62 @@ Tensor estimate_normals_cpu(const Tensor& points, int64_t k) {
   return normals;
 }
 
+// The normals of the rows idx (B, M) only, neighbours among all N points of their cloud:
+// exactly estimate_normals(points)[b, idx[b]], for the preprocessing's C0 picked cells.
+// Queries run in the tree's leaf order (rows not asked for are skipped).
+Tensor estimate_normals_at_cpu(const Tensor& points, const Tensor& idx, int64_t k) {
+  check_normals_args(points, k);
+  check_index(idx, kOpAt, "idx");
+  const int64_t B = points.size(0), N = points.size(1);
+  TORCH_CHECK_VALUE(idx.dim() == 2 && idx.size(0) == B, kOpAt,
+                    ": idx must have shape (B, M) with B = ", B, ", got ", idx.sizes());
+  const int64_t M = idx.size(1);
+  const Tensor pts = points.contiguous();
+  const Tensor ix = idx.contiguous();
+  const int64_t* ip = ix.const_data_ptr<int64_t>();
+  // slot[b * N + row]: the first output position asking for row, -1 when none does.
+  std::vector<int64_t> slot(B * N, -1);
+  for (int64_t i = 0; i < B * M; ++i) {
+    const int64_t b = i / M, r = ip[i];
+    TORCH_CHECK_VALUE(r >= 0 && r < N, kOpAt, ": idx must be in [0, N=", N, "), got ", r);
+    if (slot[b * N + r] < 0) slot[b * N + r] = i;
+  }
+  Tensor normals = at::empty({B, M, 3}, pts.options());
+  AT_DISPATCH_FLOATING_TYPES(pts.scalar_type(), "estimate_normals_at_cpu", [&] {
+    const scalar_t* p = pts.const_data_ptr<scalar_t>();
+    for (int64_t i = 0; i < B * N; ++i) {
+      TORCH_CHECK_VALUE(finite3(p + 3 * i), kOpAt, ": points has a non-finite coordinate (cloud ",
+                        i / N, ", point ", i % N, ")");
+    }
+    scalar_t* out = normals.data_ptr<scalar_t>();
+    const BatchTrees<scalar_t> bt(p, B, N);
+    at::parallel_for(0, B * N, 256, [&](int64_t r0, int64_t r1) {
+      std::vector<uint32_t> nn(k);
+      std::vector<scalar_t> dist(k);
+      for (int64_t r = r0; r < r1; ++r) {
+        const int64_t b = r / N, row = b * N + bt.leaf_order(b)[r % N];
+        const int64_t o = slot[row];
+        if (o < 0) continue;
+        kdtree_knn(*bt.trees[b], p + 3 * row, k, nn.data(), dist.data());
+        const uint32_t* nb = nn.data();
+        fit_normal(bt.clouds[b].pts, k, [nb](int64_t j) { return nb[j]; }, p + 3 * row,
+                   out + 3 * o);
+      }
+    });
+    // Rows asked for more than once: copy from their first slot.
+    for (int64_t i = 0; i < B * M; ++i) {
+      const int64_t o = slot[(i / M) * N + ip[i]];
+      if (o != i) std::copy(out + 3 * o, out + 3 * o + 3, out + 3 * i);
+    }
+  });
+  return normals;
+}
+
 }  // namespace
 
-TORCH_LIBRARY_IMPL(unpwc_svdlo, CPU, m) { m.impl("estimate_normals", &estimate_normals_cpu); }
+TORCH_LIBRARY_IMPL(unpwc_svdlo, CPU, m) {
+  m.impl("estimate_normals", &estimate_normals_cpu);
+  m.impl("estimate_normals_at", &estimate_normals_at_cpu);
+}
 
 }  // namespace unpwc_svdlo

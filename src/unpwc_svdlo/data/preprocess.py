@@ -89,13 +89,16 @@ def preprocess(scan, cfg: PreprocessConfig | None = None) -> tuple[torch.Tensor,
     v = centres.shape[0]
     if v < 3:
         raise ValueError(f"preprocess: only {v} occupied voxels; a plane fit needs 3")
-    normals = ops.estimate_normals(centres[None], min(cfg.normal_k, v))[0]
+    k = min(cfg.normal_k, v)
     if v > cfg.num_points:
-        # Keep the cells holding the most points (ties: the earlier cell), in cell order.
+        # Keep the cells holding the most points (ties: the earlier cell), in cell order;
+        # their normals still come from the neighbourhoods among all v cells.
         order = torch.sort(-counts, stable=True).indices[:cfg.num_points]
         pick = torch.sort(order).values
-    else:
-        pick = torch.arange(cfg.num_points, device=centres.device) % v
+        normals = ops.estimate_normals_at(centres[None], pick[None], k)[0]
+        return centres[pick].contiguous(), normals
+    normals = ops.estimate_normals(centres[None], k)[0]
+    pick = torch.arange(cfg.num_points, device=centres.device) % v
     return centres[pick].contiguous(), normals[pick].contiguous()
 
 

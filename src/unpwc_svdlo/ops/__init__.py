@@ -16,7 +16,7 @@ from unpwc_svdlo.ops import _registrations  # noqa: F401  (fake kernels, autogra
 
 _ops = torch.ops.unpwc_svdlo
 
-__all__ = ["drop_lowest", "estimate_normals", "farthest_point_sample", "group", "knn", "p2pl_solve",
+__all__ = ["drop_lowest", "estimate_normals", "estimate_normals_at", "farthest_point_sample", "group", "knn", "p2pl_solve",
            "voxel_mean"]
 
 
@@ -184,6 +184,42 @@ def estimate_normals(points: torch.Tensor, k: int) -> torch.Tensor:
     chk.integer(op, "k", k, 3, n)
     chk.device_supported(op, points)
     return _ops.estimate_normals(points, k)
+
+
+def estimate_normals_at(points: torch.Tensor, idx: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`estimate_normals` of the rows ``idx`` only: ``(B, M, 3)`` equal to
+    ``estimate_normals(points, k)[b, idx[b]]``, the neighbours still taken among all N points.
+
+    Args:
+        points: (B, N, 3) float32/float64 clouds in the sensor frame.
+        idx: (B, M) int64 rows in [0, N) (repeats allowed).
+        k: neighbours of the plane fit, 3 <= k <= N.
+
+    On the CPU only the M asked-for neighbourhoods are searched and fitted (the
+    preprocessing asks for its C0 picked cells out of V > C0); on other devices the full
+    result is indexed. Not differentiable.
+    """
+    op = "estimate_normals_at"
+    chk.points(op, "points", points)
+    n = points.shape[1]
+    if n < 3:
+        raise ValueError(f"{op}: a plane fit needs at least 3 points per cloud, got N={n}")
+    chk.integer(op, "k", k, 3, n)
+    if not isinstance(idx, torch.Tensor):
+        raise TypeError(f"{op}: idx must be a torch.Tensor, got {type(idx).__name__}")
+    if idx.dtype != torch.int64:
+        raise TypeError(f"{op}: idx must be int64, got {idx.dtype}")
+    if idx.dim() != 2 or idx.shape[0] != points.shape[0]:
+        raise ValueError(f"{op}: idx must have shape (B, M) with B={points.shape[0]}, "
+                         f"got {tuple(idx.shape)}")
+    chk.same(op, ("points", "idx"), (points, idx), dtype=False)
+    chk.device_supported(op, points)
+    if points.device.type == "cpu":
+        return _ops.estimate_normals_at(points, idx, k)
+    if idx.numel() and not bool(((idx >= 0) & (idx < n)).all()):
+        raise ValueError(f"{op}: idx must be in [0, N={n})")
+    full = _ops.estimate_normals(points, k)
+    return torch.gather(full, 1, idx[..., None].expand(-1, -1, 3))
 
 
 def p2pl_solve(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor,

@@ -53,6 +53,11 @@ def _drop_lowest_fake(points, drop):
     return points.new_empty((points.shape[0] - drop, 3))
 
 
+@register_fake("unpwc_svdlo::estimate_normals_at")
+def _normals_at_fake(points, idx, k):
+    return points.new_empty((points.shape[0], idx.shape[1], 3))
+
+
 @register_fake("unpwc_svdlo::estimate_normals")
 def _normals_fake(points, k):
     return torch.empty_like(points)
