@@ -20,6 +20,10 @@ NAMES = {"default": "UnPWC-SVDLO (shipped default, multi-SVD-po2pl w/ refine)",
          "abl_mlp": "MLP", "abl_svd_po2po": "SVD-po2po", "abl_svd_po2pl": "SVD-po2pl (level 0)",
          "abl_multi_svd": "multi-SVD-po2pl w/o refine",
          "abl_multi_svd_refine": "multi-SVD-po2pl w/ refine",
+         "lite_mlp": "lite backbone, MLP head", "lite_svd_po2po": "lite backbone, SVD-po2po",
+         "lite_svd_po2pl": "lite backbone, SVD-po2pl (level 0)",
+         "lite_multi_svd": "lite backbone, multi-SVD-po2pl w/o refine",
+         "lite_amp": "lite backbone, multi-SVD-po2pl w/ refine, bf16 autocast",
          "po2po": "ICP-po2po", "po2pl": "ICP-po2pl", "gicp": "GICP (small_gicp)",
          "kiss_icp": "KISS-ICP (raw scans)", "kiss_icp_u50": "KISS-ICP (lowest 50 % dropped)"}
 
