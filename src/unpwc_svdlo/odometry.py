@@ -67,6 +67,14 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
     return scan, kind
 
 
+def pretrained_name(device: torch.device) -> str:
+    """The shipped weights :meth:`Odometry.from_pretrained` takes on ``device`` without a
+    name: "default" on CUDA, "lite" on the CPU (0.74 against 8.4 frames a second on a 2-core
+    VM, docs/benchmarks.md), the other one where only one is shipped."""
+    order = ("default", "lite") if device.type == "cuda" else ("lite", "default")
+    return next((n for n in order if (Path(WEIGHTS_DIR) / f"{n}.pt").is_file()), order[0])
+
+
 class Odometry:
     """Lidar odometry with the UnPWC-SVDLO network.
 
@@ -145,13 +153,14 @@ class Odometry:
     def from_pretrained(cls, device="auto", *, name: str | None = None, **kwargs
                         ) -> "Odometry":
         """The shipped weights ``weights/<name>.pt`` on ``device``, with the constructor's
-        keyword options. ``name``: "default" (PointPWC sizes) or "lite"; None takes
-        "default" where shipped, else "lite" (docs/results.md says which are shipped)."""
+        keyword options. ``name``: "default" (PointPWC sizes) or "lite" (the CPU
+        configuration); None picks by device: "default" on CUDA, "lite" on the CPU, each
+        falling back to the other where only one is shipped (docs/decisions.md)."""
         if "weights" in kwargs:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
                             "checkpoint as Odometry(weights=...)")
         if name is None:
-            name = "default" if (Path(WEIGHTS_DIR) / "default.pt").is_file() else "lite"
+            name = pretrained_name(resolve_device(device, "Odometry.from_pretrained"))
         path = Path(WEIGHTS_DIR) / f"{name}.pt"
         if not path.is_file():
             found = sorted(p.stem for p in Path(WEIGHTS_DIR).glob("*.pt"))
