@@ -11,12 +11,12 @@ fi
 source scripts/gpu_build.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 stamp built
-timeout 150 python benchmarks/bench_odometry.py --device cuda --frames ${FRAMES:-150} \
+timeout 100 python benchmarks/bench_odometry.py --device cuda --frames ${FRAMES:-100} \
   --models default,lite --no-kiss --json "$OUT/bench_odometry_cuda.json" 2>&1 | tail -n 8
 stamp odometry
-timeout 60 python benchmarks/bench_odometry.py --device cuda --frames 40 --models default \
+timeout 40 python benchmarks/bench_odometry.py --device cuda --frames 30 --models default \
   --refine p2pl --no-kiss --json "$OUT/bench_odometry_cuda_p2pl.json" 2>&1 | tail -n 3
 stamp hybrid
-timeout 45 python benchmarks/bench_preprocess.py --device cuda --scans 6 --repeats 10 \
+timeout 30 python benchmarks/bench_preprocess.py --device cuda --scans 4 --repeats 10 \
   --json "$OUT/bench_preprocess_cuda.json" 2>&1 | tail -n 8
 stamp done
