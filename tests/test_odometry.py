@@ -431,15 +431,14 @@ def test_from_pretrained(tmp_path, monkeypatch, street):
                                                                         progress=False).poses)
     with pytest.raises(FileNotFoundError, match="shipped: \\['default'\\]"):
         Odometry.from_pretrained(name="lite", device="cpu")
-    # Both shipped: the CPU takes lite, CUDA takes default (by name, no GPU needed here).
+    # Both shipped: PREFERRED decides (lite first now), whatever the device.
     save_checkpoint(tmp_path / "lite.pt", tiny_model(seed=6), TINY)
-    assert odometry_module.pretrained_name(torch.device("cpu")) == "lite"
-    assert odometry_module.pretrained_name(torch.device("cuda")) == "default"
+    assert odometry_module.PREFERRED[0] == odometry_module.pretrained_name() == "lite"
     lite = Odometry.from_pretrained(device="cpu", preprocess=PRE)
     assert not np.allclose(lite.run(street[0][:2], progress=False).poses,
                            odo.run(street[0][:2], progress=False).poses)
-    (tmp_path / "default.pt").unlink()
-    assert odometry_module.pretrained_name(torch.device("cuda")) == "lite"
+    monkeypatch.setattr(odometry_module, "PREFERRED", ("default", "lite"))
+    assert odometry_module.pretrained_name() == "default"
     with pytest.raises(TypeError, match="from_pretrained"):
         Odometry.from_pretrained(weights="x.pt")
 

@@ -128,8 +128,8 @@ def load_train_config(path: Path | None):
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
                   refine: str | None, command: str, batch_size: int | None = None):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
-    shipped weights: ``lite`` with ``--lite``, otherwise by device as
-    :meth:`Odometry.from_pretrained` picks ("default" on CUDA, "lite" on the CPU)."""
+    shipped weights: ``lite`` with ``--lite``, otherwise what
+    :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``)."""
     import warnings
 
     from unpwc_svdlo import odometry
@@ -149,7 +149,7 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
             warnings.simplefilter("ignore")
             return odometry.Odometry(weights=weights, **kw), str(weights)
     folder = Path(odometry.WEIGHTS_DIR)
-    name = "lite" if lite else odometry.pretrained_name(odometry.resolve_device(device))
+    name = "lite" if lite else odometry.pretrained_name()
     try:
         return odometry.Odometry.from_pretrained(name=name, **kw), f"shipped {name}"
     except FileNotFoundError:

@@ -67,12 +67,20 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
     return scan, kind
 
 
-def pretrained_name(device: torch.device) -> str:
-    """The shipped weights :meth:`Odometry.from_pretrained` takes on ``device`` without a
-    name: "default" on CUDA, "lite" on the CPU (0.74 against 8.4 frames a second on a 2-core
-    VM, docs/benchmarks.md), the other one where only one is shipped."""
-    order = ("default", "lite") if device.type == "cuda" else ("lite", "default")
-    return next((n for n in order if (Path(WEIGHTS_DIR) / f"{n}.pt").is_file()), order[0])
+# The order in which from_pretrained() without a name tries the shipped weights: the better
+# by validation t_rel first, ties to the smaller. Both shipped models score 4.1 % on the
+# validation sequence (lite 4.05, default 4.06) and lite is the more accurate on the test
+# sequences and the faster everywhere (docs/results.md), so lite leads until a default
+# model trained longer beats it.
+PREFERRED = ("lite", "default")
+
+
+def pretrained_name(device: torch.device | None = None) -> str:
+    """The shipped weights :meth:`Odometry.from_pretrained` takes without a name: the first
+    of :data:`PREFERRED` that is shipped (``device`` is accepted for a device-dependent
+    choice; none is made now)."""
+    return next((n for n in PREFERRED if (Path(WEIGHTS_DIR) / f"{n}.pt").is_file()),
+                PREFERRED[0])
 
 
 class Odometry:
@@ -154,8 +162,8 @@ class Odometry:
                         ) -> "Odometry":
         """The shipped weights ``weights/<name>.pt`` on ``device``, with the constructor's
         keyword options. ``name``: "default" (PointPWC sizes) or "lite" (the CPU
-        configuration); None picks by device: "default" on CUDA, "lite" on the CPU, each
-        falling back to the other where only one is shipped (docs/decisions.md)."""
+        configuration); None takes the first shipped of :data:`PREFERRED` (now lite, the
+        more accurate of the two shipped models; docs/decisions.md)."""
         if "weights" in kwargs:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
                             "checkpoint as Odometry(weights=...)")
