@@ -5,6 +5,8 @@
 #   PHASE=2 BUDGET=480 scripts/gpu_chunks.sh   resume every run for BUDGET more seconds
 #   PHASE=3 BUDGET=0   scripts/gpu_chunks.sh   (optional training,) score all runs on 07-10,
 #                                              export, benchmark Odometry on CUDA
+#   INIT_DIR=DIR: on a fresh machine, runs without a last.pt start from DIR/<run>.pt
+#   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
 # Every phase writes the shippable float16 weights of default and lite to $OUT first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
@@ -57,7 +59,10 @@ if [ "$BUDGET" -gt 0 ]; then
   for spec in $RUNS; do
     IFS=: read -r name config sets <<< "$spec"
     args=(); for kv in ${sets//;/ }; do args+=(--set "$kv"); done
-    if [ -f "runs/$name/last.pt" ]; then args=(--resume); else args=(--config "$config" "${args[@]}"); fi
+    if [ -f "runs/$name/last.pt" ]; then args=(--resume); else args=(--config "$config" "${args[@]}")
+      # A fresh machine: warm-start from weights an earlier chunk brought back (INIT_DIR).
+      [ -n "${INIT_DIR:-}" ] && [ -f "$INIT_DIR/$name.pt" ] && args+=(--init "$INIT_DIR/$name.pt")
+    fi
     python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
       --val-seqs "$VAL" --out "runs/$name" --device "$DEV" --time-budget "$BUDGET" \
       >> "runs/$name.log" 2>&1 &

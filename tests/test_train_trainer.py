@@ -161,3 +161,26 @@ def test_validation_scores_the_true_motions_as_perfect(root):
     assert res["t_rel"] < 1e-3 and res["r_rel"] < 1e-3
     wrong = validate(MotionReplay(torch.linalg.inv(true)), [s], 2, torch.device("cpu"))
     assert wrong["t_rel"] > 100
+
+
+def test_init_warm_starts_a_new_run_from_weights(root, straight, tmp_path):
+    """--init: the new run's network starts as the given weights (a checkpoint or exported
+    float16 weights), with a fresh optimiser; the run folder records where it came from."""
+    out = run(root, tmp_path / "warm", epochs=1, time_budget=0.0, init=straight / "best.pt")
+    assert same_state(params(out / "last.pt"), params(straight / "best.pt"))
+    ck = torch.load(out / "last.pt", weights_only=True)
+    assert ck["step"] == 0 and not ck["optimizer"]["state"]
+    record = json.loads((out / "init.json").read_text())
+    assert record["init"] == str(straight / "best.pt")
+    half = tmp_path / "half.pt"                  # what scripts/eval_sim.py --export writes
+    torch.save({"config": {"model": TINY["model"]},
+                "model": {k: v.half() for k, v in params(straight / "best.pt").items()}}, half)
+    out = run(root, tmp_path / "warm16", epochs=1, init=half)
+    assert torch.load(out / "last.pt", weights_only=True)["step"] == 2
+    with pytest.raises(ValueError, match="does not go with resume"):
+        run(root, out, resume=True, init=half)
+    with pytest.raises(FileNotFoundError, match="init: no weights file"):
+        run(root, tmp_path / "x", init=tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="different model"):
+        run(root, tmp_path / "y", init=half,
+            overrides={**TINY, "model": {**TINY["model"], "width": 0.25}})

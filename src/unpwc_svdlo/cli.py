@@ -196,7 +196,9 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
           time_budget: Optional[float] = typer.Option(None, help="Seconds; then save last.pt "
                                                       "and stop (resume later)."),
           set_: list[str] = typer.Option([], "--set", help="KEY=VALUE config override, e.g. "
-                                         "--set model.width=0.5 (JSON values).")):
+                                         "--set model.width=0.5 (JSON values)."),
+          init: Optional[Path] = typer.Option(None, help="Start a new run from these weights "
+                                              "(checkpoint or weights/*.pt), fresh optimiser.")):
     """Train UnPWC-SVDLO without ground truth (multi-GPU: torchrun -m unpwc_svdlo.train)."""
     overrides = dict(_override(s) for s in set_)
     with reported("train"):
@@ -204,10 +206,12 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
             raise CliError(f"--data {data}: no such folder")
         if config is not None and not config.is_file():
             raise CliError(f"--config {config}: no such file")
+        if init is not None and not init.is_file():
+            raise CliError(f"--init {init}: no such weights file")
         from unpwc_svdlo.train import train_main
         folder = train_main(config, data, train_seqs, val_seqs, out, resume=resume,
                             device=device, epochs=epochs, time_budget=time_budget,
-                            overrides=overrides)
+                            overrides=overrides, init=init)
     val = _last_val(Path(folder) / "log.jsonl")
     typer.echo(f"run folder {folder} (config.json, log.jsonl, last.pt, best.pt)" +
                (f"; last validation: t_rel {val['t_rel']:.3f} %" if val else ""))

@@ -36,6 +36,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=None, help="override config epochs")
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds; then save last.pt and exit (resume later)")
+    p.add_argument("--init", default=None, metavar="WEIGHTS",
+                   help="start a new run from these weights (a checkpoint or the shipped "
+                   "weights/*.pt, same model config), fresh optimiser; not with --resume")
     p.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
                    metavar="KEY=VALUE", help="config override, e.g. --set batch_size=4 "
                    "--set model.width=0.5 (values parsed as JSON)")
@@ -49,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run = train_main(args.config, args.data, args.train_seqs, args.val_seqs, args.out,
                          resume=args.resume, device=args.device, epochs=args.epochs,
-                         time_budget=args.time_budget, overrides=dict(args.overrides))
+                         time_budget=args.time_budget, overrides=dict(args.overrides),
+                         init=args.init)
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

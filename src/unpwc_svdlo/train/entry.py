@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -82,27 +83,52 @@ def build_trainer(config: str | Path | None, data: str | Path, train_seqs, val_s
                   out: str | Path, resume: bool = False, device: str = "auto",
                   epochs: int | None = None, time_budget: float | None = None,
                   overrides: dict | None = None, model_factory: Callable = default_model_factory,
-                  clock: Callable[[], float] = time.monotonic) -> Trainer:
+                  clock: Callable[[], float] = time.monotonic,
+                  init: str | Path | None = None) -> Trainer:
     """Everything :func:`train_main` does before the loop: process group, config, sequences
     opened and preprocessed, run folder with ``config.json``; returns the :class:`Trainer`."""
     start = clock()
     info, dev = setup_distributed(device)
     try:
         return _build(config, data, train_seqs, val_seqs, Path(out), resume, epochs,
-                      time_budget, overrides, model_factory, clock, start, info, dev)
+                      time_budget, overrides, model_factory, clock, start, info, dev, init)
     except BaseException:
         teardown_distributed(info)
         raise
 
 
+def _init_factory(init: Path, model_cfg, model_factory: Callable) -> tuple[Callable, dict]:
+    """A model factory that loads ``init``'s weights (a checkpoint or exported weights, whose
+    model config must be the run's), and what to record about it."""
+    from unpwc_svdlo.loading import load_weights
+    if not init.is_file():
+        raise FileNotFoundError(f"init: no weights file {init}")
+    icfg, state = load_weights(init)
+    if icfg != model_cfg:
+        raise ValueError(f"init: {init} holds a different model ({icfg}) than the run's "
+                         f"config asks for ({model_cfg}); pass the config it was trained with")
+
+    def factory(cfg):
+        model = model_factory(cfg)
+        model.load_state_dict(state)
+        return model
+    return factory, {"init": str(init), "model": icfg.to_dict()}
+
+
 def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget, overrides,
-           model_factory, clock, start, info, dev) -> Trainer:
+           model_factory, clock, start, info, dev, init=None) -> Trainer:
     train_names, val_names = _names(train_seqs), _names(val_seqs)
     if not train_names:
         raise ValueError("no training sequences given")
     if time_budget is not None and not time_budget >= 0:
         raise ValueError(f"time_budget must be >= 0 seconds, got {time_budget}")
     cfg, ck = resolve_config(config, out, resume, epochs, overrides)
+    init_record = None
+    if init is not None:
+        if resume:
+            raise ValueError("init starts a new run from trained weights (a warm start with "
+                             "a fresh optimiser); it does not go with resume")
+        model_factory, init_record = _init_factory(Path(init), cfg.model, model_factory)
     opened_train = open_sequences(data, train_names, "training")
     opened_val = open_sequences(data, val_names, "validation", need_poses=True)
     pre_dev = dev if cfg.preprocess_on_device else torch.device("cpu")
@@ -113,6 +139,8 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
         console = Console(stderr=True)
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "config.json")
+        if init_record is not None:    # provenance: this run did not start from scratch
+            (out / "init.json").write_text(json.dumps(init_record, indent=1) + "\n")
     train = _preprocess_all(opened_train, cfg, True, pre_dev, cache, console, "training")
     val = _preprocess_all(opened_val, cfg, False, pre_dev, cache, console, "validation") \
         if info.main else []
@@ -124,7 +152,7 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
 def train_main(config: str | Path | None, data: str | Path, train_seqs: list[str],
                val_seqs: list[str], out: str | Path, resume: bool = False, device: str = "auto",
                epochs: int | None = None, time_budget: float | None = None,
-               overrides: dict | None = None) -> Path:
+               overrides: dict | None = None, init: str | Path | None = None) -> Path:
     """Train (or resume) a run in the folder ``out``; returns it.
 
     Args:
@@ -140,10 +168,13 @@ def train_main(config: str | Path | None, data: str | Path, train_seqs: list[str
         time_budget: seconds of wall clock after which last.pt is saved and training stops
             before the next step (leave a margin for validation at an epoch's end).
         overrides: config changes, e.g. ``{"batch_size": 4, "model.width": 0.5}``.
+        init: weights to start a new run from (a checkpoint or the shipped
+            ``weights/*.pt``; same model config), with a fresh optimiser and schedule; the
+            run folder records it in ``init.json``. Not with ``resume``.
     """
     trainer = build_trainer(config, data, train_seqs, val_seqs, out, resume=resume,
                             device=device, epochs=epochs, time_budget=time_budget,
-                            overrides=overrides)
+                            overrides=overrides, init=init)
     try:
         trainer.fit()
     finally:
