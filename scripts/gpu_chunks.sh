@@ -7,6 +7,8 @@
 #                                              export, benchmark Odometry on CUDA
 #   INIT_DIR=DIR: on a fresh machine, runs without a last.pt start from DIR/<run>.pt
 #   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
+#   (default and lite warm-start; the lite_* ablation heads start fresh, so lite then no
+#   longer shares their schedule: compare heads only among fresh runs)
 # Every phase writes the shippable float16 weights of default and lite to $OUT first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
