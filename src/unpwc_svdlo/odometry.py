@@ -68,10 +68,9 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
 
 
 # The order in which from_pretrained() without a name tries the shipped weights: the better
-# by validation t_rel first, ties to the smaller. Both shipped models score 4.1 % on the
-# validation sequence (lite 4.05, default 4.06) and lite is the more accurate on the test
-# sequences and the faster everywhere (docs/results.md), so lite leads until a default
-# model trained longer beats it.
+# by validation t_rel first, ties to the smaller. On the validation sequence lite gets
+# 1.86 % and default 4.06 %; lite is also the more accurate on the test sequences and the
+# faster everywhere (docs/results.md), so lite leads until a default model beats it.
 PREFERRED = ("lite", "default")
 
 
