@@ -5,9 +5,6 @@ set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-if [ -f .carry/_C.so ] && ! python -c "import unpwc_svdlo" 2>/dev/null; then
-  cp .carry/_C.so src/unpwc_svdlo/_C.so && export PYTHONPATH=$PWD/src
-fi
 source scripts/gpu_build.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 stamp built

@@ -23,9 +23,6 @@ H='model.head='
 RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"
 for h in multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
 
-if [ -f .carry/_C.so ] && ! python -c "import unpwc_svdlo" 2>/dev/null; then
-  cp .carry/_C.so src/unpwc_svdlo/_C.so && export PYTHONPATH=$PWD/src
-fi
 if [ "$DEV" = cuda ]; then
   source scripts/gpu_build.sh || exit 1
   nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv,noheader

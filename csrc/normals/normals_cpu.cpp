@@ -21,37 +21,46 @@ namespace {
 constexpr const char* kOp = "estimate_normals";
 constexpr const char* kOpAt = "estimate_normals_at";
 
+// Checks that every point is finite, builds one tree per cloud and fits the normal of every
+// row r (b * N + point) with slot(r) >= 0 into out + 3 * slot(r); rows go in each tree's
+// leaf order, so consecutive queries share their neighbours.
+template <typename scalar_t, typename Slot>
+void fit_normals(const scalar_t* p, int64_t B, int64_t N, int64_t k, const char* op, Slot slot,
+                 scalar_t* out) {
+  for (int64_t i = 0; i < B * N; ++i) {
+    TORCH_CHECK_VALUE(finite3(p + 3 * i), op, ": points has a non-finite coordinate (cloud ",
+                      i / N, ", point ", i % N, ")");
+  }
+  const BatchTrees<scalar_t> bt(p, B, N);
+  at::parallel_for(0, B * N, 256, [&](int64_t r0, int64_t r1) {
+    std::vector<uint32_t> nn(k);
+    std::vector<scalar_t> dist(k);
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t b = r / N, row = b * N + bt.leaf_order(b)[r % N];
+      const int64_t o = slot(row);
+      if (o < 0) continue;
+      kdtree_knn(*bt.trees[b], p + 3 * row, k, nn.data(), dist.data());
+      const uint32_t* nb = nn.data();
+      fit_normal(bt.clouds[b].pts, k, [nb](int64_t j) { return nb[j]; }, p + 3 * row,
+                 out + 3 * o);
+    }
+  });
+}
+
 Tensor estimate_normals_cpu(const Tensor& points, int64_t k) {
   check_normals_args(points, k);
   const int64_t B = points.size(0), N = points.size(1);
   const Tensor pts = points.contiguous();
   Tensor normals = at::empty_like(pts);
   AT_DISPATCH_FLOATING_TYPES(pts.scalar_type(), "estimate_normals_cpu", [&] {
-    const scalar_t* p = pts.const_data_ptr<scalar_t>();
-    for (int64_t i = 0; i < B * N; ++i) {
-      TORCH_CHECK_VALUE(finite3(p + 3 * i), kOp, ": points has a non-finite coordinate (cloud ",
-                        i / N, ", point ", i % N, ")");
-    }
-    scalar_t* out = normals.data_ptr<scalar_t>();
-    const BatchTrees<scalar_t> bt(p, B, N);
-    at::parallel_for(0, B * N, 256, [&](int64_t r0, int64_t r1) {
-      std::vector<uint32_t> nn(k);
-      std::vector<scalar_t> dist(k);
-      for (int64_t r = r0; r < r1; ++r) {
-        const int64_t b = r / N, row = b * N + bt.leaf_order(b)[r % N];  // neighbours in turn
-        kdtree_knn(*bt.trees[b], p + 3 * row, k, nn.data(), dist.data());
-        const uint32_t* nb = nn.data();
-        fit_normal(bt.clouds[b].pts, k, [nb](int64_t j) { return nb[j]; }, p + 3 * row,
-                   out + 3 * row);
-      }
-    });
+    fit_normals(pts.const_data_ptr<scalar_t>(), B, N, k, kOp, [](int64_t row) { return row; },
+                normals.data_ptr<scalar_t>());
   });
   return normals;
 }
 
 // The normals of the rows idx (B, M) only, neighbours among all N points of their cloud:
 // exactly estimate_normals(points)[b, idx[b]], for the preprocessing's C0 picked cells.
-// Queries run in the tree's leaf order (rows not asked for are skipped).
 Tensor estimate_normals_at_cpu(const Tensor& points, const Tensor& idx, int64_t k) {
   check_normals_args(points, k);
   check_index(idx, kOpAt, "idx");
@@ -71,26 +80,9 @@ Tensor estimate_normals_at_cpu(const Tensor& points, const Tensor& idx, int64_t 
   }
   Tensor normals = at::empty({B, M, 3}, pts.options());
   AT_DISPATCH_FLOATING_TYPES(pts.scalar_type(), "estimate_normals_at_cpu", [&] {
-    const scalar_t* p = pts.const_data_ptr<scalar_t>();
-    for (int64_t i = 0; i < B * N; ++i) {
-      TORCH_CHECK_VALUE(finite3(p + 3 * i), kOpAt, ": points has a non-finite coordinate (cloud ",
-                        i / N, ", point ", i % N, ")");
-    }
     scalar_t* out = normals.data_ptr<scalar_t>();
-    const BatchTrees<scalar_t> bt(p, B, N);
-    at::parallel_for(0, B * N, 256, [&](int64_t r0, int64_t r1) {
-      std::vector<uint32_t> nn(k);
-      std::vector<scalar_t> dist(k);
-      for (int64_t r = r0; r < r1; ++r) {
-        const int64_t b = r / N, row = b * N + bt.leaf_order(b)[r % N];
-        const int64_t o = slot[row];
-        if (o < 0) continue;
-        kdtree_knn(*bt.trees[b], p + 3 * row, k, nn.data(), dist.data());
-        const uint32_t* nb = nn.data();
-        fit_normal(bt.clouds[b].pts, k, [nb](int64_t j) { return nb[j]; }, p + 3 * row,
-                   out + 3 * o);
-      }
-    });
+    fit_normals(pts.const_data_ptr<scalar_t>(), B, N, k, kOpAt,
+                [&slot](int64_t row) { return slot[row]; }, out);
     // Rows asked for more than once: copy from their first slot.
     for (int64_t i = 0; i < B * M; ++i) {
       const int64_t o = slot[(i / M) * N + ip[i]];

@@ -74,10 +74,9 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
 PREFERRED = ("lite", "default")
 
 
-def pretrained_name(device: torch.device | None = None) -> str:
+def pretrained_name() -> str:
     """The shipped weights :meth:`Odometry.from_pretrained` takes without a name: the first
-    of :data:`PREFERRED` that is shipped (``device`` is accepted for a device-dependent
-    choice; none is made now)."""
+    of :data:`PREFERRED` that is shipped."""
     return next((n for n in PREFERRED if (Path(WEIGHTS_DIR) / f"{n}.pt").is_file()),
                 PREFERRED[0])
 
@@ -167,7 +166,7 @@ class Odometry:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
                             "checkpoint as Odometry(weights=...)")
         if name is None:
-            name = pretrained_name(resolve_device(device, "Odometry.from_pretrained"))
+            name = pretrained_name()
         path = Path(WEIGHTS_DIR) / f"{name}.pt"
         if not path.is_file():
             found = sorted(p.stem for p in Path(WEIGHTS_DIR).glob("*.pt"))

@@ -79,7 +79,7 @@ def preprocess(scan, cfg: PreprocessConfig | None = None) -> tuple[torch.Tensor,
         raise ValueError(f"preprocess: {n} points leave fewer than 3 after dropping the lowest "
                          f"{cfg.drop_lowest:.0%}")
     try:   # on the CPU one C++ pass: xyz, finiteness and the U-drop together
-        pts = ops.drop_lowest(raw if raw.dtype == torch.float32 else raw.to(torch.float32), drop)
+        pts = ops.drop_lowest(raw.to(torch.float32), drop)
     except ValueError as err:
         raise ValueError(f"preprocess: scan has non-finite coordinates ({err})") from None
     try:

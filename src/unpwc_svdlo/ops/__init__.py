@@ -109,12 +109,7 @@ def voxel_mean(points: torch.Tensor, voxel_size: float
         differentiable.
     """
     op = "voxel_mean"
-    chk.floating(op, "points", points)
-    if points.dim() != 2 or points.shape[1] < 3:
-        raise ValueError(f"{op}: points must have shape (N, C) with C >= 3, "
-                         f"got {tuple(points.shape)}")
-    if points.shape[0] == 0:
-        raise ValueError(f"{op}: points is empty")
+    chk.rows(op, "points", points)
     if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)):
         raise TypeError(f"{op}: voxel_size must be a number, got {type(voxel_size).__name__}")
     if not (voxel_size > 0 and voxel_size < float("inf")):
@@ -138,13 +133,8 @@ def drop_lowest(points: torch.Tensor, drop: int) -> torch.Tensor:
         copy); others through torch ops (``kthvalue``). Not differentiable.
     """
     op = "drop_lowest"
-    chk.floating(op, "points", points)
-    if points.dim() != 2 or points.shape[1] < 3:
-        raise ValueError(f"{op}: points must have shape (N, C) with C >= 3, "
-                         f"got {tuple(points.shape)}")
+    chk.rows(op, "points", points)
     n = points.shape[0]
-    if n == 0:
-        raise ValueError(f"{op}: points is empty")
     chk.integer(op, "drop", drop, 0, n - 1)
     if points.device.type == "cpu":
         return _ops.drop_lowest(points, int(drop))
@@ -177,11 +167,7 @@ def estimate_normals(points: torch.Tensor, k: int) -> torch.Tensor:
         orthogonal to it is returned. Not differentiable.
     """
     op = "estimate_normals"
-    chk.points(op, "points", points)
-    n = points.shape[1]
-    if n < 3:
-        raise ValueError(f"{op}: a plane fit needs at least 3 points per cloud, got N={n}")
-    chk.integer(op, "k", k, 3, n)
+    chk.plane_fit(op, points, k)
     chk.device_supported(op, points)
     return _ops.estimate_normals(points, k)
 
@@ -200,15 +186,9 @@ def estimate_normals_at(points: torch.Tensor, idx: torch.Tensor, k: int) -> torc
     result is indexed. Not differentiable.
     """
     op = "estimate_normals_at"
-    chk.points(op, "points", points)
+    chk.plane_fit(op, points, k)
+    chk.index(op, "idx", idx)
     n = points.shape[1]
-    if n < 3:
-        raise ValueError(f"{op}: a plane fit needs at least 3 points per cloud, got N={n}")
-    chk.integer(op, "k", k, 3, n)
-    if not isinstance(idx, torch.Tensor):
-        raise TypeError(f"{op}: idx must be a torch.Tensor, got {type(idx).__name__}")
-    if idx.dtype != torch.int64:
-        raise TypeError(f"{op}: idx must be int64, got {idx.dtype}")
     if idx.dim() != 2 or idx.shape[0] != points.shape[0]:
         raise ValueError(f"{op}: idx must have shape (B, M) with B={points.shape[0]}, "
                          f"got {tuple(idx.shape)}")

@@ -37,6 +37,26 @@ def points(op: str, name: str, t: object) -> torch.Tensor:
     return t
 
 
+def rows(op: str, name: str, t: object) -> torch.Tensor:
+    """A non-empty (N, C >= 3) float table whose first three columns are x, y, z."""
+    t = floating(op, name, t)
+    if t.dim() != 2 or t.shape[1] < 3:
+        raise ValueError(f"{op}: {name} must have shape (N, C) with C >= 3, "
+                         f"got {tuple(t.shape)}")
+    if t.shape[0] == 0:
+        raise ValueError(f"{op}: {name} is empty")
+    return t
+
+
+def plane_fit(op: str, points_: torch.Tensor, k: object) -> int:
+    """(B, N, 3) clouds of N >= 3 points and 3 <= k <= N neighbours per plane fit."""
+    points(op, "points", points_)
+    n = points_.shape[1]
+    if n < 3:
+        raise ValueError(f"{op}: a plane fit needs at least 3 points per cloud, got N={n}")
+    return integer(op, "k", k, 3, n)
+
+
 def index(op: str, name: str, t: object) -> torch.Tensor:
     t = tensor(op, name, t)
     if t.dtype != torch.int64:
