@@ -5,7 +5,8 @@
 #   PHASE=2 BUDGET=480 scripts/gpu_chunks.sh   resume every run for BUDGET more seconds
 #   PHASE=3 BUDGET=0   scripts/gpu_chunks.sh   (optional training,) score all runs on 07-10,
 #                                              export, benchmark Odometry on CUDA
-#   RUNS_ONLY="default lite": only these runs; TESTS=0: no CUDA tests in phase 1
+#   RUNS_ONLY="default lite": only these runs; TESTS=0: no CUDA tests in phase 1;
+#   ODO_BENCH=0: no Odometry benchmark in phase 3
 #   INIT_DIR=DIR: on a fresh machine, runs without a last.pt start from DIR/<run>.pt
 #   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
 #   (default and lite warm-start; the lite_* ablation heads start fresh, so lite then no
@@ -85,7 +86,7 @@ if [ "$PHASE" = 3 ]; then
   python scripts/eval_sim.py "$DATA" --runs $(for s in $RUNS; do echo "runs/${s%%:*}"; done) \
     --seqs "$TEST" --out runs/eval --device "$DEV" 2>&1 | tail -n 30
   export_weights; stamp evaluated
-  [ "$DEV" = cuda ] && timeout 150 python benchmarks/bench_odometry.py --device cuda --frames 200 --models default,lite \
+  [ "$DEV" = cuda ] && [ "${ODO_BENCH:-1}" = 1 ] && timeout 150 python benchmarks/bench_odometry.py --device cuda --frames 200 --models default,lite \
     --no-kiss --json runs/eval/bench_odometry_cuda.json 2>&1 | tail -n 6
   export_weights; stamp benchmarked
 fi
