@@ -11,10 +11,12 @@
 #   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
 #   (default and lite warm-start; the lite_* ablation heads start fresh, so lite then no
 #   longer shares their schedule: compare heads only among fresh runs)
-# Every phase writes the shippable float16 weights of default and lite to $OUT first.
+# Every phase writes the float16 weights of every run (default, lite, lite_*) to $OUT first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
-# the lite model under bf16 autocast (the AMP check).
+# the lite model under bf16 autocast (the AMP check). lite_multi_svd_refine is the lite run
+# again under its own name: with INIT_DIR, lite warm-starts from the shipped weights while
+# the five lite_* heads all start fresh, so the ablation compares lite_* runs only.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
@@ -23,7 +25,7 @@ TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11}; TEST=${TEST:-07,08,09,10}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 H='model.head='
 RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"
-for h in multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
+for h in multi_svd_refine multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
 # RUNS_ONLY="default lite": train (and export, evaluate) only these runs.
 if [ -n "${RUNS_ONLY:-}" ]; then
   keep=""; for spec in $RUNS; do [[ " $RUNS_ONLY " == *" ${spec%%:*} "* ]] && keep="$keep $spec"; done
@@ -42,10 +44,11 @@ import sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
 from eval_sim import export
-for name in ("default", "lite"):
-    run = Path("runs") / name
-    if (run / "best.pt").exists() or (run / "last.pt").exists():
-        export(run, Path(sys.argv[1]) / f"{name}.pt")
+for run in sorted(Path("runs").iterdir()):
+    name = run.name
+    if name in ("default", "lite") or name.startswith("lite_"):
+        if (run / "best.pt").exists() or (run / "last.pt").exists():
+            export(run, Path(sys.argv[1]) / f"{name}.pt")
 EOF
   tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
 }
