@@ -36,6 +36,34 @@ constexpr int kMaxThreads = 1024;
 constexpr int kMaxWarps = kMaxThreads / 32;
 constexpr int kMaxPerThread = 8;
 
+// The block's bounding box, in two halves around the caller's __syncthreads(): each warp
+// reduces its threads' lo/hi and lane 0 publishes them; after the barrier every thread folds
+// the warps' boxes.
+template <int W>
+__device__ __forceinline__ void publish_warp_box(float (&lo)[3], float (&hi)[3],
+                                                 float (&box)[2][3][W], int lane, int warp) {
+  for (int a = 0; a < 3; ++a) {
+    for (int off = 16; off > 0; off >>= 1) {
+      lo[a] = fminf(lo[a], __shfl_xor_sync(kFullMask, lo[a], off));
+      hi[a] = fmaxf(hi[a], __shfl_xor_sync(kFullMask, hi[a], off));
+    }
+    if (lane == 0) {
+      box[0][a][warp] = lo[a];
+      box[1][a][warp] = hi[a];
+    }
+  }
+}
+
+template <int W>
+__device__ __forceinline__ void fold_block_box(float (&lo)[3], float (&hi)[3],
+                                               const float (&box)[2][3][W]) {
+  for (int a = 0; a < 3; ++a)
+    for (int w = 0; w < W; ++w) {
+      lo[a] = fminf(lo[a], box[0][a][w]);
+      hi[a] = fmaxf(hi[a], box[1][a][w]);
+    }
+}
+
 template <typename T>
 struct WarpSlots {
   typename KeyOf<T>::type key[2][kMaxWarps];
@@ -153,23 +181,9 @@ __global__ void __launch_bounds__(kMaxThreads)
       lo[a] = fminf(lo[a], pts[3 * i + a]);
       hi[a] = fmaxf(hi[a], pts[3 * i + a]);
     }
-  for (int a = 0; a < 3; ++a) {
-    for (int off = 16; off > 0; off >>= 1) {
-      lo[a] = fminf(lo[a], __shfl_xor_sync(kFullMask, lo[a], off));
-      hi[a] = fmaxf(hi[a], __shfl_xor_sync(kFullMask, hi[a], off));
-    }
-    if (lane == 0) {
-      box[0][a][warp] = lo[a];
-      box[1][a][warp] = hi[a];
-    }
-  }
+  publish_warp_box(lo, hi, box, lane, warp);
   __syncthreads();
-  for (int a = 0; a < 3; ++a) {
-    for (int w = 0; w < kMaxWarps; ++w) {
-      lo[a] = fminf(lo[a], box[0][a][w]);
-      hi[a] = fmaxf(hi[a], box[1][a][w]);
-    }
-  }
+  fold_block_box(lo, hi, box);
   uint32_t key[kPrunedPts], id[kPrunedPts];
 #pragma unroll
   for (int j = 0; j < kPrunedPts; ++j) {
@@ -353,26 +367,13 @@ __global__ void __launch_bounds__(kP2Threads, 1)
         hi[a] = fmaxf(hi[a], pts[3 * i + a]);
       }
   }
-  for (int a = 0; a < 3; ++a) {
-    for (int off = 16; off > 0; off >>= 1) {
-      lo[a] = fminf(lo[a], __shfl_xor_sync(kFullMask, lo[a], off));
-      hi[a] = fmaxf(hi[a], __shfl_xor_sync(kFullMask, hi[a], off));
-    }
-    if (lane == 0) {
-      cbox[0][a][warp] = lo[a];
-      cbox[1][a][warp] = hi[a];
-    }
-  }
+  publish_warp_box(lo, hi, cbox, lane, warp);
   if (tid < kP2Warps * 2) {  // a warp of padding never writes its slots: key 0, no index
     (&skey[0][0])[tid] = 0u;
     (&senc[0][0])[tid] = 0xffffffffu;
   }
   __syncthreads();
-  for (int a = 0; a < 3; ++a)
-    for (int w = 0; w < kP2Warps; ++w) {
-      lo[a] = fminf(lo[a], cbox[0][a][w]);
-      hi[a] = fmaxf(hi[a], cbox[1][a][w]);
-    }
+  fold_block_box(lo, hi, cbox);
   const float ext = fmaxf(fmaxf(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2]);
 
   // Morton keys (one scale for all axes), read striped (coalesced), sorted with the indices.
