@@ -28,7 +28,9 @@ stamp "cuda tests"
 # A new kernel that failed its tests is not used for the rest of the call (its fallback is).
 if grep -E "^FAILED.*(p2pl|P2PL)" "$OUT/tests_cuda.log" >/dev/null; then
   export UNPWC_P2PL_KERNEL=twopass; echo "p2pl tests failed: UNPWC_P2PL_KERNEL=twopass"; fi
-if grep -E "^FAILED.*(fps|farthest)" "$OUT/tests_cuda.log" >/dev/null; then
+if grep -E "^FAILED.*(fps|farthest).*pruned\]" "$OUT/tests_cuda.log" >/dev/null; then
+  export UNPWC_FPS_KERNEL=block; echo "pruned fps tests failed: UNPWC_FPS_KERNEL=block"
+elif grep -E "^FAILED.*(fps|farthest)" "$OUT/tests_cuda.log" >/dev/null; then
   export UNPWC_FPS_KERNEL=pruned; echo "fps tests failed: UNPWC_FPS_KERNEL=pruned"; fi
 timeout 120 python benchmarks/bench_cuda.py --json "$OUT/bench_cuda.json" > "$OUT/bench_cuda.log" 2>&1
 echo "bench_cuda exit $?"; grep -E "farthest|p2pl|knn|voxel|normals|bandwidth|target|MET|MISS" \
