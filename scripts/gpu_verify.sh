@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One short GPU call that checks and measures the kernels, for a session with little device
+# time left (no simulation, no training): in order of what matters most, so that a call cut
+# short by the device budget still brings back the first steps' logs through $OUT:
+#   1. build the CUDA extension;
+#   2. the kernel-level CUDA tests (tests/test_cuda.py: every kernel variant, including the
+#      selectable pruned2 FPS and fused/split p2pl forwards); with TEST_K only those that
+#      match it first (pytest -k), the others after the benchmarks;
+#   3. bench_cuda.py (every op and every selectable kernel in one run);
+#   4. bench_odometry.py on CUDA (pipelined and serial in one run), lite and default.
+#   bash scripts/gpu_verify.sh
+set -uo pipefail
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/stamps.txt"; }
+source scripts/gpu_build.sh > "$OUT/build_info.txt" 2>&1 || { cat "$OUT/build_info.txt"; exit 1; }
+cat "$OUT/build_info.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+stamp built
+timeout "${TEST_S:-170}" python -m pytest -q -rf -p no:cacheprovider -m cuda tests/test_cuda.py \
+  -k "${TEST_K:-cuda}" > "$OUT/tests_cuda.log" 2>&1
+echo "cuda tests exit $?"; tail -n 12 "$OUT/tests_cuda.log"
+stamp "cuda tests"
+timeout "${BENCH_S:-110}" python benchmarks/bench_cuda.py --json "$OUT/bench_cuda.json" \
+  > "$OUT/bench_cuda.log" 2>&1
+echo "bench_cuda exit $?"; grep -E "farthest|p2pl|knn|voxel|normals|bandwidth|target|MET|MISS" \
+  "$OUT/bench_cuda.log" | head -n 40
+stamp "kernel bench"
+timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
+  --models lite,default --no-kiss --json "$OUT/bench_odometry_cuda.json" \
+  > "$OUT/bench_odometry.log" 2>&1
+echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
+stamp "odometry bench"
+if [ -n "${TEST_K:-}" ]; then   # the kernel tests the first round left out, in what is left
+  timeout "${REST_S:-120}" python -m pytest -q -rf -p no:cacheprovider -m cuda tests/test_cuda.py \
+    -k "not (${TEST_K})" > "$OUT/tests_cuda_rest.log" 2>&1
+  echo "cuda tests (rest) exit $?"; tail -n 8 "$OUT/tests_cuda_rest.log"
+  stamp "cuda tests (rest)"
+fi
