@@ -6,6 +6,7 @@
 #include <torch/library.h>
 
 #include <nanoflann.hpp>
+#include "cpu_pool.h"
 
 TORCH_LIBRARY(unpwc_svdlo, m) {
   // points (B, N, 3) -> idx (B, m) int64, starting at point 0, ties to the lowest index.
@@ -67,4 +68,6 @@ pybind11::dict build_info() {
 PYBIND11_MODULE(_C, m) {
   m.doc() = "unpwc_svdlo compiled kernels (private: use unpwc_svdlo.ops)";
   m.def("build_info", &build_info, "What this extension was compiled with.");
+  m.def("_cpu_pool_bytes", &unpwc_svdlo::pooled_cached_bytes,
+        "Bytes the CPU output-block cache holds now (cpu_pool.h; for the tests).");
 }

@@ -152,3 +152,61 @@ def test_p2pl_simd_and_baseline_paths_agree_bit_for_bit(tmp_path):
         outs.append(torch.load(path, weights_only=True))
     for a, b in zip(*outs):
         assert torch.equal(a, b)
+
+
+def test_p2pl_backward_reuses_large_blocks_without_sharing_live_ones():
+    """Gradients of 1 MiB and more come from the CPU block cache (csrc/cpu_pool.h): freed
+    blocks are handed out again, live ones never are, and every result matches the torch
+    reference."""
+    from unpwc_svdlo import _C
+
+    src, tgt, nrm, _ = p2pl_problem(4, 16384, 9)          # (4, 16384, 3) float64: 1.5 MiB
+    args = [t.requires_grad_() for t in (src, tgt, nrm)]
+    x_ref = ref.p2pl_solve(*args)[0]
+    x, _ = ops.p2pl_solve(*args)
+
+    def grads(seed):
+        gx = torch.randn(x.shape, generator=torch.Generator().manual_seed(seed),
+                         dtype=x.dtype)
+        ours = torch.autograd.grad(x, args, gx, retain_graph=True)
+        theirs = torch.autograd.grad(x_ref, args, gx, retain_graph=True)
+        return ours, theirs
+
+    first, first_ref = grads(0)
+    kept = [g.clone() for g in first]
+    second, second_ref = grads(1)                          # while the first ones live
+    live = {g.data_ptr() for g in first}
+    assert not live & {g.data_ptr() for g in second}
+    for ours, theirs in zip(first + second, first_ref + second_ref):
+        torch.testing.assert_close(ours, theirs, rtol=1e-7, atol=1e-9)
+    for g, k in zip(first, kept):
+        assert torch.equal(g, k)                           # untouched by the second call
+    freed = {g.data_ptr() for g in second}
+    del first, second, first_ref, second_ref
+    assert _C._cpu_pool_bytes() >= 3 * src.numel() * src.element_size()
+    third, third_ref = grads(2)
+    assert {g.data_ptr() for g in third} & (live | freed)  # reused, not fresh memory
+    for ours, theirs in zip(third, third_ref):
+        torch.testing.assert_close(ours, theirs, rtol=1e-7, atol=1e-9)
+
+
+def test_cpu_pool_can_be_turned_off():
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import torch\n"
+        "from unpwc_svdlo import _C, ops\n"
+        "a = [torch.randn(4, 16384, 3, dtype=torch.float64).requires_grad_() for _ in range(3)]\n"
+        "x, _ = ops.p2pl_solve(*a)\n"
+        "g = torch.autograd.grad(x.sum(), a)\n"
+        "del g\n"
+        "print(_C._cpu_pool_bytes())\n")
+    held = []
+    for flag in ("0", "1"):
+        env = dict(os.environ, UNPWC_SVDLO_CPU_POOL=flag)
+        out = subprocess.run([sys.executable, "-c", script], check=True, env=env,
+                             capture_output=True, text=True).stdout
+        held.append(int(out.split()[-1]))
+    assert held[0] == 0 and held[1] >= 3 * 4 * 16384 * 3 * 8

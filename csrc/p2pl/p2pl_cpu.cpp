@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "common.h"
+#include "cpu_pool.h"
 #include "op_args.h"
 #include "p2pl/eigh6.h"
 #include "p2pl/p2pl_math.h"
@@ -159,7 +160,10 @@ std::tuple<Tensor, Tensor, Tensor, std::optional<Tensor>> p2pl_solve_backward_cp
     w = weights->contiguous();
     gw = at::empty_like(w);
   }
-  Tensor gs = at::empty_like(s), gt = at::empty_like(t), gn = at::empty_like(n);
+  // From the block cache: fresh pages for three (B, N, 3) gradients cost more than the row
+  // pass when glibc has returned the last call's memory to the kernel (cpu_pool.h).
+  Tensor gs = pooled_empty(s.sizes(), s.options()), gt = pooled_empty(t.sizes(), t.options()),
+         gn = pooled_empty(n.sizes(), n.options());
   AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_backward_cpu", [&] {
     p2pl_backward_impl<scalar_t>(gx, s, t, n, weights.has_value() ? &w : nullptr, ne, tol, gs, gt,
                                  gn, weights.has_value() ? &gw : nullptr);

@@ -13,6 +13,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <numeric>
 #include <tuple>
 #include <vector>
@@ -89,33 +90,40 @@ inline void cell_of(const T* row, T vs, int64_t* c) {
   for (int a = 0; a < 3; ++a) c[a] = floor_int(row[a] / vs);
 }
 
-template <typename T>
+// The passes below are compiled for the common 3- and 4-column clouds (CC = C, so the row
+// loops unroll and vectorise) and once for any C (CC = 0).
+template <typename T, int CC>
 std::tuple<Tensor, Tensor, Tensor> voxel_mean_impl(const Tensor& pts, double voxel_size) {
-  const int64_t N = pts.size(0), C = pts.size(1);
+  const int64_t N = pts.size(0), C = CC > 0 ? CC : pts.size(1);
   const T* p = pts.const_data_ptr<T>();
   const T vs = static_cast<T>(voxel_size);
   TORCH_CHECK_VALUE(vs > T(0), kOp, ": voxel_size ", voxel_size, " rounds to zero in ",
                     pts.scalar_type());
-  // Pass 1 (parallel): the input checks and the coordinate bounds, per block. Division by
-  // vs > 0 and floor are monotonic under rounding, so the cell bounds are the cells of the
-  // coordinate bounds, exactly.
+  // Pass 1 (parallel): the input checks and the coordinate bounds, per block, branch-free
+  // (NaN and inf fail |v| <= max); a block with a bad value is rescanned for its first row.
+  // Division by vs > 0 and floor are monotonic under rounding, so the cell bounds are the
+  // cells of the coordinate bounds, exactly.
   const int64_t blocks = (N + kGrain - 1) / kGrain;
   std::vector<T> blo(3 * blocks), bhi(3 * blocks);
   std::vector<int64_t> bad(blocks, -1);
   at::parallel_for(0, blocks, 1, [&](int64_t b0, int64_t b1) {
+    constexpr T kMax = std::numeric_limits<T>::max();
     for (int64_t blk = b0; blk < b1; ++blk) {
-      T lo[3] = {p[blk * kGrain * C], p[blk * kGrain * C + 1], p[blk * kGrain * C + 2]};
-      T hi[3] = {lo[0], lo[1], lo[2]};
-      const int64_t end = std::min(N, (blk + 1) * kGrain);
-      for (int64_t i = blk * kGrain; i < end; ++i) {
+      T lo[3] = {kMax, kMax, kMax}, hi[3] = {-kMax, -kMax, -kMax};
+      bool nonfinite = false;
+      const int64_t begin = blk * kGrain, end = std::min(N, (blk + 1) * kGrain);
+      for (int64_t i = begin; i < end; ++i) {
         const T* row = p + i * C;
-        bool ok = true;
-        for (int64_t c = 0; c < C; ++c) ok &= std::isfinite(row[c]);
-        if (!ok && bad[blk] < 0) bad[blk] = i;
+        for (int64_t c = 0; c < C; ++c) nonfinite |= !(std::abs(row[c]) <= kMax);
         for (int a = 0; a < 3; ++a) {
-          lo[a] = std::min(lo[a], row[a]);
-          hi[a] = std::max(hi[a], row[a]);
+          lo[a] = row[a] < lo[a] ? row[a] : lo[a];
+          hi[a] = row[a] > hi[a] ? row[a] : hi[a];
         }
+      }
+      if (nonfinite) {
+        for (int64_t i = begin; i < end && bad[blk] < 0; ++i)
+          for (int64_t c = 0; c < C; ++c)
+            if (!std::isfinite(p[i * C + c])) bad[blk] = i;
       }
       for (int a = 0; a < 3; ++a) {
         blo[3 * blk + a] = lo[a];
@@ -182,32 +190,54 @@ std::tuple<Tensor, Tensor, Tensor> voxel_mean_impl(const Tensor& pts, double vox
       word[s] = rank << 32 | order[s];
     }
   }
-  // Pass 2 (parallel over cells): each run is one output cell, summed in double in order.
-  std::vector<int64_t> start;
-  start.reserve(N / 4 + 1);
-  for (int64_t s = 0; s < N; ++s) {
-    if (s == 0 || (word[s] >> 32) != (word[s - 1] >> 32)) start.push_back(s);
-  }
-  const int64_t V = static_cast<int64_t>(start.size());
-  start.push_back(N);
+  // Pass 2: each run of equal keys is one output cell, summed in double in sorted order.
+  // Parallel over fixed blocks of sorted positions: a block counts the runs that start in it,
+  // an exclusive prefix sum numbers them, and each block then finishes the runs it starts
+  // (reading past its end where a run does), so no list of run starts is built.
+  const uint64_t* sorted = word;
+  auto starts_run = [sorted](int64_t s) {
+    return s == 0 || (sorted[s] >> 32) != (sorted[s - 1] >> 32);
+  };
+  const int64_t sblocks = (N + kGrain - 1) / kGrain;
+  std::vector<int64_t> first(sblocks + 1, 0);
+  at::parallel_for(0, sblocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      int64_t n_runs = 0;
+      for (int64_t s = blk * kGrain, end = std::min(N, (blk + 1) * kGrain); s < end; ++s)
+        n_runs += starts_run(s);
+      first[blk + 1] = n_runs;
+    }
+  });
+  for (int64_t blk = 0; blk < sblocks; ++blk) first[blk + 1] += first[blk];
+  const int64_t V = first[sblocks];
   Tensor centres = at::empty({V, C}, pts.options());
   Tensor counts = at::empty({V}, pts.options().dtype(at::kLong));
   Tensor inverse = at::empty({N}, pts.options().dtype(at::kLong));
   T* cp = centres.data_ptr<T>();
   int64_t* np = counts.data_ptr<int64_t>();
   int64_t* inv = inverse.data_ptr<int64_t>();
-  at::parallel_for(0, V, 2048, [&](int64_t v0, int64_t v1) {
-    std::vector<double> acc(C);
-    for (int64_t v = v0; v < v1; ++v) {
-      std::fill(acc.begin(), acc.end(), 0.0);
-      for (int64_t s = start[v]; s < start[v + 1]; ++s) {
-        const int64_t row = static_cast<int64_t>(word[s] & 0xffffffffu);
-        for (int64_t c = 0; c < C; ++c) acc[c] += static_cast<double>(p[row * C + c]);
-        inv[row] = v;
+  at::parallel_for(0, sblocks, 1, [&](int64_t b0, int64_t b1) {
+    double fixed[CC > 0 ? CC : 1];
+    std::vector<double> dynamic(CC > 0 ? 0 : C);
+    double* acc = CC > 0 ? fixed : dynamic.data();
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      const int64_t end = std::min(N, (blk + 1) * kGrain);
+      int64_t s = blk * kGrain, v = first[blk];
+      while (s < end && !starts_run(s)) ++s;  // the tail of a run an earlier block finishes
+      while (s < end) {
+        const uint64_t key = sorted[s] >> 32;
+        for (int64_t c = 0; c < C; ++c) acc[c] = 0.0;
+        const int64_t s0 = s;
+        for (; s < N && (sorted[s] >> 32) == key; ++s) {
+          const int64_t row = static_cast<int64_t>(sorted[s] & 0xffffffffu);
+          for (int64_t c = 0; c < C; ++c) acc[c] += static_cast<double>(p[row * C + c]);
+          inv[row] = v;
+        }
+        const int64_t cnt = s - s0;
+        for (int64_t c = 0; c < C; ++c) cp[v * C + c] = static_cast<T>(acc[c] / cnt);
+        np[v] = cnt;
+        ++v;
       }
-      const int64_t cnt = start[v + 1] - start[v];
-      for (int64_t c = 0; c < C; ++c) cp[v * C + c] = static_cast<T>(acc[c] / cnt);
-      np[v] = cnt;
     }
   });
   return {centres, counts, inverse};
@@ -218,7 +248,13 @@ std::tuple<Tensor, Tensor, Tensor> voxel_mean_cpu(const Tensor& points, double v
   const Tensor pts = points.contiguous();
   std::tuple<Tensor, Tensor, Tensor> out;
   AT_DISPATCH_FLOATING_TYPES(pts.scalar_type(), "voxel_mean_cpu",
-                             [&] { out = voxel_mean_impl<scalar_t>(pts, voxel_size); });
+                             [&] {
+                               switch (pts.size(1)) {
+                                 case 3: out = voxel_mean_impl<scalar_t, 3>(pts, voxel_size); break;
+                                 case 4: out = voxel_mean_impl<scalar_t, 4>(pts, voxel_size); break;
+                                 default: out = voxel_mean_impl<scalar_t, 0>(pts, voxel_size);
+                               }
+                             });
   return out;
 }
 
