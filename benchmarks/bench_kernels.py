@@ -56,7 +56,13 @@ class Bench:
         self.rows: list[dict] = []
 
     def time(self, op: str, case: str, impl: str, fn, repeat: int | None = None) -> float:
-        fn()  # warm-up
+        # Warm-up, the same for every implementation: at least one call and 0.1 s, so that the
+        # first op of the run (voxel_mean) is not timed while the thread pool and the CPU's
+        # clock are still waking up.
+        t_end = time.perf_counter() + 0.1
+        fn()
+        while time.perf_counter() < t_end:
+            fn()
         ts = []
         for _ in range(repeat or self.repeat):
             t0 = time.perf_counter()
