@@ -210,3 +210,15 @@ def test_cpu_pool_can_be_turned_off():
                              capture_output=True, text=True).stdout
         held.append(int(out.split()[-1]))
     assert held[0] == 0 and held[1] >= 3 * 4 * 16384 * 3 * 8
+
+
+def test_p2pl_opcheck_at_pooled_sizes():
+    """opcheck on the forward and the backward op with gradients large enough (1.5 MiB each)
+    to come from the block cache."""
+    src, tgt, nrm, _ = p2pl_problem(4, 16384, 10)
+    x, _, ne = torch.ops.unpwc_svdlo.p2pl_solve(src, tgt, nrm, None, None)
+    gx = torch.randn(x.shape, dtype=x.dtype, generator=torch.Generator().manual_seed(1))
+    torch.library.opcheck(torch.ops.unpwc_svdlo.p2pl_solve_backward.default,
+                          (gx, src, tgt, nrm, None, ne, None))
+    torch.library.opcheck(torch.ops.unpwc_svdlo.p2pl_solve.default,
+                          (src.requires_grad_(), tgt.requires_grad_(), nrm, None, None))
