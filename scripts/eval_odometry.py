@@ -33,6 +33,7 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     name = a.name or a.weights.stem
+    a.out.parent.mkdir(parents=True, exist_ok=True)
     results = json.loads(a.out.read_text()) if a.out.exists() else {}
     for seq in a.seqs.split(","):
         s = open_sequence(a.root, seq)
