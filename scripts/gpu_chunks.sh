@@ -21,7 +21,7 @@ set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-300}; PHASE=${PHASE:-1}; DEV=${DEV:-cuda}
-TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11}; TEST=${TEST:-07,08,09,10}
+TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11,13,14}; TEST=${TEST:-07,08,09,10}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 H='model.head='
 RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"

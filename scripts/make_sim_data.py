@@ -4,8 +4,10 @@
 
 The split (docs/results.md): sequences 00-06 train (300 frames each), 11 validates (150
 frames), 07-10 are held out for testing (400 frames, about 400 m each, so the KITTI metric
-has 100-400 m segments). All are streets; seeds are fixed, so every machine writes the same
-data. 12 (200 frames) is a tunnel, for the degeneracy check.
+has 100-400 m segments). 13 and 14 (150 frames each) are more validation streets, added in
+session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md). All are
+streets; seeds are fixed, so every machine writes the same data. 12 (200 frames) is a
+tunnel, for the degeneracy check.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from pathlib import Path
 
 SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
          **{f"{i:02d}": (400, "street") for i in range(7, 11)},
-         "11": (150, "street"), "12": (200, "tunnel")}
-TRAIN, VAL, TEST = [f"{i:02d}" for i in range(7)], ["11"], ["07", "08", "09", "10"]
+         "11": (150, "street"), "12": (200, "tunnel"),
+         "13": (150, "street"), "14": (150, "street")}
+TRAIN, VAL, TEST = [f"{i:02d}" for i in range(7)], ["11", "13", "14"], ["07", "08", "09", "10"]
 
 
 def one(args):
