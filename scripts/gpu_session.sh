@@ -5,7 +5,9 @@
 #   3. the kernel benchmark (bench_cuda.py) and, once the simulation is done, the Odometry
 #      throughput benchmark (pipelined and serial in one run), on a quiet GPU;
 #   4. train the default model (and lite) for the rest of the call through gpu_chunks.sh
-#      (PHASE=1, warm-started from the shipped weights), which exports their float16 weights.
+#      (PHASE=1, warm-started from the shipped weights), which exports their float16 weights;
+#      TRAIN_PHASE=3 also scores them on the test sequences after training, in the last
+#      RESERVE seconds of the call (give it about 120).
 # Later calls on the same warm machine: PHASE=2 scripts/gpu_chunks.sh with RUNS_ONLY.
 #   TOTAL=540 bash scripts/gpu_session.sh
 set -uo pipefail
@@ -46,9 +48,9 @@ timeout 90 python benchmarks/bench_odometry.py --device cuda --frames 200 --mode
 echo "bench_odometry --prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_ahead.log"
 stamp "odometry bench"
 
-left=$(( TOTAL - ($(date +%s) - t0) - 40 ))
+left=$(( TOTAL - ($(date +%s) - t0) - ${RESERVE:-40} ))
 if [ "$left" -gt 60 ]; then
-  SIM=0 TESTS=0 PHASE=1 BUDGET=$left INIT_DIR=src/unpwc_svdlo/weights RUNS_ONLY="${RUNS_ONLY:-default lite}" \
+  SIM=0 TESTS=0 PHASE=${TRAIN_PHASE:-1} ODO_BENCH=0 BUDGET=$left INIT_DIR=src/unpwc_svdlo/weights RUNS_ONLY="${RUNS_ONLY:-default lite}" \
     bash scripts/gpu_chunks.sh 2>&1 | tail -n 25
 fi
 stamp done
