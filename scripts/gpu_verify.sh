@@ -7,7 +7,8 @@
 #      selectable pruned2 FPS and fused/split p2pl forwards); with TEST_K only those that
 #      match it first (pytest -k), the others after the benchmarks;
 #   3. bench_cuda.py (every op and every selectable kernel in one run);
-#   4. bench_odometry.py on CUDA (pipelined and serial in one run), lite and default.
+#   4. bench_odometry.py on CUDA (pipelined and serial in one run), lite and default, then
+#      again with the CUDA stage thread (--prepare-ahead; AHEAD_S=0 skips it).
 #   bash scripts/gpu_verify.sh
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -31,6 +32,13 @@ timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --fram
   > "$OUT/bench_odometry.log" 2>&1
 echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
 stamp "odometry bench"
+if [ "${AHEAD_S:-90}" -gt 0 ]; then   # the CUDA stage thread of Odometry.run (--prepare-ahead)
+  timeout "${AHEAD_S:-90}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
+    --models lite,default --no-kiss --prepare-ahead --json "$OUT/bench_odometry_cuda_ahead.json" \
+    > "$OUT/bench_odometry_ahead.log" 2>&1
+  echo "bench_odometry --prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_ahead.log"
+  stamp "odometry bench, prepare-ahead"
+fi
 if [ -n "${TEST_K:-}" ]; then   # the kernel tests the first round left out, in what is left
   timeout "${REST_S:-120}" python -m pytest -q -rf -p no:cacheprovider -m cuda tests/test_cuda.py \
     -k "not (${TEST_K})" > "$OUT/tests_cuda_rest.log" 2>&1
