@@ -1,0 +1,102 @@
+"""Where a learned model's pose error comes from, on simulated sequences with ground truth.
+
+    python scripts/diagnose_pose.py ROOT --weights W.pt --seqs 00,07 [--every 5] [--threads 2]
+
+For every k-th pair (k, k+1) of each sequence it runs the network on the preprocessed pair and
+prints, averaged over the pairs:
+- per level, the ratio of the predicted forward (x) translation to the true one, and the
+  translation error along x, y, z (metres a frame; the pose maps frame k's points into
+  frame k+1, so driving forward is a negative x translation): a ratio below 1 at every
+  level is a scale bias (the model under-estimates the motion), not noise;
+- the paper's loss (mean |(R s + T - s') . n'| on the loss clouds, the trainer's function)
+  at the true pose, at each level's pose, and along the true translation scaled by
+  0.9 ... 1.1: where the loss is smallest along that line says whether the objective itself
+  is biased (a minimum away from 1) or the model falls short of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+SCALES = np.round(np.arange(0.90, 1.101, 0.01), 2)
+
+
+def main(argv=None):
+    from unpwc_svdlo.data import open_sequence, prepare_for_loss
+    from unpwc_svdlo.data.preprocess import preprocess
+    from unpwc_svdlo.loading import load_weights
+    from unpwc_svdlo.model import UnPWCSVDLO
+    from unpwc_svdlo.train.config import TrainConfig
+    from unpwc_svdlo.train.loss import loss_normals, point_to_plane_residuals
+
+    p = argparse.ArgumentParser()
+    p.add_argument("root")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--config", default=None, help="the TrainConfig JSON whose preprocessing "
+                   "to use (default: W's *_config.json beside it)")
+    p.add_argument("--seqs", default="07")
+    p.add_argument("--every", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    mcfg, state = load_weights(a.weights)
+    model = UnPWCSVDLO(mcfg)
+    model.load_state_dict({k: v.float() for k, v in state.items()})
+    model.eval()
+    cfg_path = a.config or a.weights.replace(".pt", "_config.json")
+    pc = TrainConfig.load(cfg_path).preprocess
+    report = {}
+    for name in a.seqs.split(","):
+        seq = open_sequence(a.root, name)
+        ratio, err, loss_lvl, loss_gt, line = {}, {}, {}, [], []
+        for k in range(0, len(seq) - 1, a.every):
+            scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
+            (pa, na), (pb, nb) = (preprocess(s, pc) for s in scans)
+            qa, qb = (prepare_for_loss(s, pc) for s in scans)
+            qn = loss_normals(qb)
+            with torch.no_grad():
+                out = model(pa[None], na[None], pb[None], nb[None])
+            rel = np.linalg.inv(seq.poses[k + 1]) @ seq.poses[k]   # frame k -> frame k+1
+            R = torch.tensor(rel[:3, :3], dtype=torch.float32)[None]
+            T = torch.tensor(rel[:3, 3], dtype=torch.float32)[None]
+
+            def loss(Ri, Ti):
+                return point_to_plane_residuals(Ri, Ti, qa[None], qb[None], qn[None]).mean().item()
+
+            loss_gt.append(loss(R, T))
+            line.append([loss(R, T * float(s)) for s in SCALES])
+            for Ri, Ti, lv in zip(out.rotations, out.translations, out.levels):
+                lv = int(lv)
+                ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
+                err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
+                loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
+        line = np.asarray(line)
+        r = {"pairs": len(loss_gt), "loss_at_truth": float(np.mean(loss_gt)),
+             "loss_argmin_scale_mean": float(np.mean(SCALES[line.argmin(1)])),
+             "loss_by_scale": dict(zip(map(float, SCALES), map(float, line.mean(0)))),
+             "levels": {lv: {"forward_ratio_mean": float(np.mean(ratio[lv])),
+                             "forward_ratio_median": float(np.median(ratio[lv])),
+                             "error_xyz_mean": np.mean(err[lv], 0).tolist(),
+                             "error_xyz_std": np.std(err[lv], 0).tolist(),
+                             "loss": float(np.mean(loss_lvl[lv]))} for lv in sorted(ratio)}}
+        report[name] = r
+        print(f"sequence {name}: {r['pairs']} pairs; loss at the true pose "
+              f"{r['loss_at_truth']:.4f}, smallest along the true translation at scale "
+              f"{r['loss_argmin_scale_mean']:.3f} (mean over pairs)")
+        for lv, v in r["levels"].items():
+            e = ", ".join(f"{x:+.3f}" for x in v["error_xyz_mean"])
+            print(f"  level {lv}: forward ratio {v['forward_ratio_mean']:.3f} (median "
+                  f"{v['forward_ratio_median']:.3f}), error xyz [{e}] m, loss {v['loss']:.4f}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(report, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
