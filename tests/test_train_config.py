@@ -16,7 +16,7 @@ def test_defaults_are_the_papers():
     cfg = TrainConfig()
     assert cfg.betas == (0.9, 0.99) and cfg.weight_decay == 1e-5 and cfg.lr == 1e-3
     assert cfg.lr_step == 20 and cfg.lr_gamma == 0.5 and cfg.batch_size == 10
-    assert cfg.amp is False
+    assert cfg.amp is False and cfg.frame_gaps == (1,)
     assert cfg.model == ModelConfig() and cfg.preprocess == PreprocessConfig()
     assert cfg.preprocess.num_points == cfg.model.num_points[0] == 8192
 
@@ -31,10 +31,11 @@ def test_shipped_configs_load():
 def test_json_round_trip(tmp_path):
     cfg = TrainConfig(model=ModelConfig.lite(head="multi_svd"),
                       preprocess=PreprocessConfig(num_points=4096, voxel_size=0.4),
-                      batch_size=4, amp=True, max_steps_per_epoch=7, betas=(0.8, 0.9))
+                      batch_size=4, amp=True, max_steps_per_epoch=7, betas=(0.8, 0.9),
+                      frame_gaps=[1, 2])
     cfg.save(tmp_path / "c.json")
     back = TrainConfig.load(tmp_path / "c.json")
-    assert back == cfg and isinstance(back.betas, tuple)
+    assert back == cfg and isinstance(back.betas, tuple) and back.frame_gaps == (1, 2)
     assert json.loads((tmp_path / "c.json").read_text())["model"]["head"] == "multi_svd"
 
 
@@ -68,6 +69,17 @@ def test_bad_files_and_values(tmp_path):
         TrainConfig(batch_size=0)
     with pytest.raises(ValueError, match="betas"):
         TrainConfig(betas=(0.9,))
+    for gaps in ([], [0, 1], [1, 1], 2, [1.5], [True]):
+        with pytest.raises(ValueError, match="frame_gaps"):
+            TrainConfig(frame_gaps=gaps)
+
+
+def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
+    d = TrainConfig().to_dict()
+    del d["frame_gaps"]            # a run saved before the option existed
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert TrainConfig.load(tmp_path / "old.json").frame_gaps == (1,)
+    assert apply_overrides(TrainConfig(), {"frame_gaps": [1, 3]}).frame_gaps == (1, 3)
 
 
 def test_overrides():

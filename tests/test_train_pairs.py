@@ -52,6 +52,30 @@ def test_pairs_span_every_sequence_in_order(prepped):
     assert torch.equal(item["tgt_loss_normals"], prepped[1].loss_normals[2])
 
 
+def test_frame_gaps_add_pairs_further_apart(prepped):
+    one = FramePairs(prepped)
+    ds = FramePairs(prepped, gaps=(1, 2))
+    # sequence 0 (5 frames): 4 pairs a gap apart, 3 two apart; sequence 1 (4 frames): 3 + 2
+    assert len(ds) == 4 + 3 + 3 + 2
+    assert [ds.index[i] for i in range(len(ds))][:8] == \
+        [(0, 0, 1), (0, 1, 1), (0, 2, 1), (0, 3, 1), (0, 0, 2), (0, 1, 2), (0, 2, 2), (1, 0, 1)]
+    item = ds[5]          # sequence 0, pair (1, 3)
+    assert (item["seq"], item["frame"], item["gap"]) == (0, 1, 2)
+    assert torch.equal(item["src_points"], prepped[0].points[1])
+    assert torch.equal(item["tgt_points"], prepped[0].points[3])
+    assert torch.equal(item["tgt_normals"], prepped[0].normals[3])
+    assert torch.equal(item["tgt_loss"], prepped[0].loss_points[3])
+    assert torch.equal(item["tgt_loss_normals"], prepped[0].loss_normals[3])
+    # gap 1 alone is the paper's pairs, unchanged
+    assert one.index == [(j, k, g) for j, k, g in ds.index if g == 1]
+    assert collate_pairs([ds[0], ds[5]])["gap"].tolist() == [1, 2]
+    for bad in ((), (0,), (1, 1), (2.0,)):
+        with pytest.raises(ValueError, match="gaps must be distinct integers"):
+            FramePairs(prepped, gaps=bad)
+    with pytest.raises(ValueError, match="no pairs"):
+        FramePairs(prepped, gaps=(5,))
+
+
 def test_collate_pads_loss_clouds_with_masks(prepped):
     ds = FramePairs(prepped)
     items = [ds[0], ds[6]]

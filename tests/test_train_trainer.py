@@ -108,6 +108,14 @@ def test_time_budget_stops_mid_epoch_and_resumes_exactly(root, straight, tmp_pat
     assert same_state(params(out / "last.pt"), params(straight / "last.pt"))
 
 
+def test_frame_gaps_reach_the_trainer_and_the_saved_config(root, tmp_path):
+    trainer = build_trainer(None, root, ["00"], [], tmp_path / "run", device="cpu",
+                            epochs=1, overrides={**TINY, "frame_gaps": [1, 2]})
+    assert len(trainer.pairs) == 4 + 3                 # 5 frames: (k, k+1) and (k, k+2)
+    assert {g for _, _, g in trainer.pairs.index} == {1, 2}
+    assert TrainConfig.load(tmp_path / "run" / "config.json").frame_gaps == (1, 2)
+
+
 def test_max_steps_per_epoch_and_the_module_entry_point(root, tmp_path, capsys):
     argv = ["--data", str(root), "--train-seqs", "00", "--val-seqs", "", "--out",
             str(tmp_path / "run"), "--device", "cpu", "--epochs", "1",

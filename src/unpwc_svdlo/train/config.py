@@ -30,7 +30,9 @@ class TrainConfig:
     clouds' normals. ``max_steps_per_epoch`` caps the steps of an epoch (None: all).
     ``cache_on_device`` keeps the preprocessed frames on the training device instead of
     in CPU memory; ``preprocess_on_device`` runs the preprocessing there (much faster on a
-    GPU). ``val_batch_size`` None means ``batch_size``.
+    GPU). ``val_batch_size`` None means ``batch_size``. ``frame_gaps``: the training pairs
+    are (k, k+g) for every g in it; (1,) is the paper's consecutive frames, (1, 2) adds the
+    pairs two frames apart (twice the motion; docs/decisions.md 39).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -52,6 +54,7 @@ class TrainConfig:
     preprocess_on_device: bool = True
     cache_on_device: bool = False
     find_unused_parameters: bool = False  # DDP: set for heads that leave parameters unused
+    frame_gaps: tuple[int, ...] = (1,)
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -59,6 +62,15 @@ class TrainConfig:
         if isinstance(self.preprocess, dict):
             self.preprocess = _preprocess_from_dict(self.preprocess)
         self.betas = tuple(float(b) for b in self.betas)
+        gaps = self.frame_gaps
+        if isinstance(gaps, int) or not all(
+                isinstance(g, int) and not isinstance(g, bool) for g in gaps):
+            raise ValueError(f"TrainConfig: frame_gaps must be a list of integers, got {gaps!r}")
+        self.frame_gaps = tuple(gaps)
+        if not self.frame_gaps or min(self.frame_gaps) < 1 or \
+                len(set(self.frame_gaps)) != len(self.frame_gaps):
+            raise ValueError(f"TrainConfig: frame_gaps must be distinct integers >= 1, got "
+                             f"{list(self.frame_gaps)}")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:
@@ -87,6 +99,7 @@ class TrainConfig:
         d["model"] = self.model.to_dict()
         d["preprocess"] = dataclasses.asdict(self.preprocess)
         d["betas"] = list(self.betas)
+        d["frame_gaps"] = list(self.frame_gaps)
         return d
 
     @classmethod

@@ -90,40 +90,50 @@ class PreprocessedSequence:
 
 
 class FramePairs(Dataset):
-    """The pairs (k, k+1) of every sequence, in order: sequence by sequence, k ascending.
+    """The pairs (k, k+g) of every sequence for every frame gap g in ``gaps``, in order:
+    sequence by sequence, then gap by gap, k ascending. ``gaps=(1,)`` (the default, the
+    paper's consecutive frames) gives the pairs (k, k+1).
 
     Item ``i`` is a dict: ``src_points``, ``src_normals``, ``tgt_points``, ``tgt_normals``
     (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
-    (M', 3); ``seq`` (int index into ``sequences``) and ``frame`` (k).
+    (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (k) and ``gap`` (g).
     """
 
-    def __init__(self, sequences: list[PreprocessedSequence]):
+    def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,)):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
+        gaps = tuple(gaps)
+        if not gaps or len(set(gaps)) != len(gaps) or not all(
+                isinstance(g, int) and not isinstance(g, bool) and g >= 1 for g in gaps):
+            raise ValueError(f"FramePairs: gaps must be distinct integers >= 1, got {gaps}")
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
                                  f"loss clouds")
-        self.sequences = sequences
-        self.index = [(j, k) for j, s in enumerate(sequences) for k in range(len(s) - 1)]
+        self.sequences, self.gaps = sequences, gaps
+        self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
+                      for k in range(len(s) - g)]
+        if not self.index:
+            raise ValueError(f"FramePairs: no sequence is longer than the smallest frame gap "
+                             f"{min(gaps)}, so there are no pairs")
 
     def __len__(self) -> int:
         return len(self.index)
 
     def __getitem__(self, i: int) -> dict:
-        j, k = self.index[i]
+        j, k, g = self.index[i]
         s = self.sequences[j]
         return {"src_points": s.points[k], "src_normals": s.normals[k],
-                "tgt_points": s.points[k + 1], "tgt_normals": s.normals[k + 1],
-                "src_loss": s.loss_points[k], "tgt_loss": s.loss_points[k + 1],
-                "tgt_loss_normals": s.loss_normals[k + 1], "seq": j, "frame": k}
+                "tgt_points": s.points[k + g], "tgt_normals": s.normals[k + g],
+                "src_loss": s.loss_points[k], "tgt_loss": s.loss_points[k + g],
+                "tgt_loss_normals": s.loss_normals[k + g], "seq": j, "frame": k, "gap": g}
 
 
 def collate_pairs(items: list[dict]) -> dict:
     """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
     :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
     (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
-    ``seq`` and ``frame`` as (B,) int64."""
+    ``seq``, ``frame`` and ``gap`` as (B,) int64."""
     out = {key: torch.stack([it[key] for it in items])
            for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
     out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
@@ -131,4 +141,5 @@ def collate_pairs(items: list[dict]) -> dict:
         [it["tgt_loss"] for it in items], [it["tgt_loss_normals"] for it in items])
     out["seq"] = torch.tensor([it["seq"] for it in items])
     out["frame"] = torch.tensor([it["frame"] for it in items])
+    out["gap"] = torch.tensor([it.get("gap", 1) for it in items])
     return out
