@@ -1,0 +1,48 @@
+"""scripts/diagnose_pose.py on a tiny run: its report, against the simulator's ground truth."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from unpwc_svdlo.data.simulate import simulate
+from unpwc_svdlo.train import train_main
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "diagnose_pose.py"
+TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
+                  "predictor_k": 8, "context_points": 8},
+        "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
+
+
+@pytest.fixture(scope="module")
+def diagnose():
+    spec = importlib.util.spec_from_file_location("diagnose_pose", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
+    simulate(tmp_path / "sim", seq="00", frames=5, seed=3)
+    run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
+                     epochs=1, overrides=TINY)
+    out = tmp_path / "report.json"
+    diagnose([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--config",
+              str(run / "config.json"), "--seqs", "00", "--every", "2", "--json", str(out)])
+    r = json.loads(out.read_text())["00"]
+    assert r["pairs"] == 2                                  # pairs (0, 1) and (2, 3)
+    assert set(r["levels"]) == {"0", "1", "2", "3"}         # the with-refine head's levels
+    for v in r["levels"].values():
+        assert np.isfinite(v["forward_ratio_mean"]) and len(v["error_xyz_mean"]) == 3
+        assert v["loss"] > 0
+    # The report's curve is the loss itself: its value at scale 1 is the loss at the true
+    # pose. Along the simulator's true translation it is a bowl around the truth (with two
+    # pairs of a small scene its lowest grid point may sit a step or two off 1).
+    curve = r["loss_by_scale"]
+    assert curve["1.0"] == pytest.approx(r["loss_at_truth"], rel=1e-6)
+    assert abs(r["loss_argmin_scale_mean"] - 1.0) <= 0.03
+    assert min(curve.values()) >= 0.9 * r["loss_at_truth"]
+    assert curve["0.9"] > 1.2 * r["loss_at_truth"] and curve["1.1"] > 1.2 * r["loss_at_truth"]
+    assert "sequence 00: 2 pairs" in capsys.readouterr().out
