@@ -11,7 +11,11 @@ prints, averaged over the pairs:
 - the paper's loss (mean |(R s + T - s') . n'| on the loss clouds, the trainer's function)
   at the true pose, at each level's pose, and along the true translation scaled by
   0.9 ... 1.1: where the loss is smallest along that line says whether the objective itself
-  is biased (a minimum away from 1) or the model falls short of it.
+  is biased (a minimum away from 1) or the model falls short of it;
+- with ``--aligned``, each level's translation (its norm, metres) when the source cloud is
+  first moved by the true motion, so that the pair shows no motion at all: a level that
+  measures the motion answers about 0, one that has learned a constant answers what it
+  answers on every pair.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ def main(argv=None):
     p.add_argument("--every", type=int, default=5)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--json", default=None)
+    p.add_argument("--aligned", action="store_true",
+                   help="also run every pair with the source moved by the true motion")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -54,7 +60,7 @@ def main(argv=None):
     report = {}
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
-        ratio, err, loss_lvl, loss_gt, line = {}, {}, {}, [], []
+        ratio, err, loss_lvl, loss_gt, line, still = {}, {}, {}, [], [], {}
         for k in range(0, len(seq) - 1, a.every):
             scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
             (pa, na), (pb, nb) = (preprocess(s, pc) for s in scans)
@@ -76,6 +82,12 @@ def main(argv=None):
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
                 err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
                 loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
+            if a.aligned:      # the same pair with no motion left: source moved by the truth
+                with torch.no_grad():
+                    zero = model((pa @ R[0].T + T[0])[None], (na @ R[0].T)[None], pb[None],
+                                 nb[None])
+                for Ti, lv in zip(zero.translations, zero.levels):
+                    still.setdefault(int(lv), []).append(float(Ti[0].norm()))
         line = np.asarray(line)
         r = {"pairs": len(loss_gt), "loss_at_truth": float(np.mean(loss_gt)),
              "loss_argmin_scale_mean": float(np.mean(SCALES[line.argmin(1)])),
@@ -84,7 +96,12 @@ def main(argv=None):
                              "forward_ratio_median": float(np.median(ratio[lv])),
                              "error_xyz_mean": np.mean(err[lv], 0).tolist(),
                              "error_xyz_std": np.std(err[lv], 0).tolist(),
-                             "loss": float(np.mean(loss_lvl[lv]))} for lv in sorted(ratio)}}
+                             "loss": float(np.mean(loss_lvl[lv])),
+                             **({"translation_norm_aligned": float(np.mean(still[lv]))}
+                                if still else {})} for lv in sorted(ratio)}}
+        r["true_translation_norm"] = float(np.mean([np.linalg.norm(
+            (np.linalg.inv(seq.poses[k + 1]) @ seq.poses[k])[:3, 3])
+            for k in range(0, len(seq) - 1, a.every)]))
         report[name] = r
         print(f"sequence {name}: {r['pairs']} pairs; loss at the true pose "
               f"{r['loss_at_truth']:.4f}, smallest along the true translation at scale "
@@ -92,7 +109,10 @@ def main(argv=None):
         for lv, v in r["levels"].items():
             e = ", ".join(f"{x:+.3f}" for x in v["error_xyz_mean"])
             print(f"  level {lv}: forward ratio {v['forward_ratio_mean']:.3f} (median "
-                  f"{v['forward_ratio_median']:.3f}), error xyz [{e}] m, loss {v['loss']:.4f}")
+                  f"{v['forward_ratio_median']:.3f}), error xyz [{e}] m, loss {v['loss']:.4f}"
+                  + (f"; aligned pair: |T| {v['translation_norm_aligned']:.3f} m (true motion"
+                     f" {r['true_translation_norm']:.3f} m unaligned, 0 aligned)"
+                     if "translation_norm_aligned" in v else ""))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(report, f, indent=1)

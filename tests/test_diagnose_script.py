@@ -30,13 +30,14 @@ def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
                      epochs=1, overrides=TINY)
     out = tmp_path / "report.json"
     diagnose([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--config",
-              str(run / "config.json"), "--seqs", "00", "--every", "2", "--json", str(out)])
+              str(run / "config.json"), "--seqs", "00", "--every", "2", "--aligned", "--json", str(out)])
     r = json.loads(out.read_text())["00"]
     assert r["pairs"] == 2                                  # pairs (0, 1) and (2, 3)
+    assert 0.9 < r["true_translation_norm"] < 1.1          # the simulator drives ~1 m a frame
     assert set(r["levels"]) == {"0", "1", "2", "3"}         # the with-refine head's levels
     for v in r["levels"].values():
         assert np.isfinite(v["forward_ratio_mean"]) and len(v["error_xyz_mean"]) == 3
-        assert v["loss"] > 0
+        assert v["loss"] > 0 and v["translation_norm_aligned"] >= 0
     # The report's curve is the loss itself: its value at scale 1 is the loss at the true
     # pose. Along the simulator's true translation it is a bowl around the truth (with two
     # pairs of a small scene its lowest grid point may sit a step or two off 1).
