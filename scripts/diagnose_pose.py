@@ -53,14 +53,14 @@ def main(argv=None):
         torch.set_num_threads(a.threads)
     mcfg, state = load_weights(a.weights)
     model = UnPWCSVDLO(mcfg)
-    model.load_state_dict({k: v.float() for k, v in state.items()})
+    model.load_state_dict(state)                     # load_weights gives float32
     model.eval()
     cfg_path = a.config or a.weights.replace(".pt", "_config.json")
     pc = TrainConfig.load(cfg_path).preprocess
     report = {}
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
-        ratio, err, loss_lvl, loss_gt, line, still = {}, {}, {}, [], [], {}
+        ratio, err, loss_lvl, loss_gt, line, still, moved = {}, {}, {}, [], [], {}, []
         for k in range(0, len(seq) - 1, a.every):
             scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
             (pa, na), (pb, nb) = (preprocess(s, pc) for s in scans)
@@ -71,6 +71,7 @@ def main(argv=None):
             rel = np.linalg.inv(seq.poses[k + 1]) @ seq.poses[k]   # frame k -> frame k+1
             R = torch.tensor(rel[:3, :3], dtype=torch.float32)[None]
             T = torch.tensor(rel[:3, 3], dtype=torch.float32)[None]
+            moved.append(float(np.linalg.norm(rel[:3, 3])))
 
             def loss(Ri, Ti):
                 return point_to_plane_residuals(Ri, Ti, qa[None], qb[None], qn[None]).mean().item()
@@ -98,10 +99,8 @@ def main(argv=None):
                              "error_xyz_std": np.std(err[lv], 0).tolist(),
                              "loss": float(np.mean(loss_lvl[lv])),
                              **({"translation_norm_aligned": float(np.mean(still[lv]))}
-                                if still else {})} for lv in sorted(ratio)}}
-        r["true_translation_norm"] = float(np.mean([np.linalg.norm(
-            (np.linalg.inv(seq.poses[k + 1]) @ seq.poses[k])[:3, 3])
-            for k in range(0, len(seq) - 1, a.every)]))
+                                if still else {})} for lv in sorted(ratio)},
+             "true_translation_norm": float(np.mean(moved))}
         report[name] = r
         print(f"sequence {name}: {r['pairs']} pairs; loss at the true pose "
               f"{r['loss_at_truth']:.4f}, smallest along the true translation at scale "

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.model.config import ModelConfig
+from unpwc_svdlo.train.pairs import check_frame_gaps
 
 __all__ = ["TrainConfig", "apply_overrides"]
 
@@ -32,7 +33,7 @@ class TrainConfig:
     in CPU memory; ``preprocess_on_device`` runs the preprocessing there (much faster on a
     GPU). ``val_batch_size`` None means ``batch_size``. ``frame_gaps``: the training pairs
     are (k, k+g) for every g in it; (1,) is the paper's consecutive frames, (1, 2) adds the
-    pairs two frames apart (twice the motion; docs/decisions.md 39).
+    pairs two frames apart (twice the motion; docs/decisions.md 40).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -62,15 +63,7 @@ class TrainConfig:
         if isinstance(self.preprocess, dict):
             self.preprocess = _preprocess_from_dict(self.preprocess)
         self.betas = tuple(float(b) for b in self.betas)
-        gaps = self.frame_gaps
-        if isinstance(gaps, int) or not all(
-                isinstance(g, int) and not isinstance(g, bool) for g in gaps):
-            raise ValueError(f"TrainConfig: frame_gaps must be a list of integers, got {gaps!r}")
-        self.frame_gaps = tuple(gaps)
-        if not self.frame_gaps or min(self.frame_gaps) < 1 or \
-                len(set(self.frame_gaps)) != len(self.frame_gaps):
-            raise ValueError(f"TrainConfig: frame_gaps must be distinct integers >= 1, got "
-                             f"{list(self.frame_gaps)}")
+        self.frame_gaps = check_frame_gaps(self.frame_gaps, "TrainConfig: frame_gaps")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:

@@ -89,6 +89,16 @@ class PreprocessedSequence:
         return self.points.shape[0]
 
 
+def check_frame_gaps(gaps, what: str) -> tuple[int, ...]:
+    """``gaps`` as a tuple of distinct integers >= 1, or ``ValueError`` naming ``what``."""
+    ok = not isinstance(gaps, (int, str)) and all(
+        isinstance(g, int) and not isinstance(g, bool) and g >= 1 for g in gaps)
+    if not ok or not gaps or len(set(gaps)) != len(gaps):
+        shown = list(gaps) if ok else gaps
+        raise ValueError(f"{what} must be distinct integers >= 1, got {shown!r}")
+    return tuple(gaps)
+
+
 class FramePairs(Dataset):
     """The pairs (k, k+g) of every sequence for every frame gap g in ``gaps``, in order:
     sequence by sequence, then gap by gap, k ascending. ``gaps=(1,)`` (the default, the
@@ -102,10 +112,7 @@ class FramePairs(Dataset):
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,)):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
-        gaps = tuple(gaps)
-        if not gaps or len(set(gaps)) != len(gaps) or not all(
-                isinstance(g, int) and not isinstance(g, bool) and g >= 1 for g in gaps):
-            raise ValueError(f"FramePairs: gaps must be distinct integers >= 1, got {gaps}")
+        gaps = check_frame_gaps(gaps, "FramePairs: gaps")
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
@@ -141,5 +148,5 @@ def collate_pairs(items: list[dict]) -> dict:
         [it["tgt_loss"] for it in items], [it["tgt_loss_normals"] for it in items])
     out["seq"] = torch.tensor([it["seq"] for it in items])
     out["frame"] = torch.tensor([it["frame"] for it in items])
-    out["gap"] = torch.tensor([it.get("gap", 1) for it in items])
+    out["gap"] = torch.tensor([it["gap"] for it in items])
     return out
