@@ -72,6 +72,9 @@ def test_bad_files_and_values(tmp_path):
     for gaps in ([], [0, 1], [1, 1], 2, [1.5], [True]):
         with pytest.raises(ValueError, match="frame_gaps"):
             TrainConfig(frame_gaps=gaps)
+    for kw in ({"reverse_prob": 2.0}, {"yaw_max_deg": -5.0}, {"reverse_prob": None}):
+        with pytest.raises(ValueError, match=f"TrainConfig: {next(iter(kw))} must be"):
+            TrainConfig(**kw)
 
 
 def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
@@ -79,6 +82,10 @@ def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
     del d["frame_gaps"]            # a run saved before the option existed
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").frame_gaps == (1,)
+    del d["reverse_prob"], d["yaw_max_deg"]          # nor the augmentation: off
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    old = TrainConfig.load(tmp_path / "old.json")
+    assert (old.reverse_prob, old.yaw_max_deg) == (0.0, 0.0)
     assert apply_overrides(TrainConfig(), {"frame_gaps": [1, 3]}).frame_gaps == (1, 3)
 
 

@@ -76,6 +76,99 @@ def test_frame_gaps_add_pairs_further_apart(prepped):
         FramePairs(prepped, gaps=(5,))
 
 
+def _rz(yaw: float) -> torch.Tensor:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
+
+
+def test_reversed_pairs_swap_source_and_target(prepped):
+    ds = FramePairs(prepped, reverse_prob=1.0)
+    item = ds[5]          # sequence 1, pair (1, 2), given as (2, 1)
+    assert (item["seq"], item["frame"], item["gap"], item["yaw"]) == (1, 2, -1, 0.0)
+    s = prepped[1]
+    assert torch.equal(item["src_points"], s.points[2]) and \
+        torch.equal(item["src_normals"], s.normals[2])
+    assert torch.equal(item["tgt_points"], s.points[1]) and \
+        torch.equal(item["tgt_normals"], s.normals[1])
+    assert torch.equal(item["src_loss"], s.loss_points[2])
+    assert torch.equal(item["tgt_loss"], s.loss_points[1])
+    assert torch.equal(item["tgt_loss_normals"], s.loss_normals[1])
+    assert collate_pairs([item, ds[0]])["gap"].tolist() == [-1, -1]
+    # off by default and at probability 0: the paper's pairs, item for item
+    plain, zero = FramePairs(prepped), FramePairs(prepped, reverse_prob=0.0, yaw_max_deg=0.0)
+    for i in range(len(plain)):
+        a, b = plain[i], zero[i]
+        assert all(torch.equal(a[k], b[k]) for k in ("src_points", "tgt_loss_normals"))
+        assert a["gap"] == 1 and a["yaw"] == 0.0
+
+
+def test_yaw_turns_both_clouds_of_a_pair_by_one_angle(prepped):
+    ds = FramePairs(prepped, yaw_max_deg=30.0, seed=3)
+    plain = FramePairs(prepped)
+    yaws = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        yaw = item["yaw"]
+        assert abs(yaw) <= np.radians(30.0) and yaw != 0.0
+        yaws.append(yaw)
+        rz = _rz(yaw)
+        for key in ("src_points", "src_normals", "tgt_points", "tgt_normals", "src_loss",
+                    "tgt_loss", "tgt_loss_normals"):
+            torch.testing.assert_close(item[key], ref[key] @ rz.T, atol=1e-5, rtol=0)
+            torch.testing.assert_close(item[key][:, 2], ref[key][:, 2])   # about z only
+    assert len(set(yaws)) == len(yaws)
+    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["yaw"],
+                               torch.tensor(yaws[:2], dtype=torch.float64))
+
+
+def test_turned_pairs_keep_the_true_motion_in_the_turned_frame(root):
+    """The pose that maps the turned source onto the turned target is Q T Q^-1, T the
+    simulator's true motion: checked through the points, every source point moved by it
+    lands where the same turn puts the truly moved point."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    ds = FramePairs([s], yaw_max_deg=90.0, seed=1)
+    item = ds[0]
+    q = _rz(item["yaw"]).double()
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    turned = torch.eye(4, dtype=torch.float64)
+    turned[:3, :3] = q @ motion[:3, :3] @ q.T
+    turned[:3, 3] = q @ motion[:3, 3]
+    src = s.points[0].double()
+    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ q.T
+    got = item["src_points"].double() @ turned[:3, :3].T + turned[:3, 3]
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+
+
+def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):
+    def draws(ds):
+        return [(ds[i]["gap"], ds[i]["yaw"]) for i in range(len(ds))]
+    a = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    b = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    first = draws(a)
+    assert first == draws(a) == draws(b)             # replayable, e.g. in a worker
+    assert draws(a)[::-1] == [(a[i]["gap"], a[i]["yaw"]) for i in reversed(range(len(a)))]
+    a.set_epoch(1)
+    assert draws(a) != first
+    a.set_epoch(0)
+    assert draws(a) == first
+    assert draws(FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=8)) != first
+    gaps = []
+    for epoch in range(30):
+        a.set_epoch(epoch)
+        gaps += [g for g, _ in draws(a)]
+    assert 0.35 < gaps.count(-1) / len(gaps) < 0.65   # 210 draws at p = 0.5
+
+
+def test_bad_augmentation_values_are_refused(prepped):
+    for kw, match in (({"reverse_prob": -0.1}, "reverse_prob"), ({"reverse_prob": 1.5},
+                      "reverse_prob"), ({"reverse_prob": "0.5"}, "reverse_prob"),
+                      ({"yaw_max_deg": -1.0}, "yaw_max_deg"), ({"yaw_max_deg": 181},
+                      "yaw_max_deg"), ({"yaw_max_deg": True}, "yaw_max_deg")):
+        with pytest.raises(ValueError, match=f"FramePairs: {match} must be a number"):
+            FramePairs(prepped, **kw)
+
+
 def test_collate_pads_loss_clouds_with_masks(prepped):
     ds = FramePairs(prepped)
     items = [ds[0], ds[6]]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.model.config import ModelConfig
-from unpwc_svdlo.train.pairs import check_frame_gaps
+from unpwc_svdlo.train.pairs import check_augmentation, check_frame_gaps
 
 __all__ = ["TrainConfig", "apply_overrides"]
 
@@ -33,7 +33,11 @@ class TrainConfig:
     in CPU memory; ``preprocess_on_device`` runs the preprocessing there (much faster on a
     GPU). ``val_batch_size`` None means ``batch_size``. ``frame_gaps``: the training pairs
     are (k, k+g) for every g in it; (1,) is the paper's consecutive frames, (1, 2) adds the
-    pairs two frames apart (twice the motion; docs/decisions.md 40).
+    pairs two frames apart (twice the motion; docs/decisions.md 40). ``reverse_prob`` and
+    ``yaw_max_deg`` (both 0, off, by default) turn on the label-free pair augmentation of
+    :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
+    probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees
+    (docs/decisions.md 41).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -56,6 +60,8 @@ class TrainConfig:
     cache_on_device: bool = False
     find_unused_parameters: bool = False  # DDP: set for heads that leave parameters unused
     frame_gaps: tuple[int, ...] = (1,)
+    reverse_prob: float = 0.0
+    yaw_max_deg: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -64,6 +70,7 @@ class TrainConfig:
             self.preprocess = _preprocess_from_dict(self.preprocess)
         self.betas = tuple(float(b) for b in self.betas)
         self.frame_gaps = check_frame_gaps(self.frame_gaps, "TrainConfig: frame_gaps")
+        check_augmentation(self.reverse_prob, self.yaw_max_deg, "TrainConfig")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:

@@ -11,6 +11,7 @@ clouds with masks.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Callable
 
@@ -104,25 +105,47 @@ class FramePairs(Dataset):
     sequence by sequence, then gap by gap, k ascending. ``gaps=(1,)`` (the default, the
     paper's consecutive frames) gives the pairs (k, k+1).
 
+    Optional label-free augmentation (docs/decisions.md 41), off by default: with
+    probability ``reverse_prob`` a pair is given backwards (source frame k+g, target frame
+    k, so the motion is the inverse), and ``yaw_max_deg`` > 0 turns both clouds of a pair
+    (points and normals, network and loss clouds) by one yaw angle drawn uniformly from
+    [-yaw_max_deg, yaw_max_deg] about the sensor's z axis. The draws are a function of
+    (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
+    replays exactly on resume and in every DataLoader worker.
+
     Item ``i`` is a dict: ``src_points``, ``src_normals``, ``tgt_points``, ``tgt_normals``
     (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
-    (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (k) and ``gap`` (g).
+    (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (the source's index),
+    ``gap`` (target index minus source index: g, or -g for a reversed pair) and ``yaw``
+    (radians, 0.0 without augmentation).
     """
 
-    def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,)):
+    def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
+                 reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
         gaps = check_frame_gaps(gaps, "FramePairs: gaps")
+        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs")
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
                                  f"loss clouds")
         self.sequences, self.gaps = sequences, gaps
+        self.reverse_prob, self.yaw_max_deg = float(reverse_prob), float(yaw_max_deg)
+        self.seed, self.epoch = int(seed), 0
         self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
                       for k in range(len(s) - g)]
         if not self.index:
             raise ValueError(f"FramePairs: no sequence is longer than the smallest frame gap "
                              f"{min(gaps)}, so there are no pairs")
+
+    @property
+    def augments(self) -> bool:
+        return self.reverse_prob > 0 or self.yaw_max_deg > 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose augmentation draws :meth:`__getitem__` makes."""
+        self.epoch = int(epoch)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -130,17 +153,45 @@ class FramePairs(Dataset):
     def __getitem__(self, i: int) -> dict:
         j, k, g = self.index[i]
         s = self.sequences[j]
-        return {"src_points": s.points[k], "src_normals": s.normals[k],
-                "tgt_points": s.points[k + g], "tgt_normals": s.normals[k + g],
-                "src_loss": s.loss_points[k], "tgt_loss": s.loss_points[k + g],
-                "tgt_loss_normals": s.loss_normals[k + g], "seq": j, "frame": k, "gap": g}
+        a, b, yaw = k, k + g, 0.0
+        if self.augments:
+            rng = np.random.default_rng([self.seed, self.epoch, i])
+            reverse, u = rng.random() < self.reverse_prob, rng.uniform(-1.0, 1.0)
+            if reverse:
+                a, b, g = b, a, -g
+            yaw = math.radians(self.yaw_max_deg) * u if self.yaw_max_deg > 0 else 0.0
+        item = {"src_points": s.points[a], "src_normals": s.normals[a],
+                "tgt_points": s.points[b], "tgt_normals": s.normals[b],
+                "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
+                "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
+                "yaw": yaw}
+        if yaw != 0.0:
+            c, sn = math.cos(yaw), math.sin(yaw)
+            for key in _CLOUD_KEYS:
+                v = item[key]
+                rz = torch.tensor([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]],
+                                  dtype=v.dtype, device=v.device)
+                item[key] = v @ rz.T
+        return item
+
+
+_CLOUD_KEYS = ("src_points", "src_normals", "tgt_points", "tgt_normals", "src_loss",
+               "tgt_loss", "tgt_loss_normals")
+
+
+def check_augmentation(reverse_prob, yaw_max_deg, what: str) -> None:
+    """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1 and
+    0 <= yaw_max_deg <= 180."""
+    for name, v, hi in (("reverse_prob", reverse_prob, 1.0), ("yaw_max_deg", yaw_max_deg, 180.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= hi:
+            raise ValueError(f"{what}: {name} must be a number in [0, {hi:g}], got {v!r}")
 
 
 def collate_pairs(items: list[dict]) -> dict:
     """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
     :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
     (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
-    ``seq``, ``frame`` and ``gap`` as (B,) int64."""
+    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw`` (B,) float64."""
     out = {key: torch.stack([it[key] for it in items])
            for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
     out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
@@ -149,4 +200,5 @@ def collate_pairs(items: list[dict]) -> dict:
     out["seq"] = torch.tensor([it["seq"] for it in items])
     out["frame"] = torch.tensor([it["frame"] for it in items])
     out["gap"] = torch.tensor([it["gap"] for it in items])
+    out["yaw"] = torch.tensor([float(it.get("yaw", 0.0)) for it in items], dtype=torch.float64)
     return out

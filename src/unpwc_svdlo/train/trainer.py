@@ -154,6 +154,8 @@ class Trainer:
     # the loop -------------------------------------------------------------------------
     def _batches(self) -> list[list[int]]:
         self.sampler.set_epoch(self.epoch)
+        if hasattr(self.pairs, "set_epoch"):   # the epoch's augmentation draws
+            self.pairs.set_epoch(self.epoch)
         batches = list(BatchSampler(self.sampler, self.local_batch, drop_last=True))
         if self.cfg.max_steps_per_epoch is not None:
             batches = batches[:self.cfg.max_steps_per_epoch]
