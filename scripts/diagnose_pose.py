@@ -15,7 +15,12 @@ prints, averaged over the pairs:
 - with ``--aligned``, each level's translation (its norm, metres) when the source cloud is
   first moved by the true motion, so that the pair shows no motion at all: a level that
   measures the motion answers about 0, one that has learned a constant answers what it
-  answers on every pair.
+  answers on every pair;
+- with ``--iterate N``, level 0's forward ratio after running the network N times, each pass
+  on the source moved by the pose composed so far (R = R_n ... R_1, the translations
+  composed alike): a model that measures a fixed fraction of whatever motion is left
+  converges toward 1, one with a learned constant converges to where the constant and the
+  correction balance.
 """
 
 from __future__ import annotations
@@ -48,7 +53,11 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     p.add_argument("--aligned", action="store_true",
                    help="also run every pair with the source moved by the true motion")
+    p.add_argument("--iterate", type=int, default=1,
+                   help="passes of the network, each on the source moved by the poses so far")
     a = p.parse_args(argv)
+    if a.iterate < 1:
+        p.error(f"--iterate must be >= 1, got {a.iterate}")
     if a.threads:
         torch.set_num_threads(a.threads)
     mcfg, state = load_weights(a.weights)
@@ -61,6 +70,7 @@ def main(argv=None):
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
         ratio, err, loss_lvl, loss_gt, line, still, moved = {}, {}, {}, [], [], {}, []
+        passes = [[] for _ in range(a.iterate)]
         for k in range(0, len(seq) - 1, a.every):
             scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
             (pa, na), (pb, nb) = (preprocess(s, pc) for s in scans)
@@ -83,6 +93,14 @@ def main(argv=None):
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
                 err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
                 loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
+            Rc, Tc = out.rotations[0][0], out.translations[0][0]   # level 0 (finest first)
+            passes[0].append(float(Tc[0] / T[0, 0]))
+            for n in range(1, a.iterate):   # again, on the source moved by the pose so far
+                with torch.no_grad():
+                    again = model((pa @ Rc.T + Tc)[None], (na @ Rc.T)[None], pb[None], nb[None])
+                dR, dT = again.rotations[0][0], again.translations[0][0]
+                Rc, Tc = dR @ Rc, dR @ Tc + dT
+                passes[n].append(float(Tc[0] / T[0, 0]))
             if a.aligned:      # the same pair with no motion left: source moved by the truth
                 with torch.no_grad():
                     zero = model((pa @ R[0].T + T[0])[None], (na @ R[0].T)[None], pb[None],
@@ -101,6 +119,8 @@ def main(argv=None):
                              **({"translation_norm_aligned": float(np.mean(still[lv]))}
                                 if still else {})} for lv in sorted(ratio)},
              "true_translation_norm": float(np.mean(moved))}
+        if a.iterate > 1:
+            r["level0_forward_ratio_by_pass"] = [float(np.mean(v)) for v in passes]
         report[name] = r
         print(f"sequence {name}: {r['pairs']} pairs; loss at the true pose "
               f"{r['loss_at_truth']:.4f}, smallest along the true translation at scale "
@@ -112,6 +132,9 @@ def main(argv=None):
                   + (f"; aligned pair: |T| {v['translation_norm_aligned']:.3f} m (true motion"
                      f" {r['true_translation_norm']:.3f} m unaligned, 0 aligned)"
                      if "translation_norm_aligned" in v else ""))
+        if a.iterate > 1:
+            print("  level 0 forward ratio by pass: " + ", ".join(
+                f"{v:.3f}" for v in r["level0_forward_ratio_by_pass"]))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(report, f, indent=1)

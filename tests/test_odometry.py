@@ -314,6 +314,90 @@ def test_constructor_options_checked():
         Odometry({"head": "mlp"}, model=tiny_model(), device="cpu")
     with pytest.warns(UserWarning, match="randomly initialised"):
         Odometry(TINY, preprocess=PRE, device="cpu")
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="passes must be a positive int"):
+            make_odo(passes=bad)
+
+
+# -- several network passes a pair -----------------------------------------------------------
+
+class FixedPoseStandIn(torch.nn.Module):
+    """Answers the same (R, T) for every pair and records the sources it was given."""
+
+    def __init__(self, R, T, nan_after=None):
+        super().__init__()
+        self.R, self.T, self.sources, self.nan_after = R, T, [], nan_after
+
+    def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
+        self.sources.append((src_pts.clone(), src_nrm.clone()))
+        b = src_pts.shape[0]
+        R, T = self.R.expand(b, 3, 3).clone(), self.T.expand(b, 3).clone()
+        if self.nan_after is not None and len(self.sources) > self.nan_after:
+            T = T * float("nan")
+        return types.SimpleNamespace(R=R, T=T, eigvals=None)
+
+
+class FractionStandIn(torch.nn.Module):
+    """Measures the fraction ``f`` of the translation between the clouds' centroids: a
+    network that sees the motion left but falls short of it by the same share each time."""
+
+    def __init__(self, f):
+        super().__init__()
+        self.f = f
+
+    def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
+        d = tgt_pts.double().mean(1) - src_pts.double().mean(1)
+        eye = torch.eye(3).expand(src_pts.shape[0], 3, 3)
+        return types.SimpleNamespace(R=eye, T=(self.f * d).float(), eigvals=None)
+
+
+def test_passes_compose_each_pose_onto_the_ones_before(street):
+    scans = street[0][:2]
+    R0 = torch.from_numpy(rigid(4.0, [0.0, 0.0, 0.0])[:3, :3]).float()
+    T0 = torch.tensor([-0.5, 0.1, 0.02])
+    stand_in = FixedPoseStandIn(R0, T0)
+    traj = make_odo(model=stand_in, passes=3).run(scans, progress=False)
+    R, T = R0.double(), T0.double()
+    for _ in range(2):
+        R, T = R0.double() @ R, R0.double() @ T + T0.double()
+    want = np.eye(4)
+    want[:3, :3], want[:3, 3] = R.numpy(), T.numpy()
+    np.testing.assert_allclose(traj.poses[1], np.linalg.inv(want), atol=1e-5)
+    # pass n saw the source moved by passes 1..n-1, normals turned with it
+    (s1, n1), (s2, n2), (s3, _) = stand_in.sources
+    torch.testing.assert_close(s2, s1 @ R0.T + T0, atol=1e-5, rtol=0)
+    torch.testing.assert_close(n2, n1 @ R0.T, atol=1e-6, rtol=0)
+    torch.testing.assert_close(s3, s1 @ (R0 @ R0).T + (R0 @ T0 + T0), atol=1e-5, rtol=0)
+    # one pass is the network alone, as before the option
+    one = make_odo(model=FixedPoseStandIn(R0, T0)).run(scans, progress=False)
+    inv0 = np.eye(4)
+    inv0[:3, :3], inv0[:3, 3] = R0.numpy(), T0.numpy()
+    np.testing.assert_allclose(one.poses[1], np.linalg.inv(inv0), atol=1e-6)
+
+
+@pytest.mark.parametrize("passes", [1, 2, 4])
+def test_passes_close_in_on_a_share_of_the_motion_left(street, passes):
+    """Closed form: a network measuring the share f of what is left reaches
+    1 - (1 - f)^n of the motion after n passes."""
+    scans = street[0][:2]
+    f = 0.6
+    traj = make_odo(model=FractionStandIn(f), passes=passes).run(scans, progress=False)
+    a, b = (preprocess(s, PRE)[0].double() for s in scans)
+    d = (b.mean(0) - a.mean(0)).numpy()
+    T = -traj.poses[1][:3, 3]               # the pose is the inverse of the motion (R = I)
+    np.testing.assert_allclose(T, (1 - (1 - f) ** passes) * d, atol=1e-5)
+
+
+def test_a_pass_that_is_not_finite_skips_the_frame(street):
+    scans = street[0][:3]
+    stand_in = FixedPoseStandIn(torch.eye(3), torch.tensor([-0.5, 0.0, 0.0]), nan_after=2)
+    with pytest.warns(UserWarning, match="skipped"):
+        traj = make_odo(model=stand_in, passes=2).run(scans, progress=False)
+    assert traj.skipped_frames == [2] and "not finite" in traj.reasons[2]
+    # the first pass of pair (1, 2) was not finite; its second pass ran on a finite cloud
+    assert len(stand_in.sources) == 4 and all(torch.isfinite(s).all() for s, _ in
+                                              stand_in.sources)
+    assert np.isfinite(traj.poses).all()
 
 
 # -- devices ---------------------------------------------------------------------------------

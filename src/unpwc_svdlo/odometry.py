@@ -68,6 +68,13 @@ class _Frame:
             kind, tensor, prep, event, seconds, error
 
 
+def _finite_or_identity(R: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, 3), (B, 3) poses with every row that is not finite replaced by the identity."""
+    ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    return torch.where(ok[:, None, None], R, eye), torch.where(ok[:, None], T, torch.zeros_like(T))
+
+
 def _as_tensor(scan) -> tuple[torch.Tensor, object]:
     """A scan -> ((N, C) tensor, how to return poses: "numpy" or a torch.device). Wrong
     types, dtypes and shapes raise whatever the bad-frame policy."""
@@ -126,13 +133,19 @@ class Odometry:
         batch_size: frame pairs ``run`` sends through the network at once (default 16 on
             CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
             hybrid mode always goes frame by frame.
+        passes: network passes a pair (default 1, the paper's single pass). Pass n runs on
+            the source moved by the pose of passes 1..n-1 and its pose is composed onto
+            theirs. Only for a network that measures the motion left (trained with
+            ``reverse_prob``, docs/decisions.md 42): one with a learned constant speed
+            adds it again on every pass.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
                  refine: str | None = None, preprocess: PreprocessConfig | None = None,
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
-                 model: torch.nn.Module | None = None, batch_size: int | None = None):
+                 model: torch.nn.Module | None = None, batch_size: int | None = None,
+                 passes: int = 1):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -174,6 +187,9 @@ class Odometry:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"Odometry: batch_size must be a positive int, got {batch_size!r}")
         self.batch_size = batch_size
+        if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+            raise ValueError(f"Odometry: passes must be a positive int, got {passes!r}")
+        self.passes = passes
         self.reset()
 
     @classmethod
@@ -300,13 +316,17 @@ class Odometry:
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
         out = self.model(sp, sn, tp, tn)
         R, T = out.R.double(), out.T.double()
+        for _ in range(1, self.passes):   # again, on the source moved by the pose so far
+            Rm, Tm = _finite_or_identity(R, T)   # a bad row stays bad (composed below)
+            out = self.model((sp.double() @ Rm.transpose(1, 2) + Tm[:, None]).float(),
+                             (sn.double() @ Rm.transpose(1, 2)).float(), tp, tn)
+            dR, dT = out.R.double(), out.T.double()
+            R, T = dR @ R, (dR @ T[..., None])[..., 0] + dT
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
-        eig = getattr(out, "eigvals", None)
+        eig = getattr(out, "eigvals", None)   # the last pass's system
         if eig is None:   # heads without a point-to-plane system: the same geometry's
             # (rows with a non-finite pose are reported bad below; solve them at identity)
-            Rs = torch.where(ok_pose[:, None, None], R, torch.eye(3, dtype=R.dtype,
-                                                                  device=R.device))
-            Ts = torch.where(ok_pose[:, None], T, torch.zeros_like(T))
+            Rs, Ts = _finite_or_identity(R, T)
             moved = (sp.double() @ Rs.transpose(1, 2) + Ts[:, None]).float()
             _, nn = ops.knn(moved, tp, 1)
             pick = lambda t: torch.gather(t, 1, nn.expand(-1, -1, 3))   # noqa: E731
