@@ -39,6 +39,7 @@ def main(argv=None):
     from unpwc_svdlo.data.preprocess import preprocess
     from unpwc_svdlo.loading import load_weights
     from unpwc_svdlo.model import UnPWCSVDLO
+    from unpwc_svdlo.model.passes import iterate_passes
     from unpwc_svdlo.train.config import TrainConfig
     from unpwc_svdlo.train.loss import loss_normals, point_to_plane_residuals
 
@@ -93,14 +94,10 @@ def main(argv=None):
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
                 err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
                 loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
-            Rc, Tc = out.rotations[0][0], out.translations[0][0]   # level 0 (finest first)
-            passes[0].append(float(Tc[0] / T[0, 0]))
-            for n in range(1, a.iterate):   # again, on the source moved by the pose so far
-                with torch.no_grad():
-                    again = model((pa @ Rc.T + Tc)[None], (na @ Rc.T)[None], pb[None], nb[None])
-                dR, dT = again.rotations[0][0], again.translations[0][0]
-                Rc, Tc = dR @ Rc, dR @ Tc + dT
-                passes[n].append(float(Tc[0] / T[0, 0]))
+            with torch.no_grad():       # level 0 after each pass (the first is `out`'s)
+                for n, (_, Tc, _) in enumerate(iterate_passes(model, pa[None], na[None],
+                                                              pb[None], nb[None], a.iterate)):
+                    passes[n].append(float(Tc[0, 0] / T[0, 0]))
             if a.aligned:      # the same pair with no motion left: source moved by the truth
                 with torch.no_grad():
                     zero = model((pa @ R[0].T + T[0])[None], (na @ R[0].T)[None], pb[None],

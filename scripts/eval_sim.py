@@ -1,7 +1,7 @@
 """Score trained checkpoints on the simulated test sequences and export shippable weights.
 
     python scripts/eval_sim.py ROOT --runs runs/default runs/mlp ... --out DIR
-        [--seqs 07,08,09,10] [--device cuda] [--export runs/default:default.pt]
+        [--seqs 07,08,09,10] [--device cuda] [--export runs/default:default.pt] [--passes N]
 
 For each run folder: its ``best.pt`` (else ``last.pt``) over every test sequence (batches of
 10 pairs), the KITTI metric per sequence, the poses (KITTI format, lidar frame) in
@@ -51,6 +51,8 @@ def main(argv=None):
     p.add_argument("--seqs", default="07,08,09,10")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--export", nargs="*", default=[])
+    p.add_argument("--passes", type=int, default=1, help="network passes a pair (Odometry's "
+                   "passes; metrics keys get a /passesN suffix when N > 1)")
     a = p.parse_args(argv)
     dev = torch.device(a.device)
     metrics_path = a.out / "metrics.json"
@@ -72,15 +74,17 @@ def main(argv=None):
                                                   with_loss=False, device=dev)
             pre = cache[key]
             t0 = time.perf_counter()
-            est = estimate_trajectory(model, pre, 10, dev)
+            est = estimate_trajectory(model, pre, 10, dev, passes=a.passes)
             secs = time.perf_counter() - t0
             gt = np.linalg.inv(pre.poses[0]) @ pre.poses
             m = kitti_metrics(gt, est) if np.all(np.isfinite(est)) else \
                 {"t_rel": float("nan"), "r_rel": float("nan"), "error": "non-finite poses"}
             m["network_pairs_per_s"] = (len(pre) - 1) / secs
-            metrics[f"{run.name}/{seq}"] = m
+            m["passes"] = a.passes
+            metrics[f"{run.name}/{seq}" + (f"/passes{a.passes}" if a.passes > 1 else "")] = m
             (a.out / run.name).mkdir(exist_ok=True)
-            write_kitti_poses(a.out / run.name / f"{seq}.txt", est)
+            suffix = f"_passes{a.passes}" if a.passes > 1 else ""
+            write_kitti_poses(a.out / run.name / f"{seq}{suffix}.txt", est)
             print(run.name, seq, {k: round(v, 4) for k, v in m.items()
                                   if isinstance(v, float)}, flush=True)
         metrics_path.write_text(json.dumps(metrics, indent=1))

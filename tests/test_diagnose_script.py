@@ -30,8 +30,11 @@ def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
                      epochs=1, overrides=TINY)
     out = tmp_path / "report.json"
     diagnose([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--config",
-              str(run / "config.json"), "--seqs", "00", "--every", "2", "--aligned", "--json", str(out)])
+              str(run / "config.json"), "--seqs", "00", "--every", "2", "--aligned", "--iterate", "2", "--json", str(out)])
     r = json.loads(out.read_text())["00"]
+    by_pass = r["level0_forward_ratio_by_pass"]             # the first pass is level 0's answer
+    assert len(by_pass) == 2 and np.isfinite(by_pass).all()
+    assert by_pass[0] == pytest.approx(r["levels"]["0"]["forward_ratio_mean"], rel=1e-5)
     assert r["pairs"] == 2                                  # pairs (0, 1) and (2, 3)
     assert 0.9 < r["true_translation_norm"] < 1.1          # the simulator drives ~1 m a frame
     assert set(r["levels"]) == {"0", "1", "2", "3"}         # the with-refine head's levels

@@ -22,6 +22,7 @@ from unpwc_svdlo.geometry import to_matrix
 from unpwc_svdlo.loading import load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
+from unpwc_svdlo.model.passes import finite_or_identity, network_passes
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
@@ -66,13 +67,6 @@ class _Frame:
                  error=None):
         self.kind, self.tensor, self.prep, self.event, self.seconds, self.error = \
             kind, tensor, prep, event, seconds, error
-
-
-def _finite_or_identity(R: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, 3, 3), (B, 3) poses with every row that is not finite replaced by the identity."""
-    ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    return torch.where(ok[:, None, None], R, eye), torch.where(ok[:, None], T, torch.zeros_like(T))
 
 
 def _as_tensor(scan) -> tuple[torch.Tensor, object]:
@@ -314,19 +308,12 @@ class Odometry:
         ``(None, nan, reason)`` where the network's output is not finite."""
         sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
-        out = self.model(sp, sn, tp, tn)
-        R, T = out.R.double(), out.T.double()
-        for _ in range(1, self.passes):   # again, on the source moved by the pose so far
-            Rm, Tm = _finite_or_identity(R, T)   # a bad row stays bad (composed below)
-            out = self.model((sp.double() @ Rm.transpose(1, 2) + Tm[:, None]).float(),
-                             (sn.double() @ Rm.transpose(1, 2)).float(), tp, tn)
-            dR, dT = out.R.double(), out.T.double()
-            R, T = dR @ R, (dR @ T[..., None])[..., 0] + dT
+        R, T, out = network_passes(self.model, sp, sn, tp, tn, self.passes)
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)   # the last pass's system
         if eig is None:   # heads without a point-to-plane system: the same geometry's
             # (rows with a non-finite pose are reported bad below; solve them at identity)
-            Rs, Ts = _finite_or_identity(R, T)
+            Rs, Ts = finite_or_identity(R, T)
             moved = (sp.double() @ Rs.transpose(1, 2) + Ts[:, None]).float()
             _, nn = ops.knn(moved, tp, 1)
             pick = lambda t: torch.gather(t, 1, nn.expand(-1, -1, 3))   # noqa: E731

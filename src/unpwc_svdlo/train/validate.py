@@ -10,6 +10,7 @@ import torch
 
 from unpwc_svdlo.eval import kitti_metrics
 from unpwc_svdlo.geometry import accumulate, to_matrix
+from unpwc_svdlo.model.passes import network_passes
 from unpwc_svdlo.train.pairs import PreprocessedSequence
 
 __all__ = ["estimate_trajectory", "validate"]
@@ -17,9 +18,11 @@ __all__ = ["estimate_trajectory", "validate"]
 
 @torch.no_grad()
 def estimate_trajectory(model: torch.nn.Module, seq: PreprocessedSequence, batch_size: int,
-                        device: torch.device, amp: bool = False) -> np.ndarray:
+                        device: torch.device, amp: bool = False, passes: int = 1
+                        ) -> np.ndarray:
     """(K, 4, 4) float64 sensor poses in the frame of frame 0 from the network's level-0
-    motions of the K - 1 pairs, run ``batch_size`` pairs at a time."""
+    motions of the K - 1 pairs, run ``batch_size`` pairs at a time (``passes`` network
+    passes a pair: :func:`unpwc_svdlo.model.passes.network_passes`)."""
     k = len(seq)
     motions = []
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" \
@@ -30,8 +33,8 @@ def estimate_trajectory(model: torch.nn.Module, seq: PreprocessedSequence, batch
                 (seq.points[a:b], seq.normals[a:b], seq.points[a + 1:b + 1],
                  seq.normals[a + 1:b + 1])]
         with autocast:
-            out = model(*args)
-        motions.append(to_matrix(out.R.float(), out.T.float()).cpu())
+            R, T, _ = network_passes(model, *args, passes=passes)
+        motions.append(to_matrix(R.float(), T.float()).cpu())
     return accumulate(torch.cat(motions)).numpy()
 
 

@@ -1,0 +1,82 @@
+"""Several network passes a pair (unpwc_svdlo.model.passes) on the real network."""
+
+import numpy as np
+import pytest
+import torch
+
+from unpwc_svdlo.data.preprocess import PreprocessConfig
+from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+from unpwc_svdlo.model.passes import finite_or_identity, iterate_passes, network_passes
+from unpwc_svdlo.train.pairs import PreprocessedSequence
+from unpwc_svdlo.train.validate import estimate_trajectory
+
+TINY = ModelConfig(num_points=(256, 64, 32, 16), width=0.125, conv_k=8, cost_k=8,
+                   predictor_k=8, context_points=8)
+
+
+class _Seq:
+    def __init__(self, scans, poses):
+        self.scans, self.poses = scans, poses
+
+    def __len__(self):
+        return len(self.scans)
+
+    def __getitem__(self, i):
+        return self.scans[i]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    model = UnPWCSVDLO(TINY).eval()
+    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=2))
+    seq = PreprocessedSequence("s", _Seq(scans, poses), PreprocessConfig(num_points=256),
+                               with_loss=False)
+    return model, seq
+
+
+@torch.no_grad()
+def test_passes_equal_the_network_called_by_hand(setup):
+    model, seq = setup
+    args = (seq.points[:2], seq.normals[:2], seq.points[1:3], seq.normals[1:3])
+    out = model(*args)
+    R1, T1, last = network_passes(model, *args, passes=1)
+    assert torch.equal(R1, out.R.double()) and torch.equal(T1, out.T.double())
+    assert torch.equal(last.T, out.T)
+    # pass 2 by hand: the source moved by pass 1, its answer composed onto pass 1's
+    again = model((seq.points[:2].double() @ R1.transpose(1, 2) + T1[:, None]).float(),
+                  (seq.normals[:2].double() @ R1.transpose(1, 2)).float(), *args[2:])
+    R2, T2, _ = network_passes(model, *args, passes=2)
+    torch.testing.assert_close(R2, again.R.double() @ R1)
+    torch.testing.assert_close(T2, (again.R.double() @ T1[..., None])[..., 0] + again.T.double())
+    steps = list(iterate_passes(model, *args, passes=3))
+    assert len(steps) == 3
+    torch.testing.assert_close(steps[1][0], R2)
+    torch.testing.assert_close(steps[1][1], T2)
+
+
+@torch.no_grad()
+def test_estimate_trajectory_chains_the_composed_poses(setup):
+    model, seq = setup
+    one = estimate_trajectory(model, seq, 2, torch.device("cpu"))
+    assert np.array_equal(one, estimate_trajectory(model, seq, 2, torch.device("cpu"), passes=1))
+    two = estimate_trajectory(model, seq, 2, torch.device("cpu"), passes=2)
+    want = [np.eye(4)]
+    for k in range(len(seq) - 1):
+        R, T, _ = network_passes(model, seq.points[k:k + 1], seq.normals[k:k + 1],
+                                 seq.points[k + 1:k + 2], seq.normals[k + 1:k + 2], passes=2)
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = R[0].float().double().numpy(), T[0].float().double().numpy()
+        want.append(want[-1] @ np.linalg.inv(m))
+    np.testing.assert_allclose(two, np.stack(want), atol=1e-4)
+    assert not np.allclose(one, two, atol=1e-6)      # the second pass did change something
+
+
+def test_bad_passes_and_non_finite_rows():
+    with pytest.raises(ValueError, match="passes must be a positive int"):
+        next(iterate_passes(None, None, None, None, None, 0))
+    R = torch.eye(3, dtype=torch.float64).repeat(2, 1, 1)
+    T = torch.tensor([[1.0, 2.0, 3.0], [float("nan"), 0.0, 0.0]], dtype=torch.float64)
+    Rs, Ts = finite_or_identity(R, T)
+    assert torch.equal(Rs, R) and Ts[0].tolist() == [1.0, 2.0, 3.0] and Ts[1].tolist() == [0, 0, 0]
