@@ -168,11 +168,10 @@ def test_run_on_a_folder_of_scans_without_ground_truth(weights, root, tmp_path, 
         shutil.copy(f, scans / f.name)
     monkeypatch.setattr(odometry, "WEIGHTS_DIR", weights)
     r = invoke("run", "--scans", scans, "--out", tmp_path / "out", "--device", "cpu",
-               "--batch-size", 2, "--passes", 2)
+               "--batch-size", 2)
     assert r.exit_code == 0, r.output
     assert "no ground truth" in r.output
-    cfg = json.loads((tmp_path / "out" / "drive_config.json").read_text())
-    assert (cfg["batch_size"], cfg["passes"]) == (2, 2)
+    assert json.loads((tmp_path / "out" / "drive_config.json").read_text())["batch_size"] == 2
     assert read_kitti_poses(tmp_path / "out" / "drive.txt").shape == (3, 4, 4)
     assert not (tmp_path / "out" / "drive_metrics.json").exists()
     assert (tmp_path / "out" / "drive.png").is_file()
@@ -201,8 +200,6 @@ def test_run_reports_bad_input(weights, root, tmp_path):
     assert r.exit_code == 2 and "device must be auto, cpu, cuda" in r.output
     r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--refine", "icp")
     assert r.exit_code == 2 and "refine must be p2pl" in r.output
-    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--passes", 0)
-    assert r.exit_code == 2 and "--passes" in r.output
     if not torch.cuda.is_available():
         failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",
                       ckpt, "--device", "cuda"), "CUDA")

@@ -33,9 +33,6 @@ REFINE = typer.Option(None, callback=check_refine,
 PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
 BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
                      "1 on the CPU).")
-PASSES = typer.Option(1, min=1, help="Network passes a frame pair, each on the source moved by "
-                      "the pose so far (1: the paper's single pass; more only for weights "
-                      "trained with reverse_prob, docs/odometry.md).")
 BENCHES = ("kernels", "model", "odometry")
 
 
@@ -87,7 +84,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
          lite: bool = typer.Option(False, help="Use the shipped 'lite' weights (for CPUs)."),
          weights: Optional[Path] = typer.Option(None, help="Your own checkpoint instead."),
          refine: Optional[str] = REFINE, device: str = DEVICE,
-         batch_size: Optional[int] = BATCH, passes: int = PASSES, progress: bool = PROGRESS):
+         batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
     """The main job on the built-in data: simulate a short drive, run the odometry on it,
     score it against the simulator's ground truth."""
     import numpy as np
@@ -97,8 +94,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
     from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM
 
     with reported("demo"):
-        odo, used = make_odometry(weights, lite, None, device, refine, "demo", batch_size,
-                                  passes)
+        odo, used = make_odometry(weights, lite, None, device, refine, "demo", batch_size)
         sim = SimConfig(frames=frames, seed=seed)
         scans, gt, stamps = simulate_sequence(sim)
         typer.echo(f"simulated {frames} frames (seed {seed}, {len(scans[0])} points in frame 0)")
@@ -137,14 +133,13 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         config: Optional[Path] = typer.Option(None, help="Training config JSON whose model "
                                               "and preprocess sections to use."),
         refine: Optional[str] = REFINE, device: str = DEVICE,
-        batch_size: Optional[int] = BATCH, passes: int = PASSES, progress: bool = PROGRESS):
+        batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
     """Lidar odometry on a KITTI sequence or a folder of scans."""
     from unpwc_svdlo.cli_run import make_odometry, odometry_config, open_input, run_odometry
 
     with reported("run"):
         sequence = open_input(data, seq, scans, poses)
-        odo, used = make_odometry(weights, lite, config, device, refine, "run", batch_size,
-                                  passes)
+        odo, used = make_odometry(weights, lite, config, device, refine, "run", batch_size)
         traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
         name = sequence.name
         cfg = odometry_config(odo, command="run", weights=used,

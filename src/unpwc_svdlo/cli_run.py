@@ -126,8 +126,7 @@ def load_train_config(path: Path | None):
 
 
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
-                  refine: str | None, command: str, batch_size: int | None = None,
-                  passes: int = 1):
+                  refine: str | None, command: str, batch_size: int | None = None):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
     shipped weights: ``lite`` with ``--lite``, otherwise what
     :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``)."""
@@ -136,7 +135,7 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
     from unpwc_svdlo import odometry
 
     cfg = load_train_config(config)
-    kw = dict(device=device, refine=refine, passes=passes)
+    kw = dict(device=device, refine=refine)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if cfg is not None:
@@ -172,7 +171,7 @@ def odometry_config(odo, **extra) -> dict:
          "model": odo.config.to_dict(),
          "preprocess": dataclasses.asdict(odo.preprocess_config), "refine": odo.refine,
          "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold,
-         "batch_size": getattr(odo, "batch_size", 1), "passes": getattr(odo, "passes", 1)}
+         "batch_size": getattr(odo, "batch_size", 1)}
     if odo.local_map is not None:
         d["refine_config"] = dataclasses.asdict(odo.local_map.cfg)
     d.update({k: str(v) if isinstance(v, Path) else v for k, v in extra.items()})

@@ -22,7 +22,7 @@ from unpwc_svdlo.geometry import to_matrix
 from unpwc_svdlo.loading import load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
-from unpwc_svdlo.model.passes import finite_or_identity, network_passes
+from unpwc_svdlo.model.passes import finite_or_identity
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
@@ -127,19 +127,13 @@ class Odometry:
         batch_size: frame pairs ``run`` sends through the network at once (default 16 on
             CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
             hybrid mode always goes frame by frame.
-        passes: network passes a pair (default 1, the paper's single pass). Pass n runs on
-            the source moved by the pose of passes 1..n-1 and its pose is composed onto
-            theirs. Only for a network that measures the motion left (trained with
-            ``reverse_prob``, docs/decisions.md 42): one with a learned constant speed
-            adds it again on every pass.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
                  refine: str | None = None, preprocess: PreprocessConfig | None = None,
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
-                 model: torch.nn.Module | None = None, batch_size: int | None = None,
-                 passes: int = 1):
+                 model: torch.nn.Module | None = None, batch_size: int | None = None):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -181,9 +175,6 @@ class Odometry:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"Odometry: batch_size must be a positive int, got {batch_size!r}")
         self.batch_size = batch_size
-        if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
-            raise ValueError(f"Odometry: passes must be a positive int, got {passes!r}")
-        self.passes = passes
         self.reset()
 
     @classmethod
@@ -308,9 +299,10 @@ class Odometry:
         ``(None, nan, reason)`` where the network's output is not finite."""
         sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
-        R, T, out = network_passes(self.model, sp, sn, tp, tn, self.passes)
+        out = self.model(sp, sn, tp, tn)
+        R, T = out.R.double(), out.T.double()
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
-        eig = getattr(out, "eigvals", None)   # the last pass's system
+        eig = getattr(out, "eigvals", None)
         if eig is None:   # heads without a point-to-plane system: the same geometry's
             # (rows with a non-finite pose are reported bad below; solve them at identity)
             Rs, Ts = finite_or_identity(R, T)

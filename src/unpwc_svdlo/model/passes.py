@@ -1,9 +1,12 @@
 """Several network passes over one pair: each pass on the source moved by the pose so far.
 
-The paper runs the network once a pair (``passes=1``, the default everywhere). A network
-that measures whatever motion is left (one trained with ``reverse_prob``, so that it has no
-constant-speed prior to fall back on: docs/decisions.md 41, 42) can be run again on the
-source moved by its first answer, like an ICP iteration, and its answers composed.
+The paper runs the network once a pair (``passes=1``, the default of
+:func:`unpwc_svdlo.train.validate.estimate_trajectory` and ``scripts/eval_sim.py``). A
+research tool, not an :class:`~unpwc_svdlo.Odometry` option: a network that measured
+whatever motion is left could be run again on the source moved by its first answer, like an
+ICP iteration, and its answers composed; with the weights we have it makes the trajectory
+worse (docs/decisions.md 42, results.md), and ``scripts/diagnose_pose.py --iterate`` shows
+why per pass.
 """
 
 from __future__ import annotations
