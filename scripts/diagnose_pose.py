@@ -77,8 +77,10 @@ def main(argv=None):
             (pa, na), (pb, nb) = (preprocess(s, pc) for s in scans)
             qa, qb = (prepare_for_loss(s, pc) for s in scans)
             qn = loss_normals(qb)
-            with torch.no_grad():
-                out = model(pa[None], na[None], pb[None], nb[None])
+            steps = iterate_passes(model, pa[None], na[None], pb[None], nb[None], a.iterate)
+            with torch.no_grad():       # pass 1 is the plain call; the others with --iterate
+                _, T1, out = next(steps)
+                later = [Tc for _, Tc, _ in steps]
             rel = np.linalg.inv(seq.poses[k + 1]) @ seq.poses[k]   # frame k -> frame k+1
             R = torch.tensor(rel[:3, :3], dtype=torch.float32)[None]
             T = torch.tensor(rel[:3, 3], dtype=torch.float32)[None]
@@ -94,10 +96,8 @@ def main(argv=None):
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
                 err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
                 loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
-            with torch.no_grad():       # level 0 after each pass (the first is `out`'s)
-                for n, (_, Tc, _) in enumerate(iterate_passes(model, pa[None], na[None],
-                                                              pb[None], nb[None], a.iterate)):
-                    passes[n].append(float(Tc[0, 0] / T[0, 0]))
+            for n, Tc in enumerate([T1] + later):     # level 0 after each pass
+                passes[n].append(float(Tc[0, 0] / T[0, 0]))
             if a.aligned:      # the same pair with no motion left: source moved by the truth
                 with torch.no_grad():
                     zero = model((pa @ R[0].T + T[0])[None], (na @ R[0].T)[None], pb[None],

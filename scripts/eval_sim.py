@@ -51,8 +51,9 @@ def main(argv=None):
     p.add_argument("--seqs", default="07,08,09,10")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--export", nargs="*", default=[])
-    p.add_argument("--passes", type=int, default=1, help="network passes a pair (Odometry's "
-                   "passes; metrics keys get a /passesN suffix when N > 1)")
+    p.add_argument("--passes", type=int, default=1, help="network passes a pair "
+                   "(unpwc_svdlo.model.passes; with N > 1 the metrics keys end in /passesN "
+                   "and the pose files in _passesN)")
     a = p.parse_args(argv)
     dev = torch.device(a.device)
     metrics_path = a.out / "metrics.json"
@@ -81,10 +82,10 @@ def main(argv=None):
                 {"t_rel": float("nan"), "r_rel": float("nan"), "error": "non-finite poses"}
             m["network_pairs_per_s"] = (len(pre) - 1) / secs
             m["passes"] = a.passes
-            metrics[f"{run.name}/{seq}" + (f"/passes{a.passes}" if a.passes > 1 else "")] = m
+            tag = f"passes{a.passes}" if a.passes > 1 else ""
+            metrics[f"{run.name}/{seq}" + (f"/{tag}" if tag else "")] = m
             (a.out / run.name).mkdir(exist_ok=True)
-            suffix = f"_passes{a.passes}" if a.passes > 1 else ""
-            write_kitti_poses(a.out / run.name / f"{seq}{suffix}.txt", est)
+            write_kitti_poses(a.out / run.name / f"{seq}{'_' + tag if tag else ''}.txt", est)
             print(run.name, seq, {k: round(v, 4) for k, v in m.items()
                                   if isinstance(v, float)}, flush=True)
         metrics_path.write_text(json.dumps(metrics, indent=1))

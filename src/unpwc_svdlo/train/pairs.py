@@ -21,6 +21,7 @@ from torch.utils.data import Dataset
 
 from unpwc_svdlo.data import open_sequence, prepare_for_loss, preprocess
 from unpwc_svdlo.data.preprocess import PreprocessConfig
+from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.train.loss import loss_normals, pad_clouds
 
 __all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences"]
@@ -165,13 +166,11 @@ class FramePairs(Dataset):
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
                 "yaw": yaw}
-        if yaw != 0.0:
-            c, sn = math.cos(yaw), math.sin(yaw)
+        if yaw != 0.0:   # one turn about z for every cloud of the pair
+            rz_t = euler_to_matrix(torch.tensor([0.0, 0.0, yaw], dtype=torch.float64)).T
+            rz_t = rz_t.to(s.points.dtype)
             for key in _CLOUD_KEYS:
-                v = item[key]
-                rz = torch.tensor([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]],
-                                  dtype=v.dtype, device=v.device)
-                item[key] = v @ rz.T
+                item[key] = item[key] @ rz_t.to(item[key].device)
         return item
 
 
