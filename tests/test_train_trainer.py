@@ -203,3 +203,46 @@ def test_init_warm_starts_a_new_run_from_weights(root, straight, tmp_path):
     with pytest.raises(ValueError, match="different model"):
         run(root, tmp_path / "y", init=half,
             overrides={**TINY, "model": {**TINY["model"], "width": 0.25}})
+
+
+def test_ema_averages_the_weights_and_resumes_exactly(root, straight, tmp_path):
+    """ema_decay: validation and best.pt see the moving average of the weights after each
+    step (checked against the average computed by hand); training itself is unchanged, and
+    resuming restores the average."""
+    decay = 0.6
+    ema = {**TINY, "ema_decay": decay}
+    trainer = build_trainer(None, root, ["00"], ["07"], tmp_path / "run", device="cpu",
+                            epochs=2, overrides=ema)
+    snaps, step = [], trainer.train_step
+
+    def recording(batch):
+        out = step(batch)
+        snaps.append({k: v.detach().clone() for k, v in trainer.raw_model.state_dict().items()})
+        return out
+
+    trainer.train_step = recording
+    assert trainer.fit() == "done" and len(snaps) == 4
+    averages, avg = [], None
+    for s in snaps:           # the first step copies, every later one blends
+        avg = s if avg is None else {k: decay * avg[k] + (1 - decay) * s[k] for k in s}
+        averages.append(avg)
+    out = tmp_path / "run"
+    last = torch.load(out / "last.pt", weights_only=True)
+    assert same_state(last["model"], params(straight / "last.pt"))   # training unchanged
+    got = trainer.ema.module.state_dict()
+    assert all(torch.allclose(got[k], averages[-1][k], atol=1e-6) for k in got)
+    assert not same_state(got, last["model"])
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    val = [r for r in records if r["event"] == "val"]
+    assert all(r["ema"] for r in val)
+    best_epoch = max(r["epoch"] for r in val if r["best"])
+    best = params(out / "best.pt")
+    assert all(torch.allclose(best[k], averages[2 * best_epoch - 1][k], atol=1e-6) for k in best)
+    # resume after epoch 1 gives the same average as the straight run
+    half = run(root, tmp_path / "resumed", epochs=1, overrides=ema)
+    run(root, half, epochs=2, resume=True, overrides=ema)
+    again = torch.load(half / "last.pt", weights_only=True)
+    assert same_state(again["ema"], last["ema"]) and same_state(again["model"], last["model"])
+    plain = run(root, tmp_path / "plain", epochs=1)     # a run without the average
+    with pytest.raises(ValueError, match="no weight average"):
+        run(root, plain, epochs=2, resume=True, overrides=ema)

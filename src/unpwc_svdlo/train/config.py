@@ -37,7 +37,9 @@ class TrainConfig:
     ``yaw_max_deg`` (both 0, off, by default) turn on the label-free pair augmentation of
     :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
     probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees
-    (docs/decisions.md 41).
+    (docs/decisions.md 41). ``ema_decay`` (0, off, by default) keeps an exponential moving
+    average of the weights, updated after every step with that decay; validation scores
+    it and ``best.pt`` holds it (docs/decisions.md 43).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -62,6 +64,7 @@ class TrainConfig:
     frame_gaps: tuple[int, ...] = (1,)
     reverse_prob: float = 0.0
     yaw_max_deg: float = 0.0
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -90,6 +93,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: lr_gamma must be in (0, 1], got {self.lr_gamma}")
         if self.weight_decay < 0 or self.num_workers < 0:
             raise ValueError("TrainConfig: weight_decay and num_workers must be >= 0")
+        if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"TrainConfig: ema_decay must be a number in [0, 1) (0: no "
+                             f"weight average), got {self.ema_decay!r}")
         if self.loss_normal_k < 3:
             raise ValueError(f"TrainConfig: loss_normal_k must be >= 3, got {self.loss_normal_k}")
 

@@ -99,6 +99,12 @@ class Trainer:
         self.sampler = DistributedSampler(train_pairs, num_replicas=self.dist.world,
                                           rank=self.dist.rank, shuffle=True, seed=cfg.seed,
                                           drop_last=True)
+        self.ema = None      # the moving average of the weights (cfg.ema_decay > 0)
+        if cfg.ema_decay > 0:
+            from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+            self.ema = AveragedModel(self.raw_model,
+                                     multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay),
+                                     use_buffers=True)
         self.epoch, self.epoch_step, self.step = 0, 0, 0
         self.best_t_rel, self.metrics = math.inf, {}
         self.amp = cfg.amp and device.type == "cuda"
@@ -112,16 +118,33 @@ class Trainer:
         self.scheduler.load_state_dict(ck["scheduler"])
         self.epoch, self.epoch_step, self.step = ck["epoch"], ck["epoch_step"], ck["step"]
         self.best_t_rel, self.metrics = float(ck["best_t_rel"]), dict(ck.get("metrics", {}))
+        if self.ema is not None:
+            if "ema" not in ck:
+                raise ValueError("the checkpoint has no weight average (ema) to resume, but the "
+                                 f"run's config has ema_decay {self.cfg.ema_decay}")
+            self.ema.load_state_dict(ck["ema"])
         set_rng_state(ck["rng"])
 
+    @property
+    def eval_model(self) -> torch.nn.Module:
+        """The network that validation scores and best.pt holds: the weight average when
+        ``cfg.ema_decay`` > 0, else the trained weights."""
+        return self.raw_model if self.ema is None else self.ema.module
+
     def state(self, kind: str = "last") -> dict:
+        """A checkpoint. ``best`` holds the evaluated network's weights (the average with
+        EMA on); ``last`` holds the trained weights plus everything to resume, the average
+        included."""
+        model = self.raw_model if kind == "last" else self.eval_model
         out = {"format": FORMAT, "kind": kind, "config": self.cfg.to_dict(),
-               "model": self.raw_model.state_dict(), "epoch": self.epoch,
+               "model": model.state_dict(), "epoch": self.epoch,
                "epoch_step": self.epoch_step, "step": self.step,
                "best_t_rel": float(self.best_t_rel), "metrics": self.metrics}
         if kind == "last":
             out.update(optimizer=self.optimizer.state_dict(),
                        scheduler=self.scheduler.state_dict(), rng=rng_state())
+            if self.ema is not None:
+                out["ema"] = self.ema.state_dict()
         return out
 
     def save(self, kind: str = "last") -> None:
@@ -181,6 +204,8 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
         self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.raw_model)
         return loss
 
     def fit(self) -> str:
@@ -271,7 +296,7 @@ class Trainer:
             best = False
             if self.val_seqs:
                 vb = self.cfg.val_batch_size or self.cfg.batch_size
-                self.metrics = validate(self.raw_model, self.val_seqs, vb, self.device,
+                self.metrics = validate(self.eval_model, self.val_seqs, vb, self.device,
                                         self.amp)
                 t_rel = self.metrics["t_rel"]
                 best = math.isfinite(t_rel) and t_rel < self.best_t_rel
@@ -280,8 +305,9 @@ class Trainer:
                 per = ", ".join(f"{k} {m['t_rel']:.2f}%" for k, m in
                                 self.metrics["per_sequence"].items())
                 self.log({"event": "val", "epoch": self.epoch, "step": self.step,
-                          "best": best, **self.metrics},
-                         f"validation after epoch {self.epoch}: t_rel {t_rel:.3f}% r_rel "
+                          "best": best, "ema": self.ema is not None, **self.metrics},
+                         f"validation{' (ema)' if self.ema is not None else ''} after "
+                         f"epoch {self.epoch}: t_rel {t_rel:.3f}% r_rel "
                          f"{self.metrics['r_rel']:.3f} deg/100m ({per})"
                          + (" [green]best[/]" if best else ""))
             self.log({"event": "epoch", "epoch": self.epoch, "step": self.step,
