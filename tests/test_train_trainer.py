@@ -30,9 +30,9 @@ def root(tmp_path_factory):
     return out
 
 
-def run(root, out, **kw):
+def run(root, out, val=("07",), **kw):
     kw.setdefault("overrides", TINY)
-    return train_main(None, root, ["00"], ["07"], out, device="cpu", **kw)
+    return train_main(None, root, ["00"], list(val), out, device="cpu", **kw)
 
 
 def params(path):
@@ -246,3 +246,25 @@ def test_ema_averages_the_weights_and_resumes_exactly(root, straight, tmp_path):
     plain = run(root, tmp_path / "plain", epochs=1)     # a run without the average
     with pytest.raises(ValueError, match="no weight average"):
         run(root, plain, epochs=2, resume=True, overrides=ema)
+
+
+def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
+    """A run with ema_decay and no validation writes no best.pt; its last.pt offers the
+    average, not the trained weights, to every inference reader (decision 44), while
+    resuming still continues the trained weights."""
+    from unpwc_svdlo.loading import inference_state, load_weights
+    out = run(root, tmp_path / "noval", epochs=1, overrides={**TINY, "ema_decay": 0.6},
+              val=[])
+    assert not (out / "best.pt").exists()
+    last = torch.load(out / "last.pt", weights_only=True)
+    average = {k[len("module."):]: v for k, v in last["ema"].items() if k != "n_averaged"}
+    assert not same_state(average, last["model"])
+    for state in (load_checkpoint_weights(out / "last.pt")[1], load_weights(out / "last.pt")[1],
+                  inference_state(last)):
+        assert same_state(state, average)
+    UnPWCSVDLO(ModelConfig(**TINY["model"])).load_state_dict(average)
+    plain = params(run(root, tmp_path / "plain", epochs=1) / "last.pt")
+    assert same_state(load_checkpoint_weights(tmp_path / "plain" / "last.pt")[1], plain)
+    broken = {**last, "ema": {"module.nope": torch.zeros(1), "n_averaged": torch.tensor(1)}}
+    with pytest.raises(ValueError, match="weight average"):
+        inference_state(broken)

@@ -9,7 +9,7 @@ import torch
 
 from unpwc_svdlo.model.config import ModelConfig
 
-__all__ = ["load_weights", "resolve_device"]
+__all__ = ["inference_state", "load_weights", "resolve_device"]
 
 
 def resolve_device(device, what: str = "Odometry") -> torch.device:
@@ -39,12 +39,29 @@ def resolve_device(device, what: str = "Odometry") -> torch.device:
     return dev
 
 
+def inference_state(ckpt: dict) -> dict:
+    """The state dict a checkpoint offers for inference: ``ckpt["model"]``, except that a
+    ``last.pt`` of a run with ``ema_decay`` > 0 offers its weight average (``ckpt["ema"]``,
+    an AveragedModel state dict: ``module.``-prefixed keys plus ``n_averaged``), the
+    network such a run is meant to be used with (docs/decisions.md 44). Resuming reads
+    ``ckpt["model"]`` directly, never this."""
+    ema = ckpt.get("ema")
+    if not isinstance(ema, dict):
+        return ckpt["model"]
+    state = {k[len("module."):]: v for k, v in ema.items() if k.startswith("module.")}
+    if set(state) != set(ckpt["model"]):
+        raise ValueError("the checkpoint's weight average (ema) does not hold the same "
+                         "entries as its model")
+    return state
+
+
 def load_weights(source) -> tuple[ModelConfig, dict]:
     """``(ModelConfig, float32 state dict)`` from a checkpoint path or a ``(config,
     state_dict)`` pair (config a ModelConfig or its dict).
 
     A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
-    state_dict}``, read with ``weights_only=True``; float16 tensors become float32, and a
+    state_dict}``, read with ``weights_only=True`` (a run's ``last.pt`` with a weight
+    average gives the average, see :func:`inference_state`); float16 tensors become float32, and a
     ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is dropped.
     """
     if isinstance(source, (str, Path)):
@@ -56,7 +73,7 @@ def load_weights(source) -> tuple[ModelConfig, dict]:
         except Exception as err:
             raise ValueError(f"Odometry: {path} is not a loadable checkpoint ({err})") from None
         try:
-            config, state = ckpt["config"]["model"], ckpt["model"]
+            config, state = ckpt["config"]["model"], inference_state(ckpt)
         except (TypeError, KeyError):
             raise ValueError(f"Odometry: {path} lacks the 'config' -> 'model' and 'model' "
                              f"entries of a checkpoint") from None

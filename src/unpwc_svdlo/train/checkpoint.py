@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unpwc_svdlo.loading import inference_state
 from unpwc_svdlo.model.config import ModelConfig
 
 __all__ = ["FORMAT", "atomic_save", "load_checkpoint", "load_checkpoint_weights",
@@ -92,9 +93,10 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
 
 def load_checkpoint_weights(path: str | Path) -> tuple[ModelConfig, dict]:
     """``(ModelConfig, state_dict)`` of a ``last.pt`` or ``best.pt``, on the CPU:
-    ``UnPWCSVDLO(cfg).load_state_dict(state)`` rebuilds the trained network."""
+    ``UnPWCSVDLO(cfg).load_state_dict(state)`` rebuilds the trained network (the weight
+    average of a ``last.pt`` that has one: :func:`unpwc_svdlo.loading.inference_state`)."""
     ck = load_checkpoint(path)
-    return ModelConfig.from_dict(ck["config"]["model"]), ck["model"]
+    return ModelConfig.from_dict(ck["config"]["model"]), inference_state(ck)
 
 
 def model_config_diff(a: ModelConfig, b: ModelConfig) -> list[str]:
