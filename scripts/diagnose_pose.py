@@ -8,6 +8,9 @@ prints, averaged over the pairs:
   translation error along x, y, z (metres a frame; the pose maps frame k's points into
   frame k+1, so driving forward is a negative x translation): a ratio below 1 at every
   level is a scale bias (the model under-estimates the motion), not noise;
+- per level, the rotation error E = R_level R_true^T as a rotation vector about x, y, z
+  (roll, pitch, yaw; signed degrees a frame: a mean away from 0 is a bias, which bends the
+  trajectory: yaw sideways, pitch up or down) and its whole angle (degrees);
 - the paper's loss (mean |(R s + T - s') . n'| on the loss clouds, the trainer's function)
   at the true pose, at each level's pose, and along the true translation scaled by
   0.9 ... 1.1: where the loss is smallest along that line says whether the objective itself
@@ -32,6 +35,15 @@ import numpy as np
 import torch
 
 SCALES = np.round(np.arange(0.90, 1.101, 0.01), 2)
+
+
+def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """The rotation vector (degrees, about x, y, z) of E = R_est R_true^T, angles below 180."""
+    E = R_est @ R_true.T
+    th = np.arctan2(np.linalg.norm([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2,
+                    (np.trace(E) - 1) / 2)
+    axis = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2
+    return np.degrees(axis * (th / np.sin(th) if np.sin(th) > 1e-12 else 1.0))
 
 
 def main(argv=None):
@@ -71,6 +83,7 @@ def main(argv=None):
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
         ratio, err, loss_lvl, loss_gt, line, still, moved = {}, {}, {}, [], [], {}, []
+        rotvec, angle = {}, {}
         passes = [[] for _ in range(a.iterate)]
         for k in range(0, len(seq) - 1, a.every):
             scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
@@ -96,6 +109,9 @@ def main(argv=None):
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
                 err.setdefault(lv, []).append((Ti[0] - T[0]).tolist())
                 loss_lvl.setdefault(lv, []).append(loss(Ri, Ti))
+                vec = rotation_error_deg(Ri[0].double().numpy(), R[0].double().numpy())
+                rotvec.setdefault(lv, []).append(vec.tolist())
+                angle.setdefault(lv, []).append(float(np.linalg.norm(vec)))
             for n, Tc in enumerate([T1] + later):     # level 0 after each pass
                 passes[n].append(float(Tc[0, 0] / T[0, 0]))
             if a.aligned:      # the same pair with no motion left: source moved by the truth
@@ -113,6 +129,9 @@ def main(argv=None):
                              "error_xyz_mean": np.mean(err[lv], 0).tolist(),
                              "error_xyz_std": np.std(err[lv], 0).tolist(),
                              "loss": float(np.mean(loss_lvl[lv])),
+                             "rotation_error_xyz_deg_mean": np.mean(rotvec[lv], 0).tolist(),
+                             "rotation_error_xyz_deg_std": np.std(rotvec[lv], 0).tolist(),
+                             "rotation_error_deg_mean": float(np.mean(angle[lv])),
                              **({"translation_norm_aligned": float(np.mean(still[lv]))}
                                 if still else {})} for lv in sorted(ratio)},
              "true_translation_norm": float(np.mean(moved))}
@@ -124,8 +143,12 @@ def main(argv=None):
               f"{r['loss_argmin_scale_mean']:.3f} (mean over pairs)")
         for lv, v in r["levels"].items():
             e = ", ".join(f"{x:+.3f}" for x in v["error_xyz_mean"])
+            rm, rs = v["rotation_error_xyz_deg_mean"], v["rotation_error_xyz_deg_std"]
+            rv = ", ".join(f"{m:+.3f}+-{sd:.3f}" for m, sd in zip(rm, rs))
             print(f"  level {lv}: forward ratio {v['forward_ratio_mean']:.3f} (median "
-                  f"{v['forward_ratio_median']:.3f}), error xyz [{e}] m, loss {v['loss']:.4f}"
+                  f"{v['forward_ratio_median']:.3f}), error xyz [{e}] m, rotation error xyz "
+                  f"[{rv}] deg (angle {v['rotation_error_deg_mean']:.3f}), loss "
+                  f"{v['loss']:.4f}"
                   + (f"; aligned pair: |T| {v['translation_norm_aligned']:.3f} m (true motion"
                      f" {r['true_translation_norm']:.3f} m unaligned, 0 aligned)"
                      if "translation_norm_aligned" in v else ""))

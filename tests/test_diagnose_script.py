@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from hypothesis import given, strategies as st
 
 from unpwc_svdlo.data.simulate import simulate
 from unpwc_svdlo.train import train_main
@@ -17,11 +19,30 @@ TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, 
 
 
 @pytest.fixture(scope="module")
-def diagnose():
+def script():
     spec = importlib.util.spec_from_file_location("diagnose_pose", SCRIPT)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.main
+    return mod
+
+
+@pytest.fixture(scope="module")
+def diagnose(script):
+    return script.main
+
+
+@given(rv=st.lists(st.floats(-1.7, 1.7), min_size=3, max_size=3),   # |rv| < pi
+       base=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3))
+def test_rotation_error_is_the_rotation_vector_of_the_difference(script, rv, base):
+    """R_est = exp(rv) R_true gives back rv (radians in, degrees out): Rodrigues' formula."""
+    from unpwc_svdlo.geometry.se3 import euler_to_matrix
+    rv = np.asarray(rv)
+    th = np.linalg.norm(rv)
+    K = np.array([[0, -rv[2], rv[1]], [rv[2], 0, -rv[0]], [-rv[1], rv[0], 0]])
+    E = np.eye(3) + (np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K if th > 0 else 0)
+    R_true = euler_to_matrix(torch.tensor(base, dtype=torch.float64)).numpy()
+    got = script.rotation_error_deg(E @ R_true, R_true)
+    np.testing.assert_allclose(got, np.degrees(rv), atol=1e-6)
 
 
 def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
@@ -41,6 +62,9 @@ def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
     for v in r["levels"].values():
         assert np.isfinite(v["forward_ratio_mean"]) and len(v["error_xyz_mean"]) == 3
         assert v["loss"] > 0 and v["translation_norm_aligned"] >= 0
+        mean_vec = np.asarray(v["rotation_error_xyz_deg_mean"])     # mean of norms >= norm
+        assert len(mean_vec) == 3 and len(v["rotation_error_xyz_deg_std"]) == 3  # of the mean
+        assert v["rotation_error_deg_mean"] >= np.linalg.norm(mean_vec) - 1e-9
     # The report's curve is the loss itself: its value at scale 1 is the loss at the true
     # pose. Along the simulator's true translation it is a bowl around the truth (with two
     # pairs of a small scene its lowest grid point may sit a step or two off 1).

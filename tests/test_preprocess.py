@@ -77,6 +77,16 @@ def test_ransac_removes_a_sloped_ground_and_keeps_the_wall():
     assert int(walls.sum()) > 0.9 * 20_000                  # the wall is kept
     cloud = prepare_for_loss(pts)
     assert cloud.shape[1] == 3 and cloud.shape[0] < kept.shape[0]
+    # loss_remove_ground=False (decision 45): the voxel means of the whole scan, ground too
+    keep = PreprocessConfig(loss_remove_ground=False)
+    whole = prepare_for_loss(pts, keep)
+    torch.testing.assert_close(whole, ops.voxel_mean(pts, keep.loss_voxel_size)[0], rtol=0,
+                               atol=0)
+    ground = (pts[:40_000, 2] + 1.73 - pts[:40_000, :2] @ slope).abs().max()
+    on_plane = lambda c: int(((c[:, 2] + 1.73 - c[:, :2] @ slope).abs() <= ground).sum())
+    assert on_plane(whole) > 10_000 and on_plane(cloud) < 0.1 * on_plane(whole)
+    with pytest.raises(TypeError, match="loss_remove_ground"):
+        PreprocessConfig(loss_remove_ground="no")
 
 
 @given(n=st.integers(1, 400), maxc=st.integers(1, 6), seed=st.integers(0, 10**6),

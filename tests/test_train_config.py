@@ -90,6 +90,11 @@ def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
     del d["ema_decay"]                               # nor the weight average
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").ema_decay == 0.0
+    del d["preprocess"]["loss_remove_ground"]        # nor the loss clouds' ground: removed
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert TrainConfig.load(tmp_path / "old.json").preprocess.loss_remove_ground is True
+    kept = apply_overrides(TrainConfig(), {"preprocess.loss_remove_ground": False})
+    assert kept.preprocess.loss_remove_ground is False
     assert apply_overrides(TrainConfig(), {"frame_gaps": [1, 3]}).frame_gaps == (1, 3)
 
 

@@ -26,7 +26,9 @@ class PreprocessConfig:
     voxel_size: float = 0.3        # D, metres
     num_points: int = 8192         # C0
     normal_k: int = 16
-    # Loss side: RANSAC ground removal, then voxel downsampling.
+    # Loss side: RANSAC ground removal (the paper's; False keeps the ground, decision 45),
+    # then voxel downsampling.
+    loss_remove_ground: bool = True
     ground_threshold: float = 0.2  # m from the plane counts as ground
     ransac_iterations: int = 64
     ransac_sample: int = 4096      # points scoring the hypotheses
@@ -40,6 +42,9 @@ class PreprocessConfig:
                              f"{self.drop_lowest}")
         if not self.voxel_size > 0 or not self.loss_voxel_size > 0:
             raise ValueError("PreprocessConfig: voxel sizes must be positive")
+        if not isinstance(self.loss_remove_ground, bool):
+            raise TypeError(f"PreprocessConfig: loss_remove_ground must be True or False, got "
+                            f"{self.loss_remove_ground!r}")
         if self.num_points < max(3, self.normal_k):
             raise ValueError(f"PreprocessConfig: num_points must be >= max(3, normal_k), got "
                              f"{self.num_points}")
@@ -157,12 +162,14 @@ def remove_ground(points: torch.Tensor, cfg: PreprocessConfig) -> torch.Tensor:
 
 
 def prepare_for_loss(scan, cfg: PreprocessConfig | None = None) -> torch.Tensor:
-    """A raw scan -> the loss's cloud: RANSAC ground removal, then voxel means, (M, 3)."""
+    """A raw scan -> the loss's cloud: RANSAC ground removal (unless
+    ``cfg.loss_remove_ground`` is False), then voxel means, (M, 3)."""
     cfg = cfg or PreprocessConfig()
     pts = _as_points(scan, "prepare_for_loss")
     if not bool(torch.isfinite(pts).all()):
         raise ValueError("prepare_for_loss: scan has non-finite coordinates")
-    pts = remove_ground(pts, cfg)
+    if cfg.loss_remove_ground:
+        pts = remove_ground(pts, cfg)
     if pts.shape[0] == 0:
         raise ValueError("prepare_for_loss: nothing is left after ground removal")
     centres, _, _ = ops.voxel_mean(pts.contiguous(), cfg.loss_voxel_size)
