@@ -14,7 +14,9 @@ prints, averaged over the pairs:
 - the paper's loss (mean |(R s + T - s') . n'| on the loss clouds, the trainer's function)
   at the true pose, at each level's pose, and along the true translation scaled by
   0.9 ... 1.1: where the loss is smallest along that line says whether the objective itself
-  is biased (a minimum away from 1) or the model falls short of it;
+  is biased (a minimum away from 1) or the model falls short of it; and the loss at the
+  true pose turned by -0.1 ... 0.1 degrees about x, y and z (roll, pitch, yaw): how sharply
+  the loss sees each rotation (docs/decisions.md 45);
 - with ``--aligned``, each level's translation (its norm, metres) when the source cloud is
   first moved by the true motion, so that the pair shows no motion at all: a level that
   measures the motion answers about 0, one that has learned a constant answers what it
@@ -35,6 +37,16 @@ import numpy as np
 import torch
 
 SCALES = np.round(np.arange(0.90, 1.101, 0.01), 2)
+TURNS = np.round(np.arange(-0.10, 0.1001, 0.02), 2)       # degrees about x, y, z
+
+
+def axis_rotation(axis: int, deg: float) -> np.ndarray:
+    """The rotation by ``deg`` degrees about axis 0, 1 or 2 (x, y, z)."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
 
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
@@ -83,7 +95,7 @@ def main(argv=None):
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
         ratio, err, loss_lvl, loss_gt, line, still, moved = {}, {}, {}, [], [], {}, []
-        rotvec, angle = {}, {}
+        rotvec, angle, turned = {}, {}, []
         passes = [[] for _ in range(a.iterate)]
         for k in range(0, len(seq) - 1, a.every):
             scans = [torch.from_numpy(np.ascontiguousarray(seq[i])) for i in (k, k + 1)]
@@ -104,6 +116,9 @@ def main(argv=None):
 
             loss_gt.append(loss(R, T))
             line.append([loss(R, T * float(s)) for s in SCALES])
+            turned.append([[loss(torch.tensor(axis_rotation(ax, d) @ rel[:3, :3],
+                                              dtype=torch.float32)[None], T) for d in TURNS]
+                           for ax in range(3)])
             for Ri, Ti, lv in zip(out.rotations, out.translations, out.levels):
                 lv = int(lv)
                 ratio.setdefault(lv, []).append(float(Ti[0, 0] / T[0, 0]))
@@ -124,6 +139,8 @@ def main(argv=None):
         r = {"pairs": len(loss_gt), "loss_at_truth": float(np.mean(loss_gt)),
              "loss_argmin_scale_mean": float(np.mean(SCALES[line.argmin(1)])),
              "loss_by_scale": dict(zip(map(float, SCALES), map(float, line.mean(0)))),
+             "loss_by_turn_deg": {ax: dict(zip(map(float, TURNS), map(float, curve)))
+                                  for ax, curve in zip("xyz", np.mean(turned, 0))},
              "levels": {lv: {"forward_ratio_mean": float(np.mean(ratio[lv])),
                              "forward_ratio_median": float(np.median(ratio[lv])),
                              "error_xyz_mean": np.mean(err[lv], 0).tolist(),
@@ -141,6 +158,9 @@ def main(argv=None):
         print(f"sequence {name}: {r['pairs']} pairs; loss at the true pose "
               f"{r['loss_at_truth']:.4f}, smallest along the true translation at scale "
               f"{r['loss_argmin_scale_mean']:.3f} (mean over pairs)")
+        print("  loss at the true pose turned by 0.1 deg, relative to it: " + ", ".join(
+            f"{ax} {r['loss_by_turn_deg'][ax][0.1] / r['loss_at_truth'] - 1:+.1%}"
+            for ax in "xyz"))
         for lv, v in r["levels"].items():
             e = ", ".join(f"{x:+.3f}" for x in v["error_xyz_mean"])
             rm, rs = v["rotation_error_xyz_deg_mean"], v["rotation_error_xyz_deg_std"]

@@ -45,6 +45,14 @@ def test_rotation_error_is_the_rotation_vector_of_the_difference(script, rv, bas
     np.testing.assert_allclose(got, np.degrees(rv), atol=1e-6)
 
 
+@given(axis=st.integers(0, 2), deg=st.floats(-170.0, 170.0))
+def test_axis_rotation_turns_about_that_axis(script, axis, deg):
+    got = script.rotation_error_deg(script.axis_rotation(axis, deg), np.eye(3))
+    want = np.zeros(3)
+    want[axis] = deg
+    np.testing.assert_allclose(got, want, atol=1e-8)
+
+
 def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
     simulate(tmp_path / "sim", seq="00", frames=5, seed=3)
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
@@ -73,4 +81,7 @@ def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
     assert abs(r["loss_argmin_scale_mean"] - 1.0) <= 0.03
     assert min(curve.values()) >= 0.9 * r["loss_at_truth"]
     assert curve["0.9"] > 1.2 * r["loss_at_truth"] and curve["1.1"] > 1.2 * r["loss_at_truth"]
+    for ax, turns in r["loss_by_turn_deg"].items():          # no turn is the true pose
+        assert turns["0.0"] == pytest.approx(r["loss_at_truth"], rel=1e-5), ax
+        assert len(turns) == 11 and min(turns.values()) > 0
     assert "sequence 00: 2 pairs" in capsys.readouterr().out

@@ -1,0 +1,76 @@
+"""scripts/pose_error_budget.py: trajectories with parts of each pose taken from the truth."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from unpwc_svdlo.data.simulate import simulate
+from unpwc_svdlo.geometry.se3 import euler_to_matrix
+from unpwc_svdlo.train import train_main
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "pose_error_budget.py"
+TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
+                  "predictor_k": 8, "context_points": 8},
+        "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
+
+
+@pytest.fixture(scope="module")
+def budget():
+    spec = importlib.util.spec_from_file_location("pose_error_budget", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def trajectory(seed, n=6, noise=1.0):
+    g = torch.Generator().manual_seed(seed)
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        rel = np.eye(4)
+        rel[:3, :3] = euler_to_matrix(0.05 * noise * torch.randn(3, generator=g,
+                                                                 dtype=torch.float64)).numpy()
+        rel[:3, 3] = (torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+                      + 0.1 * noise * torch.randn(3, generator=g, dtype=torch.float64)).numpy()
+        poses.append(poses[-1] @ rel)
+    return np.asarray(poses)
+
+
+def rel(poses, i):
+    return np.linalg.inv(poses[i]) @ poses[i + 1]
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6))
+def test_taking_parts_from_the_truth(budget, seed):
+    gt, est = trajectory(seed), trajectory(seed + 1)
+    np.testing.assert_allclose(budget.with_truth(est, gt, ""), est, atol=1e-9)
+    np.testing.assert_allclose(budget.with_truth(est, gt, "rpyXYZ"), gt, atol=1e-9)
+    rot = budget.with_truth(est, gt, "rpy")       # the truth's rotations, est's translations
+    xyz = budget.with_truth(est, gt, "XYZ")       # the other way round
+    for i in range(len(gt) - 1):
+        np.testing.assert_allclose(rel(rot, i)[:3, :3], rel(gt, i)[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(rel(rot, i)[:3, 3], rel(est, i)[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(rel(xyz, i)[:3, :3], rel(est, i)[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(rel(xyz, i)[:3, 3], rel(gt, i)[:3, 3], atol=1e-12)
+        # only the yaw of the error is left: R_rp R_true^T turns about z alone
+        e = budget.rotation_vector(rel(budget.with_truth(est, gt, "rp"), i)[:3, :3]
+                                   @ rel(gt, i)[:3, :3].T)
+        want = budget.rotation_vector(rel(est, i)[:3, :3] @ rel(gt, i)[:3, :3].T)
+        np.testing.assert_allclose(e, [0.0, 0.0, want[2]], atol=1e-9)
+
+
+def test_report_on_a_tiny_run(budget, tmp_path, capsys):
+    simulate(tmp_path / "sim", seq="00", frames=6, seed=3)
+    run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
+                     epochs=1, overrides=TINY)
+    r = budget.main([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--seqs", "00",
+                     "--json", str(tmp_path / "r.json")])["00"]
+    assert set(r) == set(budget.VARIANTS)
+    assert r["none"]["t_rel"] > 0
+    assert all(np.isfinite(v["t_rel"]) and np.isfinite(v["r_rel"]) for v in r.values())
+    assert r["rpy"]["r_rel"] == pytest.approx(0.0, abs=1e-6)   # the truth's rotations
+    assert "sequence 00" in capsys.readouterr().out
