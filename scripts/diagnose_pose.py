@@ -51,11 +51,8 @@ def axis_rotation(axis: int, deg: float) -> np.ndarray:
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
     """The rotation vector (degrees, about x, y, z) of E = R_est R_true^T, angles below 180."""
-    E = R_est @ R_true.T
-    th = np.arctan2(np.linalg.norm([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2,
-                    (np.trace(E) - 1) / 2)
-    axis = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2
-    return np.degrees(axis * (th / np.sin(th) if np.sin(th) > 1e-12 else 1.0))
+    from unpwc_svdlo.geometry import rotation_vector
+    return np.degrees(rotation_vector(torch.from_numpy(R_est @ R_true.T)).numpy())
 
 
 def main(argv=None):

@@ -25,20 +25,15 @@ VARIANTS = ("none", "r", "p", "y", "rp", "rpy", "X", "Y", "Z", "XYZ", "rpZ")
 
 
 def rotation_from_vector(v: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation by |v| radians about v / |v|."""
-    th = float(np.linalg.norm(v))
-    if th < 1e-15:
-        return np.eye(3)
-    k = v / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+    """The rotation by |v| radians about v / |v| (the matrix exponential of its skew)."""
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return torch.linalg.matrix_exp(torch.from_numpy(K)).numpy()
 
 
 def rotation_vector(R: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) of R, angle below pi."""
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-    th = np.arctan2(np.linalg.norm(w), (np.trace(R) - 1) / 2)
-    return w * (th / np.sin(th) if np.sin(th) > 1e-12 else 1.0)
+    from unpwc_svdlo.geometry import rotation_vector as log
+    return log(torch.from_numpy(R)).numpy()
 
 
 def with_truth(est: np.ndarray, gt: np.ndarray, parts: str) -> np.ndarray:

@@ -1,8 +1,6 @@
 """scripts/diagnose_pose.py on a tiny run: its report, against the simulator's ground truth."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,18 +10,12 @@ from hypothesis import given, strategies as st
 from unpwc_svdlo.data.simulate import simulate
 from unpwc_svdlo.train import train_main
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "diagnose_pose.py"
-TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
-                  "predictor_k": 8, "context_points": 8},
-        "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
+from script_runs import TINY, load_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("diagnose_pose", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("diagnose_pose")
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +51,8 @@ def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
                      epochs=1, overrides=TINY)
     out = tmp_path / "report.json"
     diagnose([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--config",
-              str(run / "config.json"), "--seqs", "00", "--every", "2", "--aligned", "--iterate", "2", "--json", str(out)])
+              str(run / "config.json"), "--seqs", "00", "--every", "2", "--aligned",
+              "--iterate", "2", "--json", str(out)])
     r = json.loads(out.read_text())["00"]
     by_pass = r["level0_forward_ratio_by_pass"]             # the first pass is level 0's answer
     assert len(by_pass) == 2 and np.isfinite(by_pass).all()

@@ -1,8 +1,5 @@
 """scripts/pose_error_budget.py: trajectories with parts of each pose taken from the truth."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -12,18 +9,12 @@ from unpwc_svdlo.data.simulate import simulate
 from unpwc_svdlo.geometry.se3 import euler_to_matrix
 from unpwc_svdlo.train import train_main
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "pose_error_budget.py"
-TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
-                  "predictor_k": 8, "context_points": 8},
-        "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
+from script_runs import TINY, load_script
 
 
 @pytest.fixture(scope="module")
 def budget():
-    spec = importlib.util.spec_from_file_location("pose_error_budget", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("pose_error_budget")
 
 
 def trajectory(seed, n=6, noise=1.0):

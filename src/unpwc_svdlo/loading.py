@@ -45,7 +45,7 @@ def inference_state(ckpt: dict) -> dict:
     an AveragedModel state dict: ``module.``-prefixed keys plus ``n_averaged``), the
     network such a run is meant to be used with (docs/decisions.md 44). Resuming reads
     ``ckpt["model"]`` directly, never this."""
-    ema = ckpt.get("ema")
+    ema = ckpt.get("ema") if isinstance(ckpt, dict) else None
     if not isinstance(ema, dict):
         return ckpt["model"]
     state = {k[len("module."):]: v for k, v in ema.items() if k.startswith("module.")}
@@ -61,8 +61,9 @@ def load_weights(source) -> tuple[ModelConfig, dict]:
 
     A checkpoint is a ``torch.save``'d dict with ``{"config": {"model": {...}}, "model":
     state_dict}``, read with ``weights_only=True`` (a run's ``last.pt`` with a weight
-    average gives the average, see :func:`inference_state`); float16 tensors become float32, and a
-    ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is dropped.
+    average gives the average, see :func:`inference_state`); float16 tensors become
+    float32, and a ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is
+    dropped.
     """
     if isinstance(source, (str, Path)):
         path = Path(source)

@@ -23,6 +23,19 @@ def euler_to_matrix(r: torch.Tensor) -> torch.Tensor:
     return rz.reshape(shape) @ ry.reshape(shape) @ rx.reshape(shape)
 
 
+def rotation_vector(R: torch.Tensor) -> torch.Tensor:
+    """The rotation vectors (..., 3) (axis times angle, radians, angle below pi) of rotation
+    matrices (..., 3, 3): the inverse of ``torch.linalg.matrix_exp`` of their skew matrices."""
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotation_vector: R must have shape (..., 3, 3), got "
+                         f"{tuple(R.shape)}")
+    w = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], -1) / 2
+    sin = w.norm(dim=-1, keepdim=True)
+    th = torch.atan2(sin, (R.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True) - 1) / 2)
+    return w * torch.where(sin > 1e-12, th / sin.clamp(min=1e-12), torch.ones_like(th))
+
+
 def pose_from_x(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(dR, dT)`` from the solved ``x = [rx, ry, rz, tx, ty, tz]`` of shape (..., 6)."""
     if x.shape[-1] != 6:
