@@ -36,6 +36,8 @@ import json
 import numpy as np
 import torch
 
+from unpwc_svdlo.geometry import rotation_vector
+
 SCALES = np.round(np.arange(0.90, 1.101, 0.01), 2)
 TURNS = np.round(np.arange(-0.10, 0.1001, 0.02), 2)       # degrees about x, y, z
 
@@ -51,7 +53,6 @@ def axis_rotation(axis: int, deg: float) -> np.ndarray:
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
     """The rotation vector (degrees, about x, y, z) of E = R_est R_true^T, angles below 180."""
-    from unpwc_svdlo.geometry import rotation_vector
     return np.degrees(rotation_vector(torch.from_numpy(R_est @ R_true.T)).numpy())
 
 

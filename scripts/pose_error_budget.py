@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unpwc_svdlo.geometry import rotation_vector as so3_log
+
 VARIANTS = ("none", "r", "p", "y", "rp", "rpy", "X", "Y", "Z", "XYZ", "rpZ")
 
 
@@ -32,8 +34,7 @@ def rotation_from_vector(v: np.ndarray) -> np.ndarray:
 
 def rotation_vector(R: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) of R, angle below pi."""
-    from unpwc_svdlo.geometry import rotation_vector as log
-    return log(torch.from_numpy(R)).numpy()
+    return so3_log(torch.from_numpy(R)).numpy()
 
 
 def with_truth(est: np.ndarray, gt: np.ndarray, parts: str) -> np.ndarray:
