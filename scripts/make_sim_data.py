@@ -5,8 +5,10 @@
 The split (docs/results.md): sequences 00-06 train (300 frames each), 11 validates (150
 frames), 07-10 are held out for testing (400 frames, about 400 m each, so the KITTI metric
 has 100-400 m segments). 13 and 14 (150 frames each) are more validation streets, added in
-session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md). All are
-streets; seeds are fixed, so every machine writes the same data. 12 (200 frames) is a
+session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md); 15-18
+(300 frames each, seeds 1015-1018 as they come, not picked) were added in session 13
+because the three 150-frame ones, all driven at about 1.02 m/frame, no longer ranked
+checkpoints the way the test sequences do (decision 47). All are streets; seeds are fixed, so every machine writes the same data. 12 (200 frames) is a
 tunnel, for the degeneracy check.
 """
 
@@ -20,8 +22,10 @@ from pathlib import Path
 SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
          **{f"{i:02d}": (400, "street") for i in range(7, 11)},
          "11": (150, "street"), "12": (200, "tunnel"),
-         "13": (150, "street"), "14": (150, "street")}
-TRAIN, VAL, TEST = [f"{i:02d}" for i in range(7)], ["11", "13", "14"], ["07", "08", "09", "10"]
+         "13": (150, "street"), "14": (150, "street"),
+         **{f"{i:02d}": (300, "street") for i in range(15, 19)}}
+TRAIN, TEST = [f"{i:02d}" for i in range(7)], ["07", "08", "09", "10"]
+VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 
 def one(args):

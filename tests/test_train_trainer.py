@@ -268,3 +268,33 @@ def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
     broken = {**last, "ema": {"module.nope": torch.zeros(1), "n_averaged": torch.tensor(1)}}
     with pytest.raises(ValueError, match="weight average"):
         inference_state(broken)
+
+
+def test_resuming_on_another_validation_set_restarts_best_and_keeps_the_old_best(root, tmp_path):
+    """A best score is only comparable on the set that gave it (decision 47): resumed on
+    other validation sequences, the run logs the change, starts best tracking again and
+    keeps the old best.pt under another name; resumed on the same set, nothing changes."""
+    out = run(root, tmp_path / "run", epochs=1)
+    assert torch.load(out / "last.pt", weights_only=True)["val_seqs"] == ["07"]
+    run(root, out, epochs=2, resume=True)                       # the same set: no change
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert not [r for r in records if r["event"] == "val_set_changed"]
+    assert not list(out.glob("best_before_*.pt"))
+    best2 = (out / "best.pt").read_bytes()
+
+    # A checkpoint written before the set was saved names it only through its metrics.
+    last = torch.load(out / "last.pt", weights_only=True)
+    del last["val_seqs"]
+    torch.save(last, out / "last.pt")
+    run(root, out, val=("07", "00"), epochs=3, resume=True)
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    changed = [r for r in records if r["event"] == "val_set_changed"]
+    assert len(changed) == 1 and changed[0]["old"] == ["07"]
+    assert changed[0]["new"] == ["00", "07"] and changed[0]["kept"] == "best_before_e2.pt"
+    assert (out / "best_before_e2.pt").read_bytes() == best2      # kept, byte for byte
+    val = [r for r in records if r["event"] == "val"]
+    assert val[-1]["epoch"] == 3 and val[-1]["best"]            # the first score on the new set
+    assert set(val[-1]["per_sequence"]) == {"00", "07"}
+    ck = torch.load(out / "last.pt", weights_only=True)
+    assert ck["val_seqs"] == ["00", "07"] and ck["best_t_rel"] == val[-1]["t_rel"]
+    assert torch.load(out / "best.pt", weights_only=True)["epoch"] == 3

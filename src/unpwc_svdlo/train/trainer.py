@@ -124,6 +124,34 @@ class Trainer:
                                  f"run's config has ema_decay {self.cfg.ema_decay}")
             self.ema.load_state_dict(ck["ema"])
         set_rng_state(ck["rng"])
+        self._check_val_set(ck)
+
+    def _check_val_set(self, ck: dict) -> None:
+        """A best score is only comparable on the validation set that gave it. When a resumed
+        run validates on other sequences, best tracking starts again and the old best.pt is
+        kept as ``best_before_e<epoch>.pt`` rather than overwritten (decision 47)."""
+        if not (self.dist.main and self.val_seqs):
+            return
+        # Checkpoints before session 13 name their set only in the metrics' sequences.
+        old = ck.get("val_seqs", sorted(self.metrics.get("per_sequence", {})))
+        new = self.val_names
+        if not old or sorted(old) == new:
+            return
+        best = self.run_dir / "best.pt"
+        kept = self.run_dir / f"best_before_e{self.epoch}.pt"
+        if best.exists():
+            best.replace(kept)
+        self.log({"event": "val_set_changed", "epoch": self.epoch, "old": sorted(old),
+                  "new": new, "old_best_t_rel": self.best_t_rel,
+                  "kept": kept.name if kept.exists() else None},
+                 f"validation set changed on resume ({','.join(sorted(old))} -> "
+                 f"{','.join(new)}): best tracking starts again"
+                 + (f"; the old best.pt is now {kept.name}" if kept.exists() else ""))
+        self.best_t_rel = math.inf
+
+    @property
+    def val_names(self) -> list[str]:
+        return sorted(s.name for s in self.val_seqs)
 
     @property
     def eval_model(self) -> torch.nn.Module:
@@ -139,7 +167,8 @@ class Trainer:
         out = {"format": FORMAT, "kind": kind, "config": self.cfg.to_dict(),
                "model": model.state_dict(), "epoch": self.epoch,
                "epoch_step": self.epoch_step, "step": self.step,
-               "best_t_rel": float(self.best_t_rel), "metrics": self.metrics}
+               "best_t_rel": float(self.best_t_rel), "metrics": self.metrics,
+               "val_seqs": self.val_names}
         if kind == "last":
             out.update(optimizer=self.optimizer.state_dict(),
                        scheduler=self.scheduler.state_dict(), rng=rng_state())
