@@ -140,6 +140,50 @@ def test_turned_pairs_keep_the_true_motion_in_the_turned_frame(root):
     torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
 
 
+def test_scale_multiplies_the_points_of_a_pair_by_one_factor(prepped):
+    """scale_max: every point cloud of a pair (network and loss) times one factor in
+    [1/scale_max, scale_max], the normals untouched; the factors spread over the range."""
+    ds = FramePairs(prepped, scale_max=1.5, seed=2)
+    plain = FramePairs(prepped)
+    scales = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        f = item["scale"]
+        assert 1 / 1.5 <= f <= 1.5 and f != 1.0 and item["yaw"] == 0.0 and item["gap"] == 1
+        scales.append(f)
+        for key in ("src_points", "tgt_points", "src_loss", "tgt_loss"):
+            torch.testing.assert_close(item[key], ref[key] * f, atol=1e-5, rtol=1e-6)
+        for key in ("src_normals", "tgt_normals", "tgt_loss_normals"):
+            assert torch.equal(item[key], ref[key])
+    assert min(scales) < 1.0 < max(scales)
+    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["scale"],
+                               torch.tensor(scales[:2], dtype=torch.float64))
+    assert plain[0]["scale"] == 1.0 and collate_pairs([plain[0]])["scale"].item() == 1.0
+
+
+def test_scaled_pairs_keep_the_rotation_and_scale_the_translation(root):
+    """The pose that maps the scaled source onto the scaled target is (R, f t), (R, t) the
+    simulator's true motion: checked through the points."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    item = FramePairs([s], scale_max=2.0, seed=5)[0]
+    f = item["scale"]
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    src = s.points[0].double()
+    want = (src @ motion[:3, :3].T + motion[:3, 3]) * f
+    got = item["src_points"].double() @ motion[:3, :3].T + f * motion[:3, 3]
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+
+
+def test_adding_the_scale_draw_left_the_older_draws_as_they_were(prepped):
+    """Runs made before scale_max existed resume onto the same reversals and turns."""
+    old = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    new = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
+    for i in range(len(old)):
+        assert (old[i]["gap"], old[i]["yaw"]) == (new[i]["gap"], new[i]["yaw"])
+        assert old[i]["scale"] == 1.0 != new[i]["scale"]
+
+
 def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):
     def draws(ds):
         return [(ds[i]["gap"], ds[i]["yaw"]) for i in range(len(ds))]
@@ -164,7 +208,9 @@ def test_bad_augmentation_values_are_refused(prepped):
     for kw, match in (({"reverse_prob": -0.1}, "reverse_prob"), ({"reverse_prob": 1.5},
                       "reverse_prob"), ({"reverse_prob": "0.5"}, "reverse_prob"),
                       ({"yaw_max_deg": -1.0}, "yaw_max_deg"), ({"yaw_max_deg": 181},
-                      "yaw_max_deg"), ({"yaw_max_deg": True}, "yaw_max_deg")):
+                      "yaw_max_deg"), ({"yaw_max_deg": True}, "yaw_max_deg"),
+                      ({"scale_max": 0.9}, "scale_max"), ({"scale_max": 2.5}, "scale_max"),
+                      ({"scale_max": None}, "scale_max")):
         with pytest.raises(ValueError, match=f"FramePairs: {match} must be a number"):
             FramePairs(prepped, **kw)
 

@@ -37,7 +37,9 @@ class TrainConfig:
     ``yaw_max_deg`` (both 0, off, by default) turn on the label-free pair augmentation of
     :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
     probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees
-    (docs/decisions.md 41). ``ema_decay`` (0, off, by default) keeps an exponential moving
+    (docs/decisions.md 41); ``scale_max`` (1, off, by default) scales both clouds of a
+    pair by one random factor in [1/scale_max, scale_max], log-uniform, so the pair's
+    translation with it (docs/decisions.md 48). ``ema_decay`` (0, off, by default) keeps an exponential moving
     average of the weights, updated after every step with that decay; validation scores
     it and ``best.pt`` holds it (docs/decisions.md 43).
     """
@@ -64,6 +66,7 @@ class TrainConfig:
     frame_gaps: tuple[int, ...] = (1,)
     reverse_prob: float = 0.0
     yaw_max_deg: float = 0.0
+    scale_max: float = 1.0
     ema_decay: float = 0.0
 
     def __post_init__(self):
@@ -73,7 +76,7 @@ class TrainConfig:
             self.preprocess = _preprocess_from_dict(self.preprocess)
         self.betas = tuple(float(b) for b in self.betas)
         self.frame_gaps = check_frame_gaps(self.frame_gaps, "TrainConfig: frame_gaps")
-        check_augmentation(self.reverse_prob, self.yaw_max_deg, "TrainConfig")
+        check_augmentation(self.reverse_prob, self.yaw_max_deg, "TrainConfig", self.scale_max)
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:

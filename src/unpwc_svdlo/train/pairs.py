@@ -110,29 +110,35 @@ class FramePairs(Dataset):
     probability ``reverse_prob`` a pair is given backwards (source frame k+g, target frame
     k, so the motion is the inverse), and ``yaw_max_deg`` > 0 turns both clouds of a pair
     (points and normals, network and loss clouds) by one yaw angle drawn uniformly from
-    [-yaw_max_deg, yaw_max_deg] about the sensor's z axis. The draws are a function of
+    [-yaw_max_deg, yaw_max_deg] about the sensor's z axis, and ``scale_max`` > 1 scales
+    both clouds' points (network and loss clouds; normals keep their directions) by one
+    factor drawn log-uniformly from [1/scale_max, scale_max], which scales the pair's
+    translation by it and leaves its rotation as it was: the same street driven faster or
+    slower, without a label (decision 48). The draws are a function of
     (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
     replays exactly on resume and in every DataLoader worker.
 
     Item ``i`` is a dict: ``src_points``, ``src_normals``, ``tgt_points``, ``tgt_normals``
     (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
     (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (the source's index),
-    ``gap`` (target index minus source index: g, or -g for a reversed pair) and ``yaw``
-    (radians, 0.0 without augmentation).
+    ``gap`` (target index minus source index: g, or -g for a reversed pair), ``yaw``
+    (radians, 0.0 without augmentation) and ``scale`` (1.0 without it).
     """
 
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
-                 reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0):
+                 reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0,
+                 scale_max: float = 1.0):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
         gaps = check_frame_gaps(gaps, "FramePairs: gaps")
-        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs")
+        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max)
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
                                  f"loss clouds")
         self.sequences, self.gaps = sequences, gaps
         self.reverse_prob, self.yaw_max_deg = float(reverse_prob), float(yaw_max_deg)
+        self.scale_max = float(scale_max)
         self.seed, self.epoch = int(seed), 0
         self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
                       for k in range(len(s) - g)]
@@ -142,7 +148,7 @@ class FramePairs(Dataset):
 
     @property
     def augments(self) -> bool:
-        return self.reverse_prob > 0 or self.yaw_max_deg > 0
+        return self.reverse_prob > 0 or self.yaw_max_deg > 0 or self.scale_max > 1
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch whose augmentation draws :meth:`__getitem__` makes."""
@@ -154,36 +160,47 @@ class FramePairs(Dataset):
     def __getitem__(self, i: int) -> dict:
         j, k, g = self.index[i]
         s = self.sequences[j]
-        a, b, yaw = k, k + g, 0.0
+        a, b, yaw, scale = k, k + g, 0.0, 1.0
         if self.augments:
             rng = np.random.default_rng([self.seed, self.epoch, i])
+            # Drawn in this order always, so adding the scale left older runs' draws as
+            # they were.
             reverse, u = rng.random() < self.reverse_prob, rng.uniform(-1.0, 1.0)
+            v = rng.uniform(-1.0, 1.0)
             if reverse:
                 a, b, g = b, a, -g
             yaw = math.radians(self.yaw_max_deg) * u if self.yaw_max_deg > 0 else 0.0
+            scale = self.scale_max ** v if self.scale_max > 1 else 1.0
         item = {"src_points": s.points[a], "src_normals": s.normals[a],
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
-                "yaw": yaw}
+                "yaw": yaw, "scale": scale}
         if yaw != 0.0:   # one turn about z for every cloud of the pair
             rz_t = euler_to_matrix(torch.tensor([0.0, 0.0, yaw], dtype=torch.float64)).T
             rz_t = rz_t.to(s.points.dtype)
             for key in _CLOUD_KEYS:
                 item[key] = item[key] @ rz_t.to(item[key].device)
+        if scale != 1.0:  # points only: a uniform scaling keeps every normal's direction
+            for key in _POINT_KEYS:
+                item[key] = item[key] * scale
         return item
 
 
 _CLOUD_KEYS = ("src_points", "src_normals", "tgt_points", "tgt_normals", "src_loss",
                "tgt_loss", "tgt_loss_normals")
+_POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
 
 
-def check_augmentation(reverse_prob, yaw_max_deg, what: str) -> None:
-    """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1 and
-    0 <= yaw_max_deg <= 180."""
-    for name, v, hi in (("reverse_prob", reverse_prob, 1.0), ("yaw_max_deg", yaw_max_deg, 180.0)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= hi:
-            raise ValueError(f"{what}: {name} must be a number in [0, {hi:g}], got {v!r}")
+def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0) -> None:
+    """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1,
+    0 <= yaw_max_deg <= 180 and 1 <= scale_max <= 2."""
+    for name, v, lo, hi in (("reverse_prob", reverse_prob, 0.0, 1.0),
+                            ("yaw_max_deg", yaw_max_deg, 0.0, 180.0),
+                            ("scale_max", scale_max, 1.0, 2.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+            raise ValueError(f"{what}: {name} must be a number in [{lo:g}, {hi:g}], "
+                             f"got {v!r}")
 
 
 def collate_pairs(items: list[dict]) -> dict:
@@ -200,4 +217,6 @@ def collate_pairs(items: list[dict]) -> dict:
     out["frame"] = torch.tensor([it["frame"] for it in items])
     out["gap"] = torch.tensor([it["gap"] for it in items])
     out["yaw"] = torch.tensor([float(it.get("yaw", 0.0)) for it in items], dtype=torch.float64)
+    out["scale"] = torch.tensor([float(it.get("scale", 1.0)) for it in items],
+                                dtype=torch.float64)
     return out
