@@ -8,8 +8,9 @@ has 100-400 m segments). 13 and 14 (150 frames each) are more validation streets
 session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md); 15-18
 (300 frames each, seeds 1015-1018 as they come, not picked) were added in session 13
 because the three 150-frame ones, all driven at about 1.02 m/frame, no longer ranked
-checkpoints the way the test sequences do (decision 47). All are streets; seeds are fixed, so every machine writes the same data. 12 (200 frames) is a
-tunnel, for the degeneracy check.
+checkpoints the way the test sequences do (decision 47). All are streets; seeds are
+fixed, so every machine writes the same data. 12 (200 frames) is a tunnel, for the
+degeneracy check.
 """
 
 from __future__ import annotations

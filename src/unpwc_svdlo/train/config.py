@@ -38,9 +38,9 @@ class TrainConfig:
     :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
     probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees
     (docs/decisions.md 41); ``scale_max`` (1, off, by default) scales both clouds of a
-    pair by one random factor in [1/scale_max, scale_max], log-uniform, so the pair's
-    translation with it (docs/decisions.md 48). ``ema_decay`` (0, off, by default) keeps an exponential moving
-    average of the weights, updated after every step with that decay; validation scores
+    pair by one random factor in [1/scale_max, scale_max], log-uniform, and the pair's
+    translation with them (docs/decisions.md 48). ``ema_decay`` (0, off, by default)
+    keeps an exponential moving average of the weights, updated after every step with that decay; validation scores
     it and ``best.pt`` holds it (docs/decisions.md 43).
     """
 

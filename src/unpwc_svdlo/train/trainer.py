@@ -133,20 +133,19 @@ class Trainer:
         if not (self.dist.main and self.val_seqs):
             return
         # Checkpoints before session 13 name their set only in the metrics' sequences.
-        old = ck.get("val_seqs", sorted(self.metrics.get("per_sequence", {})))
+        old = sorted(ck.get("val_seqs", self.metrics.get("per_sequence", {})))
         new = self.val_names
-        if not old or sorted(old) == new:
+        if not old or old == new:
             return
         best = self.run_dir / "best.pt"
-        kept = self.run_dir / f"best_before_e{self.epoch}.pt"
-        if best.exists():
+        kept = self.run_dir / f"best_before_e{self.epoch}.pt" if best.exists() else None
+        if kept is not None:
             best.replace(kept)
-        self.log({"event": "val_set_changed", "epoch": self.epoch, "old": sorted(old),
-                  "new": new, "old_best_t_rel": self.best_t_rel,
-                  "kept": kept.name if kept.exists() else None},
-                 f"validation set changed on resume ({','.join(sorted(old))} -> "
-                 f"{','.join(new)}): best tracking starts again"
-                 + (f"; the old best.pt is now {kept.name}" if kept.exists() else ""))
+        self.log({"event": "val_set_changed", "epoch": self.epoch, "old": old, "new": new,
+                  "old_best_t_rel": self.best_t_rel, "kept": kept and kept.name},
+                 f"validation set changed on resume ({','.join(old)} -> {','.join(new)}): "
+                 "best tracking starts again"
+                 + (f"; the old best.pt is now {kept.name}" if kept else ""))
         self.best_t_rel = math.inf
 
     @property
