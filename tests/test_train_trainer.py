@@ -300,3 +300,32 @@ def test_resuming_on_another_validation_set_restarts_best_and_keeps_the_old_best
     ck = torch.load(out / "last.pt", weights_only=True)
     assert ck["val_seqs"] == ["00", "07"] and ck["best_t_rel"] == val[-1]["t_rel"]
     assert torch.load(out / "best.pt", weights_only=True)["epoch"] == 3
+
+
+def test_resuming_with_other_optimiser_settings_applies_them(root, tmp_path):
+    """Loading the optimiser and scheduler states would silently restore the checkpoint's
+    learning rate and StepLR schedule; a resume that asks for others gets them, as if the
+    run had used them from the start (decision 49), and says so in the log."""
+    def lrs(out):
+        ck = torch.load(out / "last.pt", weights_only=True)
+        return ck, [g["lr"] for g in ck["optimizer"]["param_groups"]]
+
+    out = run(root, tmp_path / "run", epochs=1)
+    assert lrs(out)[1] == [pytest.approx(TrainConfig().lr)]
+    new = {**TINY, "lr": 2e-3, "lr_step": 1, "weight_decay": 1e-4, "betas": [0.8, 0.95]}
+    run(root, out, epochs=2, resume=True, overrides=new)
+    ck, got = lrs(out)
+    assert got == [pytest.approx(2e-3 * 0.5 ** 2)]    # two epochs done, halved after each
+    group = ck["optimizer"]["param_groups"][0]
+    assert group["weight_decay"] == 1e-4 and list(group["betas"]) == [0.8, 0.95]
+    assert ck["scheduler"]["step_size"] == 1 and ck["config"]["lr"] == 2e-3
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    changed = [r for r in records if r["event"] == "schedule_changed"]
+    assert len(changed) == 1 and changed[0]["lr_now"] == pytest.approx(1e-3)
+    assert set(changed[0]["changed"]) == {"lr", "lr_step", "weight_decay", "betas"}
+    straight = run(root, tmp_path / "straight", epochs=2, overrides=new)
+    assert lrs(straight)[1] == got                 # the same rate as a run that began so
+    run(root, out, epochs=3, resume=True)          # the checkpoint's own settings: no change
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert len([r for r in records if r["event"] == "schedule_changed"]) == 1
+    assert lrs(out)[1] == [pytest.approx(2e-3 * 0.5 ** 3)]

@@ -124,7 +124,35 @@ class Trainer:
                                  f"run's config has ema_decay {self.cfg.ema_decay}")
             self.ema.load_state_dict(ck["ema"])
         set_rng_state(ck["rng"])
+        self._apply_schedule_changes(ck)
         self._check_val_set(ck)
+
+    _SCHEDULE = ("lr", "lr_step", "lr_gamma", "betas", "weight_decay")
+
+    def _apply_schedule_changes(self, ck: dict) -> None:
+        """Loading the optimiser's and scheduler's states restores the checkpoint's learning
+        rate, betas, weight decay and StepLR step/gamma; a resume that asks for other values
+        (``--set lr=...``) would otherwise be ignored in silence. The requested values are
+        applied as if the run had used them from the start: the rate now is
+        ``lr * lr_gamma ** (epochs_done // lr_step)`` (decision 49); Adam's moments are kept."""
+        old = ck.get("config", {})
+        changed = {k: [old.get(k), getattr(self.cfg, k)] for k in self._SCHEDULE
+                   if k in old and _as_plain(old[k]) != _as_plain(getattr(self.cfg, k))}
+        if not changed:
+            return
+        cfg, sched = self.cfg, self.scheduler
+        lr_now = cfg.lr * cfg.lr_gamma ** (sched.last_epoch // cfg.lr_step)
+        sched.step_size, sched.gamma = cfg.lr_step, cfg.lr_gamma
+        sched.base_lrs = [cfg.lr] * len(self.optimizer.param_groups)
+        for group in self.optimizer.param_groups:
+            group.update(lr=lr_now, initial_lr=cfg.lr, betas=tuple(cfg.betas),
+                         weight_decay=cfg.weight_decay)
+        sched._last_lr = [lr_now] * len(self.optimizer.param_groups)
+        self.log({"event": "schedule_changed", "epoch": self.epoch, "changed": changed,
+                  "lr_now": lr_now},
+                 "optimiser settings changed on resume ("
+                 + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+                 + f"): learning rate now {lr_now:g}")
 
     def _check_val_set(self, ck: dict) -> None:
         """A best score is only comparable on the validation set that gave it. When a resumed
@@ -353,3 +381,8 @@ def _json_default(o):
     if isinstance(o, torch.Tensor):
         return o.tolist()
     return str(o)
+
+
+def _as_plain(value):
+    """Config values compared across a checkpoint (JSON lists) and a live config (tuples)."""
+    return list(value) if isinstance(value, (list, tuple)) else value
