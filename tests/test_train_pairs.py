@@ -184,6 +184,57 @@ def test_adding_the_scale_draw_left_the_older_draws_as_they_were(prepped):
         assert old[i]["scale"] == 1.0 != new[i]["scale"]
 
 
+def test_turn_splits_one_yaw_between_the_two_clouds_of_a_pair(prepped):
+    """turn_max_deg: the source's clouds (network and loss, points and normals) turned by
+    +d/2 about z, the target's by -d/2, d in [-turn_max_deg, turn_max_deg]."""
+    ds = FramePairs(prepped, turn_max_deg=4.0, seed=6)
+    plain = FramePairs(prepped)
+    turns = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        d = item["turn"]
+        assert 0.0 < abs(d) <= np.radians(4.0) and item["yaw"] == 0.0 and item["scale"] == 1.0
+        turns.append(d)
+        for keys, half in ((("src_points", "src_normals", "src_loss"), d / 2),
+                           (("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals"),
+                            -d / 2)):
+            for key in keys:
+                torch.testing.assert_close(item[key], ref[key] @ _rz(half).T, atol=1e-5,
+                                           rtol=0)
+    assert min(turns) < 0.0 < max(turns) and len(set(turns)) == len(turns)
+    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["turn"],
+                               torch.tensor(turns[:2], dtype=torch.float64))
+    assert plain[0]["turn"] == 0.0 and collate_pairs([plain[0]])["turn"].item() == 0.0
+
+
+def test_turned_pairs_drive_the_same_arc_with_another_yaw(root):
+    """The pose that maps the turned source onto the turned target is
+    (Rz(-d/2) R Rz(-d/2), Rz(-d/2) t): its yaw is the true one minus d, and the chord's
+    direction moves by half of that, as on a circular arc (checked through the points)."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    item = FramePairs([s], turn_max_deg=10.0, seed=2)[0]
+    h = _rz(-item["turn"] / 2).double()
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    rot, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
+    src = s.points[0].double()
+    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ h.T   # truly moved, then the target's turn
+    got = item["src_points"].double() @ rot.T + t
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    yaw = lambda r: float(torch.atan2(r[1, 0], r[0, 0]))                 # noqa: E731
+    assert yaw(rot) == pytest.approx(yaw(motion[:3, :3]) - item["turn"], abs=1e-6)
+
+
+def test_adding_the_turn_draw_left_the_older_draws_as_they_were(prepped):
+    old = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
+    new = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3,
+                     turn_max_deg=2.0)
+    for i in range(len(old)):
+        assert (old[i]["gap"], old[i]["yaw"], old[i]["scale"]) == (
+            new[i]["gap"], new[i]["yaw"], new[i]["scale"])
+        assert old[i]["turn"] == 0.0 != new[i]["turn"]
+
+
 def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):
     def draws(ds):
         return [(ds[i]["gap"], ds[i]["yaw"]) for i in range(len(ds))]
@@ -210,7 +261,8 @@ def test_bad_augmentation_values_are_refused(prepped):
                       ({"yaw_max_deg": -1.0}, "yaw_max_deg"), ({"yaw_max_deg": 181},
                       "yaw_max_deg"), ({"yaw_max_deg": True}, "yaw_max_deg"),
                       ({"scale_max": 0.9}, "scale_max"), ({"scale_max": 2.5}, "scale_max"),
-                      ({"scale_max": None}, "scale_max")):
+                      ({"scale_max": None}, "scale_max"), ({"turn_max_deg": -0.5},
+                      "turn_max_deg"), ({"turn_max_deg": 11.0}, "turn_max_deg")):
         with pytest.raises(ValueError, match=f"FramePairs: {match} must be a number"):
             FramePairs(prepped, **kw)
 

@@ -114,7 +114,12 @@ class FramePairs(Dataset):
     both clouds' points (network and loss clouds; normals keep their directions) by one
     factor drawn log-uniformly from [1/scale_max, scale_max], which scales the pair's
     translation by it and leaves its rotation as it was: the same street driven faster or
-    slower, without a label (decision 48). The draws are a function of
+    slower, without a label (decision 48); and ``turn_max_deg`` > 0 turns the source's
+    clouds by +d/2 and the target's by -d/2 about the sensor's z axis, d drawn uniformly
+    from [-turn_max_deg, turn_max_deg]: the motion (R, t) becomes
+    (Rz(-d/2) R Rz(-d/2), Rz(-d/2) t), the same drive with its yaw changed by -d and the
+    chord turned by half of it, as on an arc, so a car that drove straight now drives a
+    bend (decision 50). The draws are a function of
     (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
     replays exactly on resume and in every DataLoader worker.
 
@@ -122,23 +127,24 @@ class FramePairs(Dataset):
     (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
     (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (the source's index),
     ``gap`` (target index minus source index: g, or -g for a reversed pair), ``yaw``
-    (radians, 0.0 without augmentation) and ``scale`` (1.0 without it).
+    (radians, 0.0 without augmentation), ``scale`` (1.0 without it) and ``turn`` (d,
+    radians, 0.0 without it).
     """
 
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
                  reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0,
-                 scale_max: float = 1.0):
+                 scale_max: float = 1.0, turn_max_deg: float = 0.0):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
         gaps = check_frame_gaps(gaps, "FramePairs: gaps")
-        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max)
+        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max, turn_max_deg)
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
                                  f"loss clouds")
         self.sequences, self.gaps = sequences, gaps
         self.reverse_prob, self.yaw_max_deg = float(reverse_prob), float(yaw_max_deg)
-        self.scale_max = float(scale_max)
+        self.scale_max, self.turn_max_deg = float(scale_max), float(turn_max_deg)
         self.seed, self.epoch = int(seed), 0
         self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
                       for k in range(len(s) - g)]
@@ -148,7 +154,8 @@ class FramePairs(Dataset):
 
     @property
     def augments(self) -> bool:
-        return self.reverse_prob > 0 or self.yaw_max_deg > 0 or self.scale_max > 1
+        return (self.reverse_prob > 0 or self.yaw_max_deg > 0 or self.scale_max > 1
+                or self.turn_max_deg > 0)
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch whose augmentation draws :meth:`__getitem__` makes."""
@@ -160,44 +167,56 @@ class FramePairs(Dataset):
     def __getitem__(self, i: int) -> dict:
         j, k, g = self.index[i]
         s = self.sequences[j]
-        a, b, yaw, scale = k, k + g, 0.0, 1.0
+        a, b, yaw, scale, turn = k, k + g, 0.0, 1.0, 0.0
         if self.augments:
             rng = np.random.default_rng([self.seed, self.epoch, i])
-            # Drawn in this order always, so adding the scale left older runs' draws as
-            # they were.
+            # Drawn in this order always, so adding the scale and the turn left older
+            # runs' draws as they were.
             reverse, u = rng.random() < self.reverse_prob, rng.uniform(-1.0, 1.0)
-            v = rng.uniform(-1.0, 1.0)
+            v, w = rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)
             if reverse:
                 a, b, g = b, a, -g
             yaw = math.radians(self.yaw_max_deg) * u if self.yaw_max_deg > 0 else 0.0
             scale = self.scale_max ** v if self.scale_max > 1 else 1.0
+            turn = math.radians(self.turn_max_deg) * w if self.turn_max_deg > 0 else 0.0
         item = {"src_points": s.points[a], "src_normals": s.normals[a],
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
-                "yaw": yaw, "scale": scale}
+                "yaw": yaw, "scale": scale, "turn": turn}
         if yaw != 0.0:   # one turn about z for every cloud of the pair
-            rz_t = euler_to_matrix(torch.tensor([0.0, 0.0, yaw], dtype=torch.float64)).T
-            rz_t = rz_t.to(s.points.dtype)
-            for key in _CLOUD_KEYS:
-                item[key] = item[key] @ rz_t.to(item[key].device)
+            _turn(item, _CLOUD_KEYS, yaw)
+        if turn != 0.0:  # half the turn each way: the pair's yaw changes by -turn
+            _turn(item, _SRC_KEYS, turn / 2)
+            _turn(item, _TGT_KEYS, -turn / 2)
         if scale != 1.0:  # points only: a uniform scaling keeps every normal's direction
             for key in _POINT_KEYS:
                 item[key] = item[key] * scale
         return item
 
 
-_CLOUD_KEYS = ("src_points", "src_normals", "tgt_points", "tgt_normals", "src_loss",
-               "tgt_loss", "tgt_loss_normals")
+_SRC_KEYS = ("src_points", "src_normals", "src_loss")
+_TGT_KEYS = ("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals")
+_CLOUD_KEYS = _SRC_KEYS + _TGT_KEYS
+
+
+def _turn(item: dict, keys: tuple[str, ...], angle: float) -> None:
+    """Turns the clouds ``item[key]`` (points or normals, (N, 3) rows) by ``angle`` radians
+    about the sensor's z axis, in place in the dict."""
+    rz_t = euler_to_matrix(torch.tensor([0.0, 0.0, angle], dtype=torch.float64)).T
+    for key in keys:
+        item[key] = item[key] @ rz_t.to(item[key].dtype).to(item[key].device)
 _POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
 
 
-def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0) -> None:
+def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0,
+                       turn_max_deg=0.0) -> None:
     """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1,
-    0 <= yaw_max_deg <= 180 and 1 <= scale_max <= 2."""
+    0 <= yaw_max_deg <= 180, 1 <= scale_max <= 2 and 0 <= turn_max_deg <= 10."""
     for name, v, lo, hi in (("reverse_prob", reverse_prob, 0.0, 1.0),
                             ("yaw_max_deg", yaw_max_deg, 0.0, 180.0),
-                            ("scale_max", scale_max, 1.0, 2.0)):
+                            ("scale_max", scale_max, 1.0, 2.0),
+                            ("turn_max_deg", turn_max_deg, 0.0, 10.0)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
             raise ValueError(f"{what}: {name} must be a number in [{lo:g}, {hi:g}], "
                              f"got {v!r}")
@@ -207,7 +226,8 @@ def collate_pairs(items: list[dict]) -> dict:
     """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
     :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
     (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
-    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw`` (B,) float64."""
+    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw``, ``scale`` and ``turn`` (B,)
+    float64."""
     out = {key: torch.stack([it[key] for it in items])
            for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
     out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
@@ -219,4 +239,6 @@ def collate_pairs(items: list[dict]) -> dict:
     out["yaw"] = torch.tensor([float(it.get("yaw", 0.0)) for it in items], dtype=torch.float64)
     out["scale"] = torch.tensor([float(it.get("scale", 1.0)) for it in items],
                                 dtype=torch.float64)
+    out["turn"] = torch.tensor([float(it.get("turn", 0.0)) for it in items],
+                               dtype=torch.float64)
     return out
