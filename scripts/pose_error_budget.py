@@ -10,6 +10,12 @@ of the rotation error (the rotation vector of R_est R_true^T about x, y or z is 
 ``X``, ``Y``, ``Z`` the translation along that axis. ``rp`` replaces roll and pitch, and so
 on; ``rpyXYZ`` is the ground truth itself (t_rel 0). A component whose replacement takes
 most of the error away is where the model falls short (docs/decisions.md 45).
+
+It also fits every frame's estimated yaw (the z part of the rotation vector of the
+frame-to-frame rotation) against the true one, by least squares: ``turn.gain`` is the slope
+(1: turns as much as the truth; 0.92: 8 % too little, a turn-rate prior), ``turn.bias_deg``
+the intercept, ``turn.residual_std_deg`` what the line does not explain, and ``turn.corr``
+the correlation of the yaw error with the true yaw (docs/decisions.md 50).
 """
 
 from __future__ import annotations
@@ -54,6 +60,29 @@ def with_truth(est: np.ndarray, gt: np.ndarray, parts: str) -> np.ndarray:
     return np.asarray(out)
 
 
+def frame_yaws(poses: np.ndarray) -> np.ndarray:
+    """The yaw (degrees, the z part of the rotation vector) of each frame-to-frame rotation
+    of an (N, 4, 4) trajectory: (N - 1,)."""
+    return np.degrees([rotation_vector((np.linalg.inv(poses[i]) @ poses[i + 1])[:3, :3])[2]
+                       for i in range(len(poses) - 1)])
+
+
+def turn_gain(est: np.ndarray, gt: np.ndarray) -> dict:
+    """The least-squares line est_yaw = gain * true_yaw + bias over the frames (degrees a
+    frame), what it leaves, and the correlation of the yaw error with the true yaw."""
+    g, e = frame_yaws(gt), frame_yaws(est)
+    if len(g) < 2 or np.std(g) < 1e-6:
+        raise ValueError("turn_gain: the true yaw must vary over at least two frames")
+    A = np.stack([g, np.ones_like(g)], axis=1)
+    (gain, bias), *_ = np.linalg.lstsq(A, e, rcond=None)
+    err = e - g
+    corr = float(np.corrcoef(g, err)[0, 1]) if np.std(err) > 0 else 0.0
+    return {"gain": float(gain), "bias_deg": float(bias),
+            "residual_std_deg": float(np.std(e - A @ [gain, bias])),
+            "error_std_deg": float(np.std(err)), "corr": corr,
+            "true_yaw_std_deg": float(np.std(g))}
+
+
 def main(argv=None):
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.data import open_sequence
@@ -77,9 +106,17 @@ def main(argv=None):
         for parts in VARIANTS:
             m = kitti_metrics(gt, est if parts == "none" else with_truth(est, gt, parts))
             rows[parts] = {"t_rel": float(m["t_rel"]), "r_rel": float(m["r_rel"])}
-        report[name] = rows
         print(f"sequence {name} (t_rel %, r_rel deg/100 m) with the truth's: " + ", ".join(
             f"{k} {v['t_rel']:.2f}/{v['r_rel']:.2f}" for k, v in rows.items()), flush=True)
+        try:
+            rows["turn"] = turn = turn_gain(est, gt)
+            print(f"sequence {name} yaw: gain {turn['gain']:.4f}, bias {turn['bias_deg']:.4f}"
+                  f" deg/frame, error std {turn['error_std_deg']:.4f}, corr "
+                  f"{turn['corr']:.3f}", flush=True)
+        except ValueError:   # a straight drive: no yaw to fit against
+            rows["turn"] = None
+            print(f"sequence {name} yaw: the drive does not turn, no gain", flush=True)
+        report[name] = rows
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))
     return report

@@ -54,13 +54,43 @@ def test_taking_parts_from_the_truth(budget, seed):
         np.testing.assert_allclose(e, [0.0, 0.0, want[2]], atol=1e-9)
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), gain=st.floats(0.5, 1.5), bias=st.floats(-0.2, 0.2))
+def test_turn_gain_finds_a_scaled_and_shifted_yaw(budget, seed, gain, bias):
+    """A trajectory whose every yaw is gain * the truth's + bias (degrees) gives back both;
+    the truth against itself gives gain 1, no bias, no error."""
+    rng = np.random.default_rng(seed)
+    yaws = rng.uniform(-2.0, 2.0, size=12)
+    def drive(ys):
+        poses = [np.eye(4)]
+        for y in ys:
+            rel = np.eye(4)
+            rel[:3, :3] = euler_to_matrix(torch.tensor([0.0, 0.0, np.radians(y)],
+                                                       dtype=torch.float64)).numpy()
+            rel[0, 3] = 1.0
+            poses.append(poses[-1] @ rel)
+        return np.asarray(poses)
+    gt = drive(yaws)
+    np.testing.assert_allclose(budget.frame_yaws(gt), yaws, atol=1e-9)
+    r = budget.turn_gain(drive(gain * yaws + bias), gt)
+    assert r["gain"] == pytest.approx(gain, abs=1e-7)
+    assert r["bias_deg"] == pytest.approx(bias, abs=1e-7)
+    assert r["residual_std_deg"] == pytest.approx(0.0, abs=1e-7)
+    same = budget.turn_gain(gt, gt)
+    assert same["gain"] == pytest.approx(1.0) and same["error_std_deg"] == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="true yaw must vary"):
+        budget.turn_gain(drive(np.zeros(5)), drive(np.zeros(5)))
+
+
 def test_report_on_a_tiny_run(budget, tmp_path, capsys):
     simulate(tmp_path / "sim", seq="00", frames=6, seed=3)
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
                      epochs=1, overrides=TINY)
     r = budget.main([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--seqs", "00",
                      "--json", str(tmp_path / "r.json")])["00"]
-    assert set(r) == set(budget.VARIANTS)
+    assert set(r) == set(budget.VARIANTS) | {"turn"}
+    turn = r.pop("turn")          # the tiny street may drive straight: then no fit
+    assert turn is None or set(turn) >= {"gain", "bias_deg", "residual_std_deg", "corr"}
     assert r["none"]["t_rel"] > 0
     assert all(np.isfinite(v["t_rel"]) and np.isfinite(v["r_rel"]) for v in r.values())
     assert r["rpy"]["r_rel"] == pytest.approx(0.0, abs=1e-6)   # the truth's rotations
