@@ -16,6 +16,12 @@ frame-to-frame rotation) against the true one, by least squares: ``turn.gain`` i
 (1: turns as much as the truth; 0.92: 8 % too little, a turn-rate prior), ``turn.bias_deg``
 the intercept, ``turn.residual_std_deg`` what the line does not explain, and ``turn.corr``
 the correlation of the yaw error with the true yaw (docs/decisions.md 50).
+
+``axes`` is the per-frame error itself, axis by axis: for ``r``, ``p``, ``y`` the mean and
+the spread of the rotation vector of R_est R_true^T (degrees a frame; a mean far from 0
+beside a small spread is a bias, which a trajectory integrates into drift), for ``X``,
+``Y``, ``Z`` those of t_est - t_true (metres a frame). ``--save-poses DIR`` writes each
+estimated trajectory in the KITTI layout (DIR/NN.txt) for further study.
 """
 
 from __future__ import annotations
@@ -83,6 +89,26 @@ def turn_gain(est: np.ndarray, gt: np.ndarray) -> dict:
             "true_yaw_std_deg": float(np.std(g))}
 
 
+def axis_errors(est: np.ndarray, gt: np.ndarray) -> dict:
+    """Mean and standard deviation over the frames of each axis of the frame-to-frame error:
+    the rotation vector of R_est R_true^T (``r``, ``p``, ``y``, degrees) and t_est - t_true
+    (``X``, ``Y``, ``Z``, metres)."""
+    if len(est) != len(gt) or len(gt) < 2:
+        raise ValueError(f"axis_errors: needs two trajectories of the same length, at least 2 "
+                         f"frames (got {len(est)} and {len(gt)})")
+    rot, tra = [], []
+    for i in range(len(gt) - 1):
+        e, g = np.linalg.inv(est[i]) @ est[i + 1], np.linalg.inv(gt[i]) @ gt[i + 1]
+        rot.append(np.degrees(rotation_vector(e[:3, :3] @ g[:3, :3].T)))
+        tra.append(e[:3, 3] - g[:3, 3])
+    rot, tra = np.asarray(rot), np.asarray(tra)
+    out = {c: {"mean_deg": float(rot[:, j].mean()), "std_deg": float(rot[:, j].std())}
+           for j, c in enumerate("rpy")}
+    out.update({c: {"mean_m": float(tra[:, j].mean()), "std_m": float(tra[:, j].std())}
+                for j, c in enumerate("XYZ")})
+    return out
+
+
 def main(argv=None):
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.data import open_sequence
@@ -94,6 +120,8 @@ def main(argv=None):
     p.add_argument("--seqs", default="07,10")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--save-poses", type=Path, default=None,
+                   help="write each estimated trajectory to DIR/NN.txt (KITTI layout)")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -102,6 +130,9 @@ def main(argv=None):
         seq = open_sequence(a.root, name)
         gt = np.linalg.inv(seq.poses[0]) @ seq.poses
         est = Odometry(weights=a.weights, device="cpu").run(seq, progress=False).poses
+        if a.save_poses:
+            a.save_poses.mkdir(parents=True, exist_ok=True)
+            np.savetxt(a.save_poses / f"{name}.txt", est[:, :3, :4].reshape(len(est), 12))
         rows = {}
         for parts in VARIANTS:
             m = kitti_metrics(gt, est if parts == "none" else with_truth(est, gt, parts))
@@ -116,6 +147,11 @@ def main(argv=None):
         except ValueError:   # a straight drive: no yaw to fit against
             rows["turn"] = None
             print(f"sequence {name} yaw: the drive does not turn, no gain", flush=True)
+        rows["axes"] = axes = axis_errors(est, gt)
+        print(f"sequence {name} error a frame, mean/std: " + ", ".join(
+            f"{c} {axes[c]['mean_deg']:+.4f}/{axes[c]['std_deg']:.4f} deg" for c in "rpy")
+            + ", " + ", ".join(f"{c} {axes[c]['mean_m']:+.4f}/{axes[c]['std_m']:.4f} m"
+                               for c in "XYZ"), flush=True)
         report[name] = rows
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))

@@ -82,13 +82,47 @@ def test_turn_gain_finds_a_scaled_and_shifted_yaw(budget, seed, gain, bias):
         budget.turn_gain(drive(np.zeros(5)), drive(np.zeros(5)))
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), bias=st.floats(-0.3, 0.3), dx=st.floats(-0.2, 0.2))
+def test_axis_errors_find_a_pitch_bias_and_a_forward_offset(budget, seed, bias, dx):
+    """Every estimated pose is the truth's turned by ``bias`` degrees of pitch (on the left,
+    so that R_est R_true^T is that pitch) and moved ``dx`` metres forward: the means give
+    both back, every spread is 0 and every other axis is 0."""
+    gt = trajectory(seed)
+    est = [np.eye(4)]
+    tilt = euler_to_matrix(torch.tensor([0.0, np.radians(bias), 0.0],
+                                        dtype=torch.float64)).numpy()
+    for i in range(len(gt) - 1):
+        r = rel(gt, i).copy()
+        r[:3, :3] = tilt @ r[:3, :3]
+        r[0, 3] += dx
+        est.append(est[-1] @ r)
+    a = budget.axis_errors(np.asarray(est), gt)
+    assert a["p"]["mean_deg"] == pytest.approx(bias, abs=1e-9)
+    assert a["X"]["mean_m"] == pytest.approx(dx, abs=1e-9)
+    for c in "rpy":
+        assert a[c]["std_deg"] == pytest.approx(0.0, abs=1e-7)
+    for c in "XYZ":
+        assert a[c]["std_m"] == pytest.approx(0.0, abs=1e-9)
+    assert a["r"]["mean_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert a["y"]["mean_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert a["Y"]["mean_m"] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="same length"):
+        budget.axis_errors(gt[:3], gt)
+
+
 def test_report_on_a_tiny_run(budget, tmp_path, capsys):
     simulate(tmp_path / "sim", seq="00", frames=6, seed=3)
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
                      epochs=1, overrides=TINY)
     r = budget.main([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--seqs", "00",
-                     "--json", str(tmp_path / "r.json")])["00"]
-    assert set(r) == set(budget.VARIANTS) | {"turn"}
+                     "--json", str(tmp_path / "r.json"), "--save-poses",
+                     str(tmp_path / "poses")])["00"]
+    assert set(r) == set(budget.VARIANTS) | {"turn", "axes"}
+    axes = r.pop("axes")
+    assert set(axes) == set("rpyXYZ")
+    saved = np.loadtxt(tmp_path / "poses" / "00.txt")
+    assert saved.shape == (6, 12)
     turn = r.pop("turn")          # the tiny street may drive straight: then no fit
     assert turn is None or set(turn) >= {"gain", "bias_deg", "residual_std_deg", "corr"}
     assert r["none"]["t_rel"] > 0
