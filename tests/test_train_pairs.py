@@ -81,6 +81,11 @@ def _rz(yaw: float) -> torch.Tensor:
     return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
 
 
+def _ry(pitch: float) -> torch.Tensor:
+    c, s = np.cos(pitch), np.sin(pitch)
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float32)
+
+
 def test_reversed_pairs_swap_source_and_target(prepped):
     ds = FramePairs(prepped, reverse_prob=1.0)
     item = ds[5]          # sequence 1, pair (1, 2), given as (2, 1)
@@ -233,6 +238,61 @@ def test_adding_the_turn_draw_left_the_older_draws_as_they_were(prepped):
         assert (old[i]["gap"], old[i]["yaw"], old[i]["scale"]) == (
             new[i]["gap"], new[i]["yaw"], new[i]["scale"])
         assert old[i]["turn"] == 0.0 != new[i]["turn"]
+
+
+def test_tilt_splits_one_pitch_between_the_two_clouds_of_a_pair(prepped):
+    """tilt_max_deg: the source's clouds turned by +d/2 about y, the target's by -d/2,
+    d in [-tilt_max_deg, tilt_max_deg]; with the turn too, the turn about z comes first."""
+    ds = FramePairs(prepped, tilt_max_deg=3.0, seed=6)
+    plain = FramePairs(prepped)
+    tilts = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        d = item["tilt"]
+        assert 0.0 < abs(d) <= np.radians(3.0) and item["turn"] == 0.0
+        tilts.append(d)
+        for keys, half in ((("src_points", "src_normals", "src_loss"), d / 2),
+                           (("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals"),
+                            -d / 2)):
+            for key in keys:
+                torch.testing.assert_close(item[key], ref[key] @ _ry(half).T, atol=1e-5,
+                                           rtol=0)
+    assert min(tilts) < 0.0 < max(tilts) and len(set(tilts)) == len(tilts)
+    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["tilt"],
+                               torch.tensor(tilts[:2], dtype=torch.float64))
+    assert plain[0]["tilt"] == 0.0 and collate_pairs([plain[0]])["tilt"].item() == 0.0
+    both = FramePairs(prepped, turn_max_deg=2.0, tilt_max_deg=3.0, seed=6)[0]
+    ref = plain[0]
+    want = ref["src_points"] @ _rz(both["turn"] / 2).T @ _ry(both["tilt"] / 2).T
+    torch.testing.assert_close(both["src_points"], want, atol=1e-5, rtol=0)
+
+
+def test_tilted_pairs_drive_over_a_crest(root):
+    """The pose that maps the tilted source onto the tilted target is
+    (Ry(-d/2) R Ry(-d/2), Ry(-d/2) t): its pitch is the true one minus d (the simulated
+    drive is flat and turns little in a frame, so the angles nearly add), checked through
+    the points."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    item = FramePairs([s], tilt_max_deg=10.0, seed=2)[0]
+    h = _ry(-item["tilt"] / 2).double()
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    rot, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
+    src = s.points[0].double()
+    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ h.T
+    got = item["src_points"].double() @ rot.T + t
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    pitch = lambda r: float(torch.asin(-r[2, 0]))                         # noqa: E731
+    assert pitch(rot) == pytest.approx(pitch(motion[:3, :3]) - item["tilt"], abs=1e-3)
+
+
+def test_adding_the_tilt_draw_left_the_older_draws_as_they_were(prepped):
+    kw = dict(reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3, turn_max_deg=2.0)
+    old, new = FramePairs(prepped, **kw), FramePairs(prepped, **kw, tilt_max_deg=1.0)
+    for i in range(len(old)):
+        assert (old[i]["gap"], old[i]["yaw"], old[i]["scale"], old[i]["turn"]) == (
+            new[i]["gap"], new[i]["yaw"], new[i]["scale"], new[i]["turn"])
+        assert old[i]["tilt"] == 0.0 != new[i]["tilt"]
 
 
 def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):

@@ -120,14 +120,15 @@ def test_augmentation_reaches_the_pairs_and_follows_the_epoch(root, tmp_path):
     trainer = build_trainer(None, root, ["00"], [], tmp_path / "run", device="cpu",
                             epochs=2, overrides={**TINY, "reverse_prob": 0.5,
                                                  "yaw_max_deg": 20.0, "seed": 4,
-                                                 "scale_max": 1.2, "turn_max_deg": 3.0})
+                                                 "scale_max": 1.2, "turn_max_deg": 3.0,
+                                                 "tilt_max_deg": 0.5})
     pairs = trainer.pairs
     assert (pairs.reverse_prob, pairs.yaw_max_deg, pairs.seed) == (0.5, 20.0, 4)
-    assert (pairs.scale_max, pairs.turn_max_deg) == (1.2, 3.0)
+    assert (pairs.scale_max, pairs.turn_max_deg, pairs.tilt_max_deg) == (1.2, 3.0, 0.5)
     assert trainer.fit() == "done" and pairs.epoch == 1      # set for each epoch's batches
     saved = TrainConfig.load(tmp_path / "run" / "config.json")
-    assert (saved.reverse_prob, saved.yaw_max_deg, saved.scale_max, saved.turn_max_deg) == (
-        0.5, 20.0, 1.2, 3.0)
+    assert (saved.reverse_prob, saved.yaw_max_deg, saved.scale_max, saved.turn_max_deg,
+            saved.tilt_max_deg) == (0.5, 20.0, 1.2, 3.0, 0.5)
 
 
 def test_max_steps_per_epoch_and_the_module_entry_point(root, tmp_path, capsys):

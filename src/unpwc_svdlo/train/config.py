@@ -41,7 +41,8 @@ class TrainConfig:
     pair by one random factor in [1/scale_max, scale_max], log-uniform, and the pair's
     translation with them (docs/decisions.md 48); ``turn_max_deg`` (0, off, by default)
     adds one random yaw in +-turn_max_deg degrees to a pair's motion, split between its
-    two clouds as on an arc (docs/decisions.md 50). ``ema_decay`` (0, off, by default)
+    two clouds as on an arc (docs/decisions.md 50), and ``tilt_max_deg`` (0, off) the same
+    about the sensor's y axis, a change of pitch (docs/decisions.md 51). ``ema_decay`` (0, off, by default)
     keeps an exponential moving average of the weights, updated after every step with that decay; validation scores
     it and ``best.pt`` holds it (docs/decisions.md 43).
     """
@@ -70,6 +71,7 @@ class TrainConfig:
     yaw_max_deg: float = 0.0
     scale_max: float = 1.0
     turn_max_deg: float = 0.0
+    tilt_max_deg: float = 0.0
     ema_decay: float = 0.0
 
     def __post_init__(self):
@@ -80,7 +82,7 @@ class TrainConfig:
         self.betas = tuple(float(b) for b in self.betas)
         self.frame_gaps = check_frame_gaps(self.frame_gaps, "TrainConfig: frame_gaps")
         check_augmentation(self.reverse_prob, self.yaw_max_deg, "TrainConfig", self.scale_max,
-                           self.turn_max_deg)
+                           self.turn_max_deg, self.tilt_max_deg)
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:

@@ -119,7 +119,11 @@ class FramePairs(Dataset):
     from [-turn_max_deg, turn_max_deg]: the motion (R, t) becomes
     (Rz(-d/2) R Rz(-d/2), Rz(-d/2) t), the same drive with its yaw changed by -d and the
     chord turned by half of it, as on an arc, so a car that drove straight now drives a
-    bend (decision 50). The draws are a function of
+    bend (decision 50); and ``tilt_max_deg`` > 0 does the same about the sensor's y axis
+    (source +d/2, target -d/2 of pitch, d drawn uniformly from [-tilt_max_deg,
+    tilt_max_deg]): the motion becomes (Ry(-d/2) R Ry(-d/2), Ry(-d/2) t), the same drive
+    over a crest or a dip whose pitch changes by -d a frame, the chord following by half
+    of it (decision 51). The draws are a function of
     (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
     replays exactly on resume and in every DataLoader worker.
 
@@ -127,17 +131,19 @@ class FramePairs(Dataset):
     (C0, 3) network clouds; ``src_loss`` (M, 3), ``tgt_loss`` (M', 3), ``tgt_loss_normals``
     (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (the source's index),
     ``gap`` (target index minus source index: g, or -g for a reversed pair), ``yaw``
-    (radians, 0.0 without augmentation), ``scale`` (1.0 without it) and ``turn`` (d,
-    radians, 0.0 without it).
+    (radians, 0.0 without augmentation), ``scale`` (1.0 without it), ``turn`` and ``tilt``
+    (d, radians, 0.0 without them).
     """
 
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
                  reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0,
-                 scale_max: float = 1.0, turn_max_deg: float = 0.0):
+                 scale_max: float = 1.0, turn_max_deg: float = 0.0,
+                 tilt_max_deg: float = 0.0):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
         gaps = check_frame_gaps(gaps, "FramePairs: gaps")
-        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max, turn_max_deg)
+        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max, turn_max_deg,
+                           tilt_max_deg)
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
@@ -145,6 +151,7 @@ class FramePairs(Dataset):
         self.sequences, self.gaps = sequences, gaps
         self.reverse_prob, self.yaw_max_deg = float(reverse_prob), float(yaw_max_deg)
         self.scale_max, self.turn_max_deg = float(scale_max), float(turn_max_deg)
+        self.tilt_max_deg = float(tilt_max_deg)
         self.seed, self.epoch = int(seed), 0
         self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
                       for k in range(len(s) - g)]
@@ -155,7 +162,7 @@ class FramePairs(Dataset):
     @property
     def augments(self) -> bool:
         return (self.reverse_prob > 0 or self.yaw_max_deg > 0 or self.scale_max > 1
-                or self.turn_max_deg > 0)
+                or self.turn_max_deg > 0 or self.tilt_max_deg > 0)
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch whose augmentation draws :meth:`__getitem__` makes."""
@@ -167,28 +174,33 @@ class FramePairs(Dataset):
     def __getitem__(self, i: int) -> dict:
         j, k, g = self.index[i]
         s = self.sequences[j]
-        a, b, yaw, scale, turn = k, k + g, 0.0, 1.0, 0.0
+        a, b, yaw, scale, turn, tilt = k, k + g, 0.0, 1.0, 0.0, 0.0
         if self.augments:
             rng = np.random.default_rng([self.seed, self.epoch, i])
-            # Drawn in this order always, so adding the scale and the turn left older
-            # runs' draws as they were.
+            # Drawn in this order always, so adding the scale, the turn and the tilt left
+            # older runs' draws as they were.
             reverse, u = rng.random() < self.reverse_prob, rng.uniform(-1.0, 1.0)
             v, w = rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)
+            x = rng.uniform(-1.0, 1.0)
             if reverse:
                 a, b, g = b, a, -g
             yaw = math.radians(self.yaw_max_deg) * u if self.yaw_max_deg > 0 else 0.0
             scale = self.scale_max ** v if self.scale_max > 1 else 1.0
             turn = math.radians(self.turn_max_deg) * w if self.turn_max_deg > 0 else 0.0
+            tilt = math.radians(self.tilt_max_deg) * x if self.tilt_max_deg > 0 else 0.0
         item = {"src_points": s.points[a], "src_normals": s.normals[a],
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
-                "yaw": yaw, "scale": scale, "turn": turn}
+                "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt}
         if yaw != 0.0:   # one turn about z for every cloud of the pair
             _turn(item, _CLOUD_KEYS, yaw)
         if turn != 0.0:  # half the turn each way: the pair's yaw changes by -turn
             _turn(item, _SRC_KEYS, turn / 2)
             _turn(item, _TGT_KEYS, -turn / 2)
+        if tilt != 0.0:  # the same about y: the pair's pitch changes by -tilt
+            _turn(item, _SRC_KEYS, tilt / 2, axis=1)
+            _turn(item, _TGT_KEYS, -tilt / 2, axis=1)
         if scale != 1.0:  # points only: a uniform scaling keeps every normal's direction
             for key in _POINT_KEYS:
                 item[key] = item[key] * scale
@@ -200,23 +212,27 @@ _TGT_KEYS = ("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals")
 _CLOUD_KEYS = _SRC_KEYS + _TGT_KEYS
 
 
-def _turn(item: dict, keys: tuple[str, ...], angle: float) -> None:
+def _turn(item: dict, keys: tuple[str, ...], angle: float, axis: int = 2) -> None:
     """Turns the clouds ``item[key]`` (points or normals, (N, 3) rows) by ``angle`` radians
-    about the sensor's z axis, in place in the dict."""
-    rz_t = euler_to_matrix(torch.tensor([0.0, 0.0, angle], dtype=torch.float64)).T
+    about the sensor's z axis (``axis`` 2; 1: its y axis), in place in the dict."""
+    euler = [0.0, 0.0, 0.0]
+    euler[axis] = angle
+    rz_t = euler_to_matrix(torch.tensor(euler, dtype=torch.float64)).T
     for key in keys:
         item[key] = item[key] @ rz_t.to(item[key].dtype).to(item[key].device)
 _POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
 
 
 def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0,
-                       turn_max_deg=0.0) -> None:
+                       turn_max_deg=0.0, tilt_max_deg=0.0) -> None:
     """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1,
-    0 <= yaw_max_deg <= 180, 1 <= scale_max <= 2 and 0 <= turn_max_deg <= 10."""
+    0 <= yaw_max_deg <= 180, 1 <= scale_max <= 2, 0 <= turn_max_deg <= 10 and
+    0 <= tilt_max_deg <= 10."""
     for name, v, lo, hi in (("reverse_prob", reverse_prob, 0.0, 1.0),
                             ("yaw_max_deg", yaw_max_deg, 0.0, 180.0),
                             ("scale_max", scale_max, 1.0, 2.0),
-                            ("turn_max_deg", turn_max_deg, 0.0, 10.0)):
+                            ("turn_max_deg", turn_max_deg, 0.0, 10.0),
+                            ("tilt_max_deg", tilt_max_deg, 0.0, 10.0)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
             raise ValueError(f"{what}: {name} must be a number in [{lo:g}, {hi:g}], "
                              f"got {v!r}")
@@ -226,8 +242,8 @@ def collate_pairs(items: list[dict]) -> dict:
     """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
     :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
     (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
-    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw``, ``scale`` and ``turn`` (B,)
-    float64."""
+    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw``, ``scale``, ``turn`` and ``tilt``
+    (B,) float64."""
     out = {key: torch.stack([it[key] for it in items])
            for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
     out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
@@ -240,5 +256,7 @@ def collate_pairs(items: list[dict]) -> dict:
     out["scale"] = torch.tensor([float(it.get("scale", 1.0)) for it in items],
                                 dtype=torch.float64)
     out["turn"] = torch.tensor([float(it.get("turn", 0.0)) for it in items],
+                               dtype=torch.float64)
+    out["tilt"] = torch.tensor([float(it.get("tilt", 0.0)) for it in items],
                                dtype=torch.float64)
     return out
