@@ -49,13 +49,17 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     return so3_log(torch.from_numpy(R)).numpy()
 
 
+def relative_poses(poses: np.ndarray) -> np.ndarray:
+    """The frame-to-frame poses of an (N, 4, 4) trajectory: (N - 1, 4, 4)."""
+    return np.linalg.inv(poses[:-1]) @ poses[1:]
+
+
 def with_truth(est: np.ndarray, gt: np.ndarray, parts: str) -> np.ndarray:
     """The trajectory of ``est``'s frame-to-frame poses with ``parts`` taken from ``gt``'s
     (both (N, 4, 4), frame 0 at the identity)."""
     keep_rot = np.array([c not in parts for c in "rpy"], float)
     out = [np.eye(4)]
-    for i in range(len(est) - 1):
-        e, g = np.linalg.inv(est[i]) @ est[i + 1], np.linalg.inv(gt[i]) @ gt[i + 1]
+    for e, g in zip(relative_poses(est), relative_poses(gt)):
         rel = e.copy()
         err = rotation_vector(e[:3, :3] @ g[:3, :3].T)
         rel[:3, :3] = rotation_from_vector(err * keep_rot) @ g[:3, :3]
@@ -69,8 +73,7 @@ def with_truth(est: np.ndarray, gt: np.ndarray, parts: str) -> np.ndarray:
 def frame_yaws(poses: np.ndarray) -> np.ndarray:
     """The yaw (degrees, the z part of the rotation vector) of each frame-to-frame rotation
     of an (N, 4, 4) trajectory: (N - 1,)."""
-    return np.degrees([rotation_vector((np.linalg.inv(poses[i]) @ poses[i + 1])[:3, :3])[2]
-                       for i in range(len(poses) - 1)])
+    return np.degrees([rotation_vector(r[:3, :3])[2] for r in relative_poses(poses)])
 
 
 def turn_gain(est: np.ndarray, gt: np.ndarray) -> dict:
@@ -96,12 +99,9 @@ def axis_errors(est: np.ndarray, gt: np.ndarray) -> dict:
     if len(est) != len(gt) or len(gt) < 2:
         raise ValueError(f"axis_errors: needs two trajectories of the same length, at least 2 "
                          f"frames (got {len(est)} and {len(gt)})")
-    rot, tra = [], []
-    for i in range(len(gt) - 1):
-        e, g = np.linalg.inv(est[i]) @ est[i + 1], np.linalg.inv(gt[i]) @ gt[i + 1]
-        rot.append(np.degrees(rotation_vector(e[:3, :3] @ g[:3, :3].T)))
-        tra.append(e[:3, 3] - g[:3, 3])
-    rot, tra = np.asarray(rot), np.asarray(tra)
+    e, g = relative_poses(est), relative_poses(gt)
+    rot = np.degrees([rotation_vector(a[:3, :3] @ b[:3, :3].T) for a, b in zip(e, g)])
+    tra = e[:, :3, 3] - g[:, :3, 3]
     out = {c: {"mean_deg": float(rot[:, j].mean()), "std_deg": float(rot[:, j].std())}
            for j, c in enumerate("rpy")}
     out.update({c: {"mean_m": float(tra[:, j].mean()), "std_m": float(tra[:, j].std())}

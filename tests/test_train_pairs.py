@@ -86,6 +86,46 @@ def _ry(pitch: float) -> torch.Tensor:
     return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float32)
 
 
+def _check_split(ds, plain, key, rot, max_deg, others):
+    """Every item of ``ds`` is ``plain``'s with the source's clouds (network and loss, points
+    and normals) turned by +d/2 and the target's by -d/2 (``rot(angle)`` the turn), d =
+    item[key] in [-max_deg, max_deg] degrees, spread and distinct; ``others`` the draws that
+    stay off; collated as (B,) float64, 0.0 without the option."""
+    draws = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        d = item[key]
+        assert 0.0 < abs(d) <= np.radians(max_deg)
+        assert {k: item[k] for k in others} == others
+        draws.append(d)
+        for keys, half in ((("src_points", "src_normals", "src_loss"), d / 2),
+                           (("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals"),
+                            -d / 2)):
+            for k in keys:
+                torch.testing.assert_close(item[k], ref[k] @ rot(half).T, atol=1e-5, rtol=0)
+    assert len(draws) > 2 and min(draws) < 0.0 < max(draws) and len(set(draws)) == len(draws)
+    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])[key],
+                               torch.tensor(draws[:2], dtype=torch.float64))
+    assert plain[0][key] == 0.0 and collate_pairs([plain[0]])[key].item() == 0.0
+
+
+def _split_motion(root, key, rot):
+    """The first pair of street 00 with ``key``_max_deg 10: checks through the points that
+    the pose mapping its source onto its target is (H R H, H t), H = rot(-d/2), (R, t) the
+    true motion; returns the item, the true motion and H R H."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    item = FramePairs([s], seed=2, **{f"{key}_max_deg": 10.0})[0]
+    h = rot(-item[key] / 2).double()
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    r, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
+    src = s.points[0].double()
+    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ h.T   # truly moved, then the target's turn
+    got = item["src_points"].double() @ r.T + t
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    return item, motion, r
+
+
 def test_reversed_pairs_swap_source_and_target(prepped):
     ds = FramePairs(prepped, reverse_prob=1.0)
     item = ds[5]          # sequence 1, pair (1, 2), given as (2, 1)
@@ -192,40 +232,15 @@ def test_adding_the_scale_draw_left_the_older_draws_as_they_were(prepped):
 def test_turn_splits_one_yaw_between_the_two_clouds_of_a_pair(prepped):
     """turn_max_deg: the source's clouds (network and loss, points and normals) turned by
     +d/2 about z, the target's by -d/2, d in [-turn_max_deg, turn_max_deg]."""
-    ds = FramePairs(prepped, turn_max_deg=4.0, seed=6)
-    plain = FramePairs(prepped)
-    turns = []
-    for i in range(len(ds)):
-        item, ref = ds[i], plain[i]
-        d = item["turn"]
-        assert 0.0 < abs(d) <= np.radians(4.0) and item["yaw"] == 0.0 and item["scale"] == 1.0
-        turns.append(d)
-        for keys, half in ((("src_points", "src_normals", "src_loss"), d / 2),
-                           (("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals"),
-                            -d / 2)):
-            for key in keys:
-                torch.testing.assert_close(item[key], ref[key] @ _rz(half).T, atol=1e-5,
-                                           rtol=0)
-    assert min(turns) < 0.0 < max(turns) and len(set(turns)) == len(turns)
-    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["turn"],
-                               torch.tensor(turns[:2], dtype=torch.float64))
-    assert plain[0]["turn"] == 0.0 and collate_pairs([plain[0]])["turn"].item() == 0.0
+    _check_split(FramePairs(prepped, turn_max_deg=4.0, seed=6), FramePairs(prepped), "turn",
+                 _rz, 4.0, {"yaw": 0.0, "scale": 1.0, "tilt": 0.0})
 
 
 def test_turned_pairs_drive_the_same_arc_with_another_yaw(root):
     """The pose that maps the turned source onto the turned target is
     (Rz(-d/2) R Rz(-d/2), Rz(-d/2) t): its yaw is the true one minus d, and the chord's
     direction moves by half of that, as on a circular arc (checked through the points)."""
-    (name, seq), = open_sequences(root, ["00"])
-    s = PreprocessedSequence(name, seq, PRE, 16)
-    item = FramePairs([s], turn_max_deg=10.0, seed=2)[0]
-    h = _rz(-item["turn"] / 2).double()
-    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
-    rot, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
-    src = s.points[0].double()
-    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ h.T   # truly moved, then the target's turn
-    got = item["src_points"].double() @ rot.T + t
-    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    item, motion, rot = _split_motion(root, "turn", _rz)
     yaw = lambda r: float(torch.atan2(r[1, 0], r[0, 0]))                 # noqa: E731
     assert yaw(rot) == pytest.approx(yaw(motion[:3, :3]) - item["turn"], abs=1e-6)
 
@@ -243,24 +258,9 @@ def test_adding_the_turn_draw_left_the_older_draws_as_they_were(prepped):
 def test_tilt_splits_one_pitch_between_the_two_clouds_of_a_pair(prepped):
     """tilt_max_deg: the source's clouds turned by +d/2 about y, the target's by -d/2,
     d in [-tilt_max_deg, tilt_max_deg]; with the turn too, the turn about z comes first."""
-    ds = FramePairs(prepped, tilt_max_deg=3.0, seed=6)
     plain = FramePairs(prepped)
-    tilts = []
-    for i in range(len(ds)):
-        item, ref = ds[i], plain[i]
-        d = item["tilt"]
-        assert 0.0 < abs(d) <= np.radians(3.0) and item["turn"] == 0.0
-        tilts.append(d)
-        for keys, half in ((("src_points", "src_normals", "src_loss"), d / 2),
-                           (("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals"),
-                            -d / 2)):
-            for key in keys:
-                torch.testing.assert_close(item[key], ref[key] @ _ry(half).T, atol=1e-5,
-                                           rtol=0)
-    assert min(tilts) < 0.0 < max(tilts) and len(set(tilts)) == len(tilts)
-    torch.testing.assert_close(collate_pairs([ds[0], ds[1]])["tilt"],
-                               torch.tensor(tilts[:2], dtype=torch.float64))
-    assert plain[0]["tilt"] == 0.0 and collate_pairs([plain[0]])["tilt"].item() == 0.0
+    _check_split(FramePairs(prepped, tilt_max_deg=3.0, seed=6), plain, "tilt", _ry, 3.0,
+                 {"yaw": 0.0, "scale": 1.0, "turn": 0.0})
     both = FramePairs(prepped, turn_max_deg=2.0, tilt_max_deg=3.0, seed=6)[0]
     ref = plain[0]
     want = ref["src_points"] @ _rz(both["turn"] / 2).T @ _ry(both["tilt"] / 2).T
@@ -272,16 +272,7 @@ def test_tilted_pairs_drive_over_a_crest(root):
     (Ry(-d/2) R Ry(-d/2), Ry(-d/2) t): its pitch is the true one minus d (the simulated
     drive is flat and turns little in a frame, so the angles nearly add), checked through
     the points."""
-    (name, seq), = open_sequences(root, ["00"])
-    s = PreprocessedSequence(name, seq, PRE, 16)
-    item = FramePairs([s], tilt_max_deg=10.0, seed=2)[0]
-    h = _ry(-item["tilt"] / 2).double()
-    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
-    rot, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
-    src = s.points[0].double()
-    want = (src @ motion[:3, :3].T + motion[:3, 3]) @ h.T
-    got = item["src_points"].double() @ rot.T + t
-    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    item, motion, rot = _split_motion(root, "tilt", _ry)
     pitch = lambda r: float(torch.asin(-r[2, 0]))                         # noqa: E731
     assert pitch(rot) == pytest.approx(pitch(motion[:3, :3]) - item["tilt"], abs=1e-3)
 

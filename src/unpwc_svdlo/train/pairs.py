@@ -195,12 +195,10 @@ class FramePairs(Dataset):
                 "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt}
         if yaw != 0.0:   # one turn about z for every cloud of the pair
             _turn(item, _CLOUD_KEYS, yaw)
-        if turn != 0.0:  # half the turn each way: the pair's yaw changes by -turn
-            _turn(item, _SRC_KEYS, turn / 2)
-            _turn(item, _TGT_KEYS, -turn / 2)
+        if turn != 0.0:  # the pair's yaw changes by -turn
+            _split(item, turn, axis=2)
         if tilt != 0.0:  # the same about y: the pair's pitch changes by -tilt
-            _turn(item, _SRC_KEYS, tilt / 2, axis=1)
-            _turn(item, _TGT_KEYS, -tilt / 2, axis=1)
+            _split(item, tilt, axis=1)
         if scale != 1.0:  # points only: a uniform scaling keeps every normal's direction
             for key in _POINT_KEYS:
                 item[key] = item[key] * scale
@@ -210,6 +208,7 @@ class FramePairs(Dataset):
 _SRC_KEYS = ("src_points", "src_normals", "src_loss")
 _TGT_KEYS = ("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals")
 _CLOUD_KEYS = _SRC_KEYS + _TGT_KEYS
+_POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
 
 
 def _turn(item: dict, keys: tuple[str, ...], angle: float, axis: int = 2) -> None:
@@ -217,10 +216,16 @@ def _turn(item: dict, keys: tuple[str, ...], angle: float, axis: int = 2) -> Non
     about the sensor's z axis (``axis`` 2; 1: its y axis), in place in the dict."""
     euler = [0.0, 0.0, 0.0]
     euler[axis] = angle
-    rz_t = euler_to_matrix(torch.tensor(euler, dtype=torch.float64)).T
+    r_t = euler_to_matrix(torch.tensor(euler, dtype=torch.float64)).T
     for key in keys:
-        item[key] = item[key] @ rz_t.to(item[key].dtype).to(item[key].device)
-_POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
+        item[key] = item[key] @ r_t.to(item[key].dtype).to(item[key].device)
+
+
+def _split(item: dict, angle: float, axis: int) -> None:
+    """Half of ``angle`` each way about ``axis``: the source's clouds by +angle/2, the
+    target's by -angle/2, so the pair's motion turns by -angle as on an arc."""
+    _turn(item, _SRC_KEYS, angle / 2, axis)
+    _turn(item, _TGT_KEYS, -angle / 2, axis)
 
 
 def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0,
