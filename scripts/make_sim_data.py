@@ -8,8 +8,8 @@ has 100-400 m segments). 13 and 14 (150 frames each) are more validation streets
 session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md); 15-18
 (300 frames each, seeds 1015-1018 as they come, not picked) were added in session 13
 because the three 150-frame ones, all driven at about 1.02 m/frame, no longer ranked
-checkpoints the way the test sequences do (decision 47). 19-24 (300 frames each, seeds
-1019-1024) are more training streets, added in session 16 because the training streets'
+checkpoints the way the test sequences do (decision 47). 19-30 (300 frames each, seeds
+1019-1030) are more training streets, added in session 16 because the training streets'
 yaw errors spread a third as much as the unseen ones' (decision 52). All are streets; seeds are
 fixed, so every machine writes the same data. 12 (200 frames) is a tunnel, for the
 degeneracy check.
@@ -26,9 +26,9 @@ SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
          **{f"{i:02d}": (400, "street") for i in range(7, 11)},
          "11": (150, "street"), "12": (200, "tunnel"),
          "13": (150, "street"), "14": (150, "street"),
-         **{f"{i:02d}": (300, "street") for i in range(15, 25)}}
+         **{f"{i:02d}": (300, "street") for i in range(15, 31)}}
 TRAIN, TEST = [f"{i:02d}" for i in range(7)], ["07", "08", "09", "10"]
-TRAIN_MORE = [f"{i:02d}" for i in range(19, 25)]   # session 16's extra training streets
+TRAIN_MORE = [f"{i:02d}" for i in range(19, 31)]   # session 16's extra training streets
 VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 
