@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from unpwc_svdlo.data.simulate import simulate
 from unpwc_svdlo.geometry.se3 import euler_to_matrix
@@ -36,6 +36,7 @@ def rel(poses, i):
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10**6))
+@example(seed=363051)
 def test_taking_parts_from_the_truth(budget, seed):
     gt, est = trajectory(seed), trajectory(seed + 1)
     np.testing.assert_allclose(budget.with_truth(est, gt, ""), est, atol=1e-9)
@@ -44,9 +45,11 @@ def test_taking_parts_from_the_truth(budget, seed):
     xyz = budget.with_truth(est, gt, "XYZ")       # the other way round
     for i in range(len(gt) - 1):
         np.testing.assert_allclose(rel(rot, i)[:3, :3], rel(gt, i)[:3, :3], atol=1e-9)
-        np.testing.assert_allclose(rel(rot, i)[:3, 3], rel(est, i)[:3, 3], atol=1e-12)
-        np.testing.assert_allclose(rel(xyz, i)[:3, :3], rel(est, i)[:3, :3], atol=1e-12)
-        np.testing.assert_allclose(rel(xyz, i)[:3, 3], rel(gt, i)[:3, 3], atol=1e-12)
+        # 1e-9 throughout: the trajectory is composed and taken apart again, and the kept
+        # rotation goes through the log and exp maps (seed 363051 is 9.5e-12 off)
+        np.testing.assert_allclose(rel(rot, i)[:3, 3], rel(est, i)[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(rel(xyz, i)[:3, :3], rel(est, i)[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(rel(xyz, i)[:3, 3], rel(gt, i)[:3, 3], atol=1e-9)
         # only the yaw of the error is left: R_rp R_true^T turns about z alone
         e = budget.rotation_vector(rel(budget.with_truth(est, gt, "rp"), i)[:3, :3]
                                    @ rel(gt, i)[:3, :3].T)
