@@ -10,9 +10,9 @@ session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md)
 because the three 150-frame ones, all driven at about 1.02 m/frame, no longer ranked
 checkpoints the way the test sequences do (decision 47). 19-30 (300 frames each, seeds
 1019-1030) are more training streets, added in session 16 because the per-frame yaw
-error on a training street spread a quarter as much as on an unseen one (decision 52). All are streets; seeds are
-fixed, so every machine writes the same data. 12 (200 frames) is a tunnel, for the
-degeneracy check.
+error on a training street spread a quarter as much as on an unseen one (decision 52).
+All are streets; seeds are fixed, so every machine writes the same data. 12 (200 frames)
+is a tunnel, for the degeneracy check.
 """
 
 from __future__ import annotations

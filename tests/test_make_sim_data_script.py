@@ -21,7 +21,7 @@ def test_roles_are_disjoint_and_known(sim):
     assert sim.SPLIT["12"][1] == "tunnel"   # the degeneracy check, in no role
 
 
-def test_unknown_sequence_is_a_clear_error(sim, tmp_path, capsys):
+def test_unknown_sequence_is_a_clear_error(sim, tmp_path):
     with pytest.raises(SystemExit) as err:
         sim.main([str(tmp_path), "--only", "07,99", "--workers", "1"])
     assert "unknown sequences ['99']" in str(err.value)
