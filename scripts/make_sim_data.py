@@ -10,7 +10,9 @@ session 8 because one 150 m sequence picked checkpoints poorly (docs/results.md)
 because the three 150-frame ones, all driven at about 1.02 m/frame, no longer ranked
 checkpoints the way the test sequences do (decision 47). 19-30 (300 frames each, seeds
 1019-1030) are more training streets, added in session 16 because the per-frame yaw
-error on a training street spread a quarter as much as on an unseen one (decision 52).
+error on a training street spread a quarter as much as on an unseen one (decision 52);
+31-42 (the same, seeds 1031-1042) were added in session 17 because those twelve had
+helped (decision 53).
 All are streets; seeds are fixed, so every machine writes the same data. 12 (200 frames)
 is a tunnel, for the degeneracy check.
 """
@@ -26,9 +28,9 @@ SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
          **{f"{i:02d}": (400, "street") for i in range(7, 11)},
          "11": (150, "street"), "12": (200, "tunnel"),
          "13": (150, "street"), "14": (150, "street"),
-         **{f"{i:02d}": (300, "street") for i in range(15, 31)}}
+         **{f"{i:02d}": (300, "street") for i in range(15, 43)}}
 TRAIN, TEST = [f"{i:02d}" for i in range(7)], ["07", "08", "09", "10"]
-TRAIN_MORE = [f"{i:02d}" for i in range(19, 31)]   # session 16's extra training streets
+TRAIN_MORE = [f"{i:02d}" for i in range(19, 43)]   # sessions 16 (19-30) and 17 (31-42)
 VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 
