@@ -20,6 +20,7 @@ is a tunnel, for the degeneracy check.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -35,7 +36,9 @@ VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 
 def one(args):
-    root, seq = args
+    root, seq, threads = args
+    import torch
+    torch.set_num_threads(threads)   # workers that each take every core fight (decision 53)
     from unpwc_svdlo.data.simulate import simulate
     frames, scene = SPLIT[seq]
     done = Path(root) / "sequences" / seq / "velodyne" / f"{frames - 1:06d}.bin"
@@ -54,8 +57,9 @@ def main(argv=None):
     bad = [s for s in seqs if s not in SPLIT]
     if bad:
         sys.exit(f"make_sim_data: unknown sequences {bad}; known: {sorted(SPLIT)}")
+    threads = max(1, (os.cpu_count() or 1) // a.workers)
     with ProcessPoolExecutor(a.workers) as ex:
-        for seq in ex.map(one, [(a.root, s) for s in seqs]):
+        for seq in ex.map(one, [(a.root, s, threads) for s in seqs]):
             print("simulated", seq, flush=True)
 
 
