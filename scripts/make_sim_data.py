@@ -12,9 +12,8 @@ checkpoints the way the test sequences do (decision 47). 19-30 (300 frames each,
 1019-1030) are more training streets, added in session 16 because the per-frame yaw
 error on a training street spread a quarter as much as on an unseen one (decision 52);
 31-42 (the same, seeds 1031-1042) were added in session 17 because those twelve had
-helped (decision 53).
-All are streets; seeds are fixed, so every machine writes the same data. 12 (200 frames)
-is a tunnel, for the degeneracy check.
+helped (decision 53). All are streets; seeds are fixed, so every machine writes the same
+data. 12 (200 frames) is a tunnel, for the degeneracy check.
 """
 
 from __future__ import annotations
@@ -35,10 +34,14 @@ TRAIN_MORE = [f"{i:02d}" for i in range(19, 43)]   # sessions 16 (19-30) and 17 
 VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 
-def one(args):
-    root, seq, threads = args
+def share_cores(threads):
+    """Each worker's torch threads: workers that each take every core fight (decision 53)."""
     import torch
-    torch.set_num_threads(threads)   # workers that each take every core fight (decision 53)
+    torch.set_num_threads(threads)
+
+
+def one(args):
+    root, seq = args
     from unpwc_svdlo.data.simulate import simulate
     frames, scene = SPLIT[seq]
     done = Path(root) / "sequences" / seq / "velodyne" / f"{frames - 1:06d}.bin"
@@ -58,8 +61,8 @@ def main(argv=None):
     if bad:
         sys.exit(f"make_sim_data: unknown sequences {bad}; known: {sorted(SPLIT)}")
     threads = max(1, (os.cpu_count() or 1) // a.workers)
-    with ProcessPoolExecutor(a.workers) as ex:
-        for seq in ex.map(one, [(a.root, s, threads) for s in seqs]):
+    with ProcessPoolExecutor(a.workers, initializer=share_cores, initargs=(threads,)) as ex:
+        for seq in ex.map(one, [(a.root, s) for s in seqs]):
             print("simulated", seq, flush=True)
 
 
