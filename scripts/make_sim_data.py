@@ -13,9 +13,10 @@ checkpoints the way the test sequences do (decision 47). 19-30 (300 frames each,
 error on a training street spread a quarter as much as on an unseen one (decision 52);
 31-42 (the same, seeds 1031-1042) were added in session 17 because those twelve had
 helped (decision 53); 43-54 (the same, seeds 1043-1054) were added in session 18 for the
-next runs (decision 54); 55-66 (the same, seeds 1055-1066) were added in session 20 because
-each twelve so far had helped more than an epoch on the same streets (decision 56). All are streets; seeds are fixed, so every machine writes the
-same data. 12 (200 frames) is a tunnel, for the degeneracy check.
+next runs (decision 54); 55-66 (the same, seeds 1055-1066) were added in session 20
+because each twelve so far had helped more than an epoch on the same streets (decision
+56). All are streets; seeds are fixed, so every machine writes the same data. 12 (200
+frames) is a tunnel, for the degeneracy check.
 """
 
 from __future__ import annotations
