@@ -16,8 +16,8 @@ helped (decision 53); 43-54 (the same, seeds 1043-1054) were added in session 18
 next runs (decision 54); 55-66 (the same, seeds 1055-1066) were added in session 20
 because each twelve so far had helped more than an epoch on the same streets (decision
 56); 67-78 (the same, seeds 1067-1078) were added in session 21 because a second epoch on
-the 55 streets no longer helped (decision 57). All are streets; seeds are fixed, so every machine writes the same data. 12 (200
-frames) is a tunnel, for the degeneracy check.
+the 55 streets no longer helped (decision 57). All are streets; seeds are fixed, so every
+machine writes the same data. 12 (200 frames) is a tunnel, for the degeneracy check.
 """
 
 from __future__ import annotations
