@@ -226,10 +226,10 @@ def main(argv=None):
                    help="frame pairs per network call in Odometry.run (default: 16 on CUDA)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--prepare-ahead", action="store_true",
-                   help="pipelined rows also prepare scans in the pipeline's stage thread (on "
-                        "CUDA: pinned copy and preprocessing on a second stream); off by "
-                        "default until a GPU run has tested it")
+    p.add_argument("--prepare-ahead", action=argparse.BooleanOptionalAction, default=None,
+                   help="whether pipelined rows also prepare scans in the pipeline's stage "
+                        "thread (on CUDA: pinned copy and preprocessing on a second stream); "
+                        "default: Odometry.run's own choice, on CUDA only")
     p.add_argument("--prefetch", type=int, default=None,
                    help="Odometry.run's prefetch for the pipelined rows (default: its own, "
                         "twice the batch); every model also gets a prefetch-0 row")
@@ -250,8 +250,8 @@ def main(argv=None):
         sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
     if args.frames < 4:
         sys.exit("bench_odometry: --frames must be at least 4")
-    if args.prepare_ahead:
-        odo_mod.Odometry._prepare_ahead = True
+    if args.prepare_ahead is not None:
+        odo_mod.Odometry._prepare_ahead = args.prepare_ahead
     if args.prefetch is not None and args.prefetch < 1:
         sys.exit("bench_odometry: --prefetch must be at least 1 (prefetch 0 is the peer row)")
     if args.repeat < 1:

@@ -7,8 +7,11 @@
 #      selectable pruned2 FPS and fused/split p2pl forwards); with TEST_K only those that
 #      match it first (pytest -k), the others after the benchmarks;
 #   3. bench_cuda.py (every op and every selectable kernel in one run);
-#   4. bench_odometry.py on CUDA (pipelined and serial in one run), lite and default, then
-#      again with the CUDA stage thread (--prepare-ahead; AHEAD_S=0 skips it).
+#   4. bench_odometry.py on CUDA (pipelined, with run's CUDA stage thread by default, and
+#      serial in one run), lite and default, then again with reading alone ahead
+#      (--no-prepare-ahead; AHEAD_S=0 skips it);
+#   5. with HIGH_S > 0, tests/test_cuda_highlevel.py (network, Odometry, trainer on CUDA).
+# Wheels in .whl/ (carry it: torch-fps, the Triton FPS peer) are installed without network.
 #   bash scripts/gpu_verify.sh
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -18,6 +21,10 @@ source scripts/gpu_build.sh > "$OUT/build_info.txt" 2>&1 || { cat "$OUT/build_in
 cat "$OUT/build_info.txt"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 stamp built
+if ls .whl/*.whl > /dev/null 2>&1; then
+  python -m pip install -q --no-deps --no-index .whl/*.whl > "$OUT/wheels.log" 2>&1
+  echo "wheels from .whl: exit $?"
+fi
 timeout "${TEST_S:-170}" python -m pytest -q -rf -p no:cacheprovider -m cuda tests/test_cuda.py \
   -k "${TEST_K:-cuda}" > "$OUT/tests_cuda.log" 2>&1
 echo "cuda tests exit $?"; tail -n 12 "$OUT/tests_cuda.log"
@@ -32,12 +39,18 @@ timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --fram
   > "$OUT/bench_odometry.log" 2>&1
 echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
 stamp "odometry bench"
-if [ "${AHEAD_S:-90}" -gt 0 ]; then   # the CUDA stage thread of Odometry.run (--prepare-ahead)
+if [ "${AHEAD_S:-90}" -gt 0 ]; then   # reading alone ahead, the stage thread off
   timeout "${AHEAD_S:-90}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
-    --models lite,default --no-kiss --prepare-ahead --json "$OUT/bench_odometry_cuda_ahead.json" \
-    > "$OUT/bench_odometry_ahead.log" 2>&1
-  echo "bench_odometry --prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_ahead.log"
-  stamp "odometry bench, prepare-ahead"
+    --models lite,default --no-kiss --no-prepare-ahead \
+    --json "$OUT/bench_odometry_cuda_reading_only.json" > "$OUT/bench_odometry_reading.log" 2>&1
+  echo "bench_odometry --no-prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_reading.log"
+  stamp "odometry bench, reading alone ahead"
+fi
+if [ "${HIGH_S:-0}" -gt 0 ]; then
+  timeout "${HIGH_S}" python -m pytest -q -rf -p no:cacheprovider -m cuda \
+    tests/test_cuda_highlevel.py > "$OUT/tests_cuda_highlevel.log" 2>&1
+  echo "cuda high-level tests exit $?"; tail -n 8 "$OUT/tests_cuda_highlevel.log"
+  stamp "cuda high-level tests"
 fi
 if [ -n "${TEST_K:-}" ]; then   # the kernel tests the first round left out, in what is left
   timeout "${REST_S:-120}" python -m pytest -q -rf -p no:cacheprovider -m cuda tests/test_cuda.py \

@@ -39,8 +39,8 @@ def test_fps_cuda_equals_cpu_and_naive_loop(pts, data, dtype):
 
 
 # UNPWC_FPS_KERNEL values: the 8-warp and 32-warp pruned kernels (float32, 1025..8192 points;
-# pruned is the default; pruned2 waits for a GPU run), the plain register kernel and the cluster kernel.
-FPS_KERNELS = ["pruned", "pruned2", "block", "cluster"]
+# pruned2 is the default), the plain register kernel and the cluster kernel.
+FPS_KERNELS = ["pruned2", "pruned", "block", "cluster"]
 
 
 @pytest.mark.parametrize("kernel", FPS_KERNELS)
@@ -238,7 +238,7 @@ def test_normals_cuda_every_k_bucket(k):
 
 
 # ---------------------------------------------------------------- p2pl_solve
-P2PL_KERNELS = ["twopass", "fused", "split"]  # UNPWC_P2PL_KERNEL values, the default first
+P2PL_KERNELS = ["split", "fused", "twopass"]  # UNPWC_P2PL_KERNEL values, the default first
 
 
 def p2pl_kernel(kernel):

@@ -55,6 +55,26 @@ def test_cuda_batched_run_equals_stepping_and_torch_stays_on_device(street):
     assert isinstance(out, torch.Tensor) and out.shape == (4, 4)
 
 
+def test_cuda_run_prepares_ahead_by_default_and_equals_serial_bit_for_bit(street):
+    """On CUDA, run's stage thread (pinned copy, preprocessing on a side stream) is on by
+    default; its trajectory is that of prefetch 0 (everything on the calling thread) bit for
+    bit, a bad frame included, and that of the stage thread switched off."""
+    scans, _ = street
+    frames = list(scans[:3]) + [np.full((50, 4), np.nan, np.float32)] + list(scans[3:])
+    odo = odometry("cuda", batch_size=3)
+    assert odo._prepare_ahead is None
+    with pytest.warns(UserWarning):
+        serial = odo.run(frames, progress=False, prefetch=0)
+    for ahead in (None, False):
+        odo._prepare_ahead = ahead
+        with pytest.warns(UserWarning):
+            piped = odo.run(frames, progress=False)
+        np.testing.assert_array_equal(piped.poses, serial.poses)
+        np.testing.assert_array_equal(piped.score, serial.score)
+        np.testing.assert_array_equal(piped.skipped, serial.skipped)
+    assert serial.skipped.tolist() == [False, False, False, True, False, False, False]
+
+
 def test_hybrid_refine_on_cuda_matches_cpu(street):
     scans, _ = street
     cpu = odometry("cpu", refine="p2pl").run(scans, progress=False)

@@ -744,15 +744,15 @@ enum class FpsKernel { kPruned2, kPruned, kBlock, kCluster };
 
 FpsKernel fps_kernel_choice() {
   const char* env = std::getenv("UNPWC_FPS_KERNEL");
-  // The default stays the kernel measured and tested on a GPU (session 3); pruned2 is
-  // selectable until a GPU run has tested and timed it (docs/cuda.md).
-  if (env == nullptr || *env == 0 || std::strcmp(env, "pruned") == 0) return FpsKernel::kPruned;
-  if (std::strcmp(env, "pruned2") == 0) return FpsKernel::kPruned2;
+  // pruned2 by default since session 22's H200 run tested it and timed it at 0.54x (B=1) and
+  // 0.62x (B=10) of the 32-warp pruned kernel's time (docs/cuda.md).
+  if (env == nullptr || *env == 0 || std::strcmp(env, "pruned2") == 0) return FpsKernel::kPruned2;
+  if (std::strcmp(env, "pruned") == 0) return FpsKernel::kPruned;
   if (std::strcmp(env, "block") == 0) return FpsKernel::kBlock;
   if (std::strcmp(env, "cluster") == 0) return FpsKernel::kCluster;
   TORCH_CHECK_VALUE(false, "UNPWC_FPS_KERNEL must be pruned2, pruned, block or cluster, got ",
                     env);
-  return FpsKernel::kPruned;
+  return FpsKernel::kPruned2;
 }
 
 Tensor farthest_point_sample_cuda(const Tensor& points, int64_t m) {

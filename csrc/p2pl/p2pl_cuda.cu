@@ -1,19 +1,18 @@
 // Batched linearised point-to-plane solve on CUDA and its backward.
 //
-// Forward, by default one kernel ("fused"):
+// Forward, by default two kernels ("split": the row pass, then the finish as its own kernel,
+// 4 systems per finishing warp):
 //  rows: blocks of 256 threads own 2048 consecutive rows of one system; each thread
 //     accumulates the 27 sums (A^T W A upper triangle, A^T W b) of its 8 rows in the input
 //     precision (float32 partial sums over 8 rows, like the CPU twin's 8-row lane sums),
 //     then the block reduces them in double in a fixed tree and writes one partial per block.
 //     Negative or NaN weights are recorded (lowest row) for the error.
-//  finish: the last block of a system to write its partial (a per-system arrival counter,
-//     fences on both sides) adds the system's partials in order (deterministic, whichever
-//     block comes last), keeps them as normal_eqs, flags non-finite sums, and one warp runs
-//     the eigen-decomposition and pinv solve on 8 lanes (p2pl/eigh6_lanes.cuh: the same
-//     function as eigh6 + pinv_solve6 to rounding). The solves of early systems overlap the
-//     row pass of later ones; no second launch.
-// UNPWC_P2PL_KERNEL=split runs the row pass and the same finish as two kernels (4 systems
-// per finishing warp); =twopass keeps the earlier forward (for benchmarks and tests): the row
+//  finish: a system's partials added in order (deterministic), kept as normal_eqs, non-finite
+//     sums flagged, and the eigen-decomposition and pinv solve on 8 lanes of a warp
+//     (p2pl/eigh6_lanes.cuh: the same function as eigh6 + pinv_solve6 to rounding).
+// UNPWC_P2PL_KERNEL=fused runs the same finish in the row pass's last block of each system
+// (a per-system arrival counter, fences on both sides; the solves of early systems overlap
+// the row pass of later ones, no second launch); =twopass keeps the earliest forward: the row
 // kernel, then a second kernel where one thread per system adds its partials in order and
 // runs eigh6 + pinv_solve6 (p2pl/eigh6.h, the same host/device code as the CPU).
 // Backward: one thread per system runs eigh6 again on the saved sums and
@@ -261,20 +260,19 @@ __global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
   report_done(flags, reinterpret_cast<unsigned*>(flags + 2), gridDim.x / S, host, token);
 }
 
-// Which forward: by default the earlier row kernel + one-thread-per-system eigh6 kernel
-// (=twopass, the one tested and timed on a GPU); UNPWC_P2PL_KERNEL=fused runs the fused
-// last-block finish, =split the same finish as a second kernel. Their final versions have
-// not run on a GPU yet (docs/cuda.md): the default moves once a GPU run has tested and
-// timed them.
+// Which forward: by default the row kernel + the warp-per-4-systems finish kernel (=split,
+// the fastest of the three in session 22's H200 run in four of the five cases timed, every
+// one tested there: docs/cuda.md); UNPWC_P2PL_KERNEL=fused runs the same finish in the row
+// pass's last block, =twopass the earlier one-thread-per-system eigh6 kernel.
 enum class P2plKernel { kFused, kSplit, kTwoPass };
 
 P2plKernel p2pl_kernel_choice() {
   const char* env = std::getenv("UNPWC_P2PL_KERNEL");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "twopass") == 0) return P2plKernel::kTwoPass;
+  if (env == nullptr || *env == 0 || std::strcmp(env, "split") == 0) return P2plKernel::kSplit;
   if (std::strcmp(env, "fused") == 0) return P2plKernel::kFused;
-  if (std::strcmp(env, "split") == 0) return P2plKernel::kSplit;
+  if (std::strcmp(env, "twopass") == 0) return P2plKernel::kTwoPass;
   TORCH_CHECK_VALUE(false, "UNPWC_P2PL_KERNEL must be fused, split or twopass, got ", env);
-  return P2plKernel::kTwoPass;
+  return P2plKernel::kSplit;
 }
 
 // The check slots of a fused or split call (ws: the device workspace, slots 0 and 1).

@@ -350,11 +350,12 @@ class Odometry:
 
     # -- run: chunks, and the pipeline that prepares them ahead -------------------------------
     # True: scans are also prepared in the pipeline's stage thread (on CUDA: pinned, copied
-    # and preprocessed on a second stream while the network works). None: not yet, on any
-    # device: the stage thread's CUDA stream path has not run on a GPU (docs/odometry.md),
-    # so by default only reading goes ahead and the calling thread prepares, as without
-    # prefetching. The tests set True to drive the stage thread on the CPU; the benchmark's
-    # --prepare-ahead sets it for a GPU run.
+    # and preprocessed on a second stream while the network works). None (the default): on
+    # CUDA only (session 22's H200 run: lite 214 frames/s against 132 with reading alone
+    # ahead, poses bit for bit those of prefetch 0, docs/odometry.md); on the CPU only
+    # reading goes ahead and the calling thread prepares (a second preprocessing thread
+    # would compete with the network for the cores). False: never. The tests set True to
+    # drive the stage thread on the CPU; the benchmark's --no-prepare-ahead sets False.
     _prepare_ahead: bool | None = None
 
     def _chunk_size(self) -> int:
@@ -491,7 +492,8 @@ class Odometry:
         if depth == 0:
             feed = iter(frames)
         else:
-            ahead = bool(self._prepare_ahead)
+            ahead = self.device.type == "cuda" if self._prepare_ahead is None \
+                else bool(self._prepare_ahead)
             stream = torch.cuda.Stream(self.device, priority=_PREP_STREAM_PRIORITY) \
                 if ahead and self.device.type == "cuda" else None
             feed = Prefetcher(frames, depth, stage=self._stage(stream) if ahead else None,
