@@ -228,8 +228,8 @@ def main() -> None:
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
 
-    def p2pl_other(case, ours_ms, fn):  # the other forwards (UNPWC_P2PL_KERNEL), same run
-        for kind in ("split", "twopass"):
+    def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run
+        for kind in ("split", "fused", "twopass"):
             os.environ["UNPWC_P2PL_KERNEL"] = kind
             try:
                 add("p2pl_solve", case, ours_ms, f"ours, {kind} kernel", timed(fn, reps))
