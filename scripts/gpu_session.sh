@@ -43,9 +43,9 @@ timeout 110 python benchmarks/bench_odometry.py --device cuda --frames 200 --mod
   --no-kiss --json "$OUT/bench_odometry_cuda.json" > "$OUT/bench_odometry.log" 2>&1
 echo "bench_odometry exit $?"; tail -n 12 "$OUT/bench_odometry.log"
 timeout 90 python benchmarks/bench_odometry.py --device cuda --frames 200 --models lite,default \
-  --no-kiss --prepare-ahead --json "$OUT/bench_odometry_cuda_ahead.json" \
-  > "$OUT/bench_odometry_ahead.log" 2>&1
-echo "bench_odometry --prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_ahead.log"
+  --no-kiss --no-prepare-ahead --json "$OUT/bench_odometry_cuda_reading_only.json" \
+  > "$OUT/bench_odometry_reading.log" 2>&1
+echo "bench_odometry --no-prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_reading.log"
 stamp "odometry bench"
 
 left=$(( TOTAL - ($(date +%s) - t0) - ${RESERVE:-40} ))
