@@ -228,13 +228,16 @@ def main() -> None:
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
 
-    def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run
-        for kind in ("split", "fused", "twopass"):
-            os.environ["UNPWC_P2PL_KERNEL"] = kind
-            try:
-                add("p2pl_solve", case, ours_ms, f"ours, {kind} kernel", timed(fn, reps))
-            finally:
-                os.environ.pop("UNPWC_P2PL_KERNEL")
+    def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run,
+        for kind in ("split", "fused", "twopass"):  # with each warp reduction (UNPWC_P2PL_REDUCE)
+            for reduce in ("tree", "scatter"):
+                os.environ["UNPWC_P2PL_KERNEL"], os.environ["UNPWC_P2PL_REDUCE"] = kind, reduce
+                try:
+                    add("p2pl_solve", case, ours_ms, f"ours, {kind} kernel, {reduce}",
+                        timed(fn, reps))
+                finally:
+                    os.environ.pop("UNPWC_P2PL_KERNEL")
+                    os.environ.pop("UNPWC_P2PL_REDUCE")
 
     p2pl_other("1000 x 8192 rows", ours, lambda: ops.p2pl_solve(src, tgt, nrm))
     w = torch.rand(B, N, device=DEV) + 0.1

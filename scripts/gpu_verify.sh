@@ -19,6 +19,8 @@ export PYTHONUNBUFFERED=1
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/stamps.txt"; }
 source scripts/gpu_build.sh > "$OUT/build_info.txt" 2>&1 || { cat "$OUT/build_info.txt"; exit 1; }
 cat "$OUT/build_info.txt"
+# The built extension back through $OUT (.carry/_C.so for a later call: gpu_build.sh uses it).
+python -c "import unpwc_svdlo._C as c; print(c.__file__)" 2>/dev/null | xargs -r -I{} cp {} "$OUT/_C.so"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 stamp built
 if ls .whl/*.whl > /dev/null 2>&1; then
@@ -34,11 +36,13 @@ timeout "${BENCH_S:-110}" python benchmarks/bench_cuda.py --json "$OUT/bench_cud
 echo "bench_cuda exit $?"; grep -E "farthest|p2pl|knn|voxel|normals|bandwidth|target|MET|MISS" \
   "$OUT/bench_cuda.log" | head -n 40
 stamp "kernel bench"
-timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
-  --models lite,default --no-kiss --json "$OUT/bench_odometry_cuda.json" \
-  > "$OUT/bench_odometry.log" 2>&1
-echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
-stamp "odometry bench"
+if [ "${ODO_S:-110}" -gt 0 ]; then   # ODO_S=0 skips it (timeout 0 would mean no limit)
+  timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
+    --models lite,default --no-kiss --json "$OUT/bench_odometry_cuda.json" \
+    > "$OUT/bench_odometry.log" 2>&1
+  echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
+  stamp "odometry bench"
+fi
 if [ "${AHEAD_S:-90}" -gt 0 ]; then   # reading alone ahead, the stage thread off
   timeout "${AHEAD_S:-90}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
     --models lite,default --no-kiss --no-prepare-ahead \

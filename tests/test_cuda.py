@@ -408,6 +408,30 @@ def test_p2pl_cuda_bad_input_both_kernels(kernel):
     torch.testing.assert_close(x.cpu(), cx, rtol=1e-3, atol=1e-3 * float(cx.abs().max()))
 
 
+@pytest.mark.parametrize("kernel", P2PL_KERNELS)
+@given(b=st.integers(1, 5), n=st.integers(1, 9000), seed=st.integers(0, 10**6),
+       weighted=st.booleans(), dtype=dtypes)
+@settings(max_examples=15)
+def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weighted, dtype):
+    # UNPWC_P2PL_REDUCE=scatter sums a warp's 27 entries by a reduce-scatter that pairs the
+    # same lanes in the same order as the 27 shfl_down trees: the same bits everywhere, with
+    # blocks that are full, partial (n not a multiple of 2048) and nearly empty.
+    src, tgt, nrm, w = cu(*p2pl_problem(b, n, seed, dtype))
+    w = w if weighted else None
+    with p2pl_kernel(kernel):
+        want = _ops.p2pl_solve(src, tgt, nrm, w, None)
+        with scoped_env("UNPWC_P2PL_REDUCE", "scatter"):
+            got = _ops.p2pl_solve(src, tgt, nrm, w, None)
+    for g, e in zip(got, want):
+        assert torch.equal(g, e)
+
+
+def test_p2pl_cuda_unknown_reduce_name(monkeypatch):
+    monkeypatch.setenv("UNPWC_P2PL_REDUCE", "nope")
+    with pytest.raises(ValueError, match="UNPWC_P2PL_REDUCE must be tree or scatter"):
+        ops.p2pl_solve(*cu(*p2pl_problem(1, 10, 0, torch.float32)[:3]))
+
+
 def test_p2pl_cuda_unknown_kernel_name(monkeypatch):
     monkeypatch.setenv("UNPWC_P2PL_KERNEL", "nope")
     with pytest.raises(ValueError, match="UNPWC_P2PL_KERNEL must be fused, split or twopass"):

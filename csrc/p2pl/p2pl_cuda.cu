@@ -51,9 +51,47 @@ __device__ __forceinline__ double shfl_down_d(double v, int o) {
   return __shfl_down_sync(0xffffffffu, v, o);
 }
 
+// Half of a warp reduce-scatter step: lanes hold H entries; entry i of the lanes whose bit
+// H/2 is clear pairs with entry i of the partner (lane ^ H/2), entry i + H/2 for the others;
+// each lane keeps H/2 sums (its half of the pairs).
+template <int H>
+__device__ __forceinline__ void scatter_step(double* v, int lane) {
+  const bool up = (lane & (H / 2)) != 0;
+#pragma unroll
+  for (int i = 0; i < H / 2; ++i) {
+    const double send = up ? v[i] : v[i + H / 2];
+    const double keep = up ? v[i + H / 2] : v[i];
+    v[i] = keep + __shfl_xor_sync(0xffffffffu, send, H / 2);
+  }
+}
+
+// The warp's sum of entry `lane` of acc (0 for lanes >= kAcc), by a reduce-scatter: 16 + 8 +
+// 4 + 2 + 1 exchanges (the first in T: a float shuffled, then widened, is the same double)
+// instead of 5 per entry (135 double shuffles for 27 entries). Every sum pairs the same
+// lanes in the same order as the shfl_down tree (lane j with j + 16, then + 8, ...; addition
+// is commutative), so the results are the tree's bits.
+template <typename T>
+__device__ __forceinline__ double warp_scatter_sum(const T* acc, int lane) {
+  const bool up = (lane & 16) != 0;
+  double v[16];
+#pragma unroll
+  for (int i = 0; i < 16; ++i) {
+    const T lo = acc[i], hi = i + 16 < kAcc ? acc[i + 16] : T(0);
+    const T got = __shfl_xor_sync(0xffffffffu, up ? lo : hi, 16);
+    v[i] = static_cast<double>(up ? hi : lo) + static_cast<double>(got);
+  }
+  scatter_step<16>(v, lane);
+  scatter_step<8>(v, lane);
+  scatter_step<4>(v, lane);
+  scatter_step<2>(v, lane);
+  return v[0];
+}
+
 // The row pass of block blockIdx.x (system blockIdx.x / S, segment blockIdx.x % S): its 27
 // sums in partial[blockIdx.x], written by threads 0..26 (every thread reaches the barrier).
-template <typename T>
+// kScatter: the warp sums by warp_scatter_sum (UNPWC_P2PL_REDUCE=scatter; the same bits),
+// else by 27 shfl_down trees.
+template <typename T, bool kScatter>
 __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* __restrict__ t,
                                               const T* __restrict__ n, const T* __restrict__ w,
                                               int64_t N, int64_t S, double* __restrict__ partial,
@@ -87,11 +125,16 @@ __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* 
   // Block reduction in double, fixed order: warp trees, then the warps in order.
   __shared__ double red[kRowThreads / 32][kAcc];
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  if constexpr (kScatter) {
+    const double v = warp_scatter_sum(acc, lane);
+    if (lane < kAcc) red[warp][lane] = v;
+  } else {
 #pragma unroll
-  for (int e = 0; e < kAcc; ++e) {
-    double v = static_cast<double>(acc[e]);
-    for (int o = 16; o > 0; o >>= 1) v += shfl_down_d(v, o);
-    if (lane == 0) red[warp][e] = v;
+    for (int e = 0; e < kAcc; ++e) {
+      double v = static_cast<double>(acc[e]);
+      for (int o = 16; o > 0; o >>= 1) v += shfl_down_d(v, o);
+      if (lane == 0) red[warp][e] = v;
+    }
   }
   __syncthreads();
   if (threadIdx.x < kAcc) {
@@ -101,12 +144,12 @@ __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* 
   }
 }
 
-template <typename T>
+template <typename T, bool kScatter>
 __global__ void __launch_bounds__(kRowThreads)
     p2pl_rows_kernel(const T* __restrict__ s, const T* __restrict__ t, const T* __restrict__ n,
                      const T* __restrict__ w, int64_t N, int64_t S, double* __restrict__ partial,
                      int64_t* bad_weight) {
-  block_partial(s, t, n, w, N, S, partial, bad_weight);
+  block_partial<T, kScatter>(s, t, n, w, N, S, partial, bad_weight);
 }
 
 __device__ __forceinline__ void unpack_dev(const double* acc, double h[6][6], double* g) {
@@ -233,7 +276,7 @@ __global__ void __launch_bounds__(32)
 // per-system counters start at 0xffffffff (the workspace is memset to 0xff): the block that
 // sees S - 2 (mod 2^32) before its increment is the S-th to arrive. The register cap keeps the
 // row pass's occupancy of the two-pass row kernel (4 blocks per SM in float32, 2 in float64).
-template <typename T>
+template <typename T, bool kScatter>
 __global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
     p2pl_fused_kernel(const T* __restrict__ s, const T* __restrict__ t, const T* __restrict__ n,
                       const T* __restrict__ w, int64_t N, int64_t S, double rtol,
@@ -241,7 +284,7 @@ __global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
                       T* __restrict__ eigvals, double* __restrict__ normal_eqs, int64_t* flags,
                       volatile int64_t* host, int64_t token) {
   // flags: the two check slots, then the finished-systems counter (report_done).
-  block_partial(s, t, n, w, N, S, partial, flags);
+  block_partial<T, kScatter>(s, t, n, w, N, S, partial, flags);
   // Release: each writer's partial is visible device-wide before the block's arrival.
   if (threadIdx.x < kAcc) __threadfence();
   __syncthreads();
@@ -273,6 +316,17 @@ P2plKernel p2pl_kernel_choice() {
   if (std::strcmp(env, "twopass") == 0) return P2plKernel::kTwoPass;
   TORCH_CHECK_VALUE(false, "UNPWC_P2PL_KERNEL must be fused, split or twopass, got ", env);
   return P2plKernel::kSplit;
+}
+
+// How the row pass sums a warp's 27 entries: by default 27 shfl_down trees (the reduction
+// tested and timed on GPUs); UNPWC_P2PL_REDUCE=scatter, a reduce-scatter with a sixth of the
+// shuffles and the same bits (written in session 22, not yet run on a GPU: docs/cuda.md).
+bool p2pl_scatter_choice() {
+  const char* env = std::getenv("UNPWC_P2PL_REDUCE");
+  if (env == nullptr || *env == 0 || std::strcmp(env, "tree") == 0) return false;
+  if (std::strcmp(env, "scatter") == 0) return true;
+  TORCH_CHECK_VALUE(false, "UNPWC_P2PL_REDUCE must be tree or scatter, got ", env);
+  return false;
 }
 
 // The check slots of a fused or split call (ws: the device workspace, slots 0 and 1).
@@ -328,6 +382,7 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
   Tensor partial = at::empty({B * S, kAcc}, s.options().dtype(at::kDouble));
   int64_t bad[2];
   const P2plKernel kernel = p2pl_kernel_choice();
+  const bool scatter = p2pl_scatter_choice();
   if (kernel != P2plKernel::kTwoPass) {
     // Device workspace, one memset to 0xff: the two check slots (all ones: "none", above any
     // row or system index for atomicMin), the finished-systems counter, then B arrival
@@ -353,17 +408,17 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
       using T = scalar_t;
       const T* wt = weights.has_value() ? w.const_data_ptr<T>() : nullptr;
       if (kernel == P2plKernel::kFused) {
-        p2pl_fused_kernel<T><<<static_cast<unsigned>(B * S), kRowThreads, 0,
-                               current_stream()>>>(
+        auto* fused = scatter ? p2pl_fused_kernel<T, true> : p2pl_fused_kernel<T, false>;
+        fused<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
             s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(), wt, N, S, tol,
             partial.data_ptr<double>(), counters, x.data_ptr<T>(), eigvals.data_ptr<T>(),
             normal_eqs.data_ptr<double>(), wp, kh, token);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       } else {
-        p2pl_rows_kernel<T><<<static_cast<unsigned>(B * S), kRowThreads, 0,
-                              current_stream()>>>(s.const_data_ptr<T>(), t.const_data_ptr<T>(),
-                                                  n.const_data_ptr<T>(), wt, N, S,
-                                                  partial.data_ptr<double>(), wp);
+        auto* rows = scatter ? p2pl_rows_kernel<T, true> : p2pl_rows_kernel<T, false>;
+        rows<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
+            s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(), wt, N, S,
+            partial.data_ptr<double>(), wp);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
         p2pl_finish_kernel<T><<<static_cast<unsigned>(ceil_div(B, 4)), 32, 0,
                                 current_stream()>>>(
@@ -377,7 +432,8 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
     DeviceFlags flags(s, 2);
     AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {
       using T = scalar_t;
-      p2pl_rows_kernel<T><<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
+      auto* rows = scatter ? p2pl_rows_kernel<T, true> : p2pl_rows_kernel<T, false>;
+      rows<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
           s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(),
           weights.has_value() ? w.const_data_ptr<T>() : nullptr, N, S,
           partial.data_ptr<double>(), flags.slot(0));
