@@ -16,7 +16,9 @@ helped (decision 53); 43-54 (the same, seeds 1043-1054) were added in session 18
 next runs (decision 54); 55-66 (the same, seeds 1055-1066) were added in session 20
 because each twelve so far had helped more than an epoch on the same streets (decision
 56); 67-78 (the same, seeds 1067-1078) were added in session 21 because a second epoch on
-the 55 streets no longer helped (decision 57). All are streets; seeds are fixed, so every
+the 55 streets no longer helped (decision 57); 79-90 (the same, seeds 1079-1090) were
+added in session 23 because the twelve before them had still helped (decision 60). All
+are streets; seeds are fixed, so every
 machine writes the same data. 12 (200 frames) is a tunnel, for the degeneracy check.
 """
 
@@ -32,9 +34,9 @@ SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
          **{f"{i:02d}": (400, "street") for i in range(7, 11)},
          "11": (150, "street"), "12": (200, "tunnel"),
          "13": (150, "street"), "14": (150, "street"),
-         **{f"{i:02d}": (300, "street") for i in range(15, 79)}}
+         **{f"{i:02d}": (300, "street") for i in range(15, 91)}}
 TRAIN, TEST = [f"{i:02d}" for i in range(7)], ["07", "08", "09", "10"]
-TRAIN_MORE = [f"{i:02d}" for i in range(19, 79)]   # sessions 16 (19-30), 17 (31-42), 18 (43-54), 20 (55-66), 21 (67-78)
+TRAIN_MORE = [f"{i:02d}" for i in range(19, 91)]   # sessions 16 (19-30), 17 (31-42), 18 (43-54), 20 (55-66), 21 (67-78), 23 (79-90)
 VAL = ["11", "13", "14", "15", "16", "17", "18"]
 
 

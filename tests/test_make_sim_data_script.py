@@ -15,7 +15,7 @@ def test_roles_are_disjoint_and_known(sim):
     val, test = set(sim.VAL), set(sim.TEST)
     assert not train & val and not train & test and not val & test
     assert train | val | test <= set(sim.SPLIT)
-    assert len(sim.TRAIN_MORE) == len(set(sim.TRAIN_MORE)) == 60
+    assert len(sim.TRAIN_MORE) == len(set(sim.TRAIN_MORE)) == 72
     assert all(sim.SPLIT[s] == (300, "street") for s in sim.TRAIN_MORE)
     assert all(sim.SPLIT[s] == (400, "street") for s in sim.TEST)
     assert sim.SPLIT["12"][1] == "tunnel"   # the degeneracy check, in no role
