@@ -22,9 +22,13 @@ import torch
 
 
 def export(run: Path, dest: Path) -> None:
+    """RUN's best.pt (else last.pt) as float16 weights: the weight average where a last.pt
+    has one (``inference_state``; a run cut by its time budget has no best.pt)."""
+    from unpwc_svdlo.loading import inference_state
     from unpwc_svdlo.train import load_checkpoint
     ck = load_checkpoint(pick(run))
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in ck["model"].items()}
+    state = {k: (v.half() if v.is_floating_point() else v)
+             for k, v in inference_state(ck).items()}
     meta = {k: ck[k] for k in ("kind", "epoch", "step", "best_t_rel", "metrics") if k in ck}
     torch.save({"format": 1, "config": {"model": ck["config"]["model"]}, "model": state,
                 "meta": json.loads(json.dumps(meta, default=float))}, dest)

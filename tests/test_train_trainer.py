@@ -267,6 +267,12 @@ def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
                   inference_state(last)):
         assert same_state(state, average)
     UnPWCSVDLO(ModelConfig(**TINY["model"])).load_state_dict(average)
+    from script_runs import load_script               # scripts/eval_sim.py --export too
+    load_script("eval_sim").export(out, tmp_path / "noval.pt")
+    shipped = torch.load(tmp_path / "noval.pt", weights_only=True)["model"]
+    assert all(shipped[k].dtype == torch.float16 for k in average if average[k].is_floating_point())
+    assert same_state({k: v.float() for k, v in shipped.items()},
+                      {k: v.half().float() for k, v in average.items()})
     plain = params(run(root, tmp_path / "plain", epochs=1) / "last.pt")
     assert same_state(load_checkpoint_weights(tmp_path / "plain" / "last.pt")[1], plain)
     broken = {**last, "ema": {"module.nope": torch.zeros(1), "n_averaged": torch.tensor(1)}}
