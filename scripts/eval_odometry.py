@@ -16,10 +16,23 @@ import numpy as np
 import torch
 
 
+def score(odo, seq) -> dict:
+    """``odo.run`` over a sequence with ground truth: the KITTI metric of its trajectory,
+    frames per second (reading and preprocessing included), skipped and degenerate frames."""
+    from unpwc_svdlo.eval import kitti_metrics
+
+    t0 = time.perf_counter()
+    traj = odo.run(seq, progress=False)
+    wall = time.perf_counter() - t0
+    m = kitti_metrics(np.linalg.inv(seq.poses[0]) @ seq.poses, traj.poses)
+    m.update(fps=len(seq) / wall, skipped=len(traj.skipped_frames),
+             degenerate=int(np.sum(traj.degenerate)))
+    return m
+
+
 def main(argv=None):
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.data import open_sequence
-    from unpwc_svdlo.eval import kitti_metrics
 
     p = argparse.ArgumentParser()
     p.add_argument("root", type=Path)
@@ -43,13 +56,7 @@ def main(argv=None):
                 continue
             odo = Odometry(weights=a.weights, device="cpu",
                            refine=None if mode == "none" else mode)
-            t0 = time.perf_counter()
-            traj = odo.run(s, progress=False)
-            wall = time.perf_counter() - t0
-            m = kitti_metrics(np.linalg.inv(s.poses[0]) @ s.poses, traj.poses)
-            m.update(fps=len(s) / wall, skipped=len(traj.skipped_frames),
-                     degenerate=int(np.sum(traj.degenerate)))
-            results[key] = m
+            results[key] = m = score(odo, s)
             print(key, {k: round(v, 4) for k, v in m.items() if isinstance(v, float)},
                   flush=True)
             a.out.write_text(json.dumps(results, indent=1))

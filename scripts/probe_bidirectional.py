@@ -7,19 +7,22 @@ of the motion the network finds for the reversed pair lower the error?
 ``plain`` is ``Odometry`` (the public API, CPU) as it ships. ``bidir`` runs the network on
 (prev, cur) and on (cur, prev) in one batch and takes the midpoint of the two motions: the
 rotation halfway along the geodesic between them, the mean of the translations. It costs
-two network passes a frame. Each mode and sequence is scored with the KITTI metric and
-written to ``--out`` as it finishes (a rerun skips what is there).
+two network passes a frame. Each mode and sequence is scored as ``eval_odometry.py`` scores (the KITTI metric,
+frames per second) and written to ``--out`` as it finishes (a rerun skips what is there).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from eval_odometry import score  # noqa: E402
 
 
 def midpoint(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -57,7 +60,6 @@ def bidirectional(odo):
 def main(argv=None):
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.data import open_sequence
-    from unpwc_svdlo.eval import kitti_metrics
 
     p = argparse.ArgumentParser()
     p.add_argument("root", type=Path)
@@ -81,11 +83,7 @@ def main(argv=None):
             odo = Odometry(weights=a.weights, device="cpu")
             if mode == "bidir":
                 bidirectional(odo)
-            t0 = time.perf_counter()
-            traj = odo.run(s, progress=False)
-            m = kitti_metrics(np.linalg.inv(s.poses[0]) @ s.poses, traj.poses)
-            m["fps"] = len(s) / (time.perf_counter() - t0)
-            results[key] = m
+            results[key] = m = score(odo, s)
             a.out.write_text(json.dumps(results, indent=1))
             print(key, round(m["t_rel"], 4), round(m["r_rel"], 4), flush=True)
 

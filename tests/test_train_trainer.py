@@ -17,6 +17,8 @@ from unpwc_svdlo.train.__main__ import main as module_main
 from unpwc_svdlo.train.pairs import open_sequences
 from unpwc_svdlo.train.validate import validate
 
+from script_runs import load_script   # scripts/eval_sim.py's export
+
 TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
                   "predictor_k": 8, "context_points": 8},
         "batch_size": 2, "log_interval": 1, "preprocess.ransac_sample": 1024}
@@ -267,7 +269,6 @@ def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
                   inference_state(last)):
         assert same_state(state, average)
     UnPWCSVDLO(ModelConfig(**TINY["model"])).load_state_dict(average)
-    from script_runs import load_script               # scripts/eval_sim.py --export too
     load_script("eval_sim").export(out, tmp_path / "noval.pt")
     shipped = torch.load(tmp_path / "noval.pt", weights_only=True)["model"]
     assert all(shipped[k].dtype == torch.float16 for k in average if average[k].is_floating_point())
