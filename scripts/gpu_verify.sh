@@ -10,7 +10,8 @@
 #   4. bench_odometry.py on CUDA (pipelined, with run's CUDA stage thread by default, and
 #      serial in one run), lite and default, then again with reading alone ahead
 #      (--no-prepare-ahead; AHEAD_S=0 skips it);
-#   5. with HIGH_S > 0, tests/test_cuda_highlevel.py (network, Odometry, trainer on CUDA).
+#   5. with PROF_S > 0, benchmarks/profile_model.py (where the forward's time goes);
+#   6. with HIGH_S > 0, tests/test_cuda_highlevel.py (network, Odometry, trainer on CUDA).
 # Wheels in .whl/ (carry it: torch-fps, the Triton FPS peer) are installed without network.
 #   bash scripts/gpu_verify.sh
 set -uo pipefail
@@ -49,6 +50,12 @@ if [ "${AHEAD_S:-90}" -gt 0 ]; then   # reading alone ahead, the stage thread of
     --json "$OUT/bench_odometry_cuda_reading_only.json" > "$OUT/bench_odometry_reading.log" 2>&1
   echo "bench_odometry --no-prepare-ahead exit $?"; tail -n 8 "$OUT/bench_odometry_reading.log"
   stamp "odometry bench, reading alone ahead"
+fi
+if [ "${PROF_S:-0}" -gt 0 ]; then   # where the forward's time goes (benchmarks/profile_model.py)
+  timeout "${PROF_S}" python benchmarks/profile_model.py --device cuda --models default,lite \
+    --json "$OUT/profile_model.json" > "$OUT/profile_model.log" 2>&1
+  echo "profile_model exit $?"; grep -E "^== " "$OUT/profile_model.log"
+  stamp "profile"
 fi
 if [ "${HIGH_S:-0}" -gt 0 ]; then
   timeout "${HIGH_S}" python -m pytest -q -rf -p no:cacheprovider -m cuda \

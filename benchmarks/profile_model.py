@@ -1,0 +1,102 @@
+"""Where the network's inference time goes: a torch.profiler table of one batched forward.
+
+    python benchmarks/profile_model.py [--device cuda] [--models default,lite] [--batch 16]
+                                       [--json out.json] [--top 25]
+
+For each model (the shipped weights): the median forward time of a batch of frame pairs
+(the batch ``Odometry.run`` sends on CUDA), then one profiled forward with the ops ranked by
+their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
+forward under bf16 autocast timed beside it with its largest pose difference from float32
+(whether reduced precision is a road to issue 6's 200 frames/s; nothing here changes what
+``Odometry`` runs). A diagnosis tool, not a claim: speed claims live in bench_odometry.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_model import frames, median_ms, sync  # noqa: E402
+
+from unpwc_svdlo import build_info  # noqa: E402
+from unpwc_svdlo.odometry import Odometry  # noqa: E402
+
+
+def batch_args(data, b: int):
+    net = data[0]
+    b = min(b, len(net) - 1)
+    src = [torch.stack([net[i][j] for i in range(b)]) for j in (0, 1)]
+    tgt = [torch.stack([net[i + 1][j] for i in range(b)]) for j in (0, 1)]
+    return src[0], src[1], tgt[0], tgt[1]
+
+
+def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
+    odo = Odometry.from_pretrained(device=device, name=name)
+    model = odo.model
+    args = batch_args(frames(batch + 1, odo.config.num_points[0], device), batch)
+
+    def forward():
+        with torch.inference_mode():
+            return model(*args)
+    fp32_ms = median_ms(forward, device, reps, warmup=2)
+    acts = [torch.profiler.ProfilerActivity.CPU]
+    if device.type == "cuda":
+        acts.append(torch.profiler.ProfilerActivity.CUDA)
+    with torch.profiler.profile(activities=acts) as prof:
+        forward()
+        sync(device)
+    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    table = prof.key_averages().table(sort_by=key, row_limit=top)
+    rows = []
+    for ev in sorted(prof.key_averages(), key=lambda e: getattr(e, key, 0.0), reverse=True)[:top]:
+        rows.append(dict(op=ev.key, calls=ev.count,
+                         self_device_us=round(float(getattr(ev, "self_device_time_total",
+                                                            getattr(ev, key, 0.0))), 1),
+                         self_cpu_us=round(float(ev.self_cpu_time_total), 1)))
+    row = dict(model=name, batch=int(args[0].shape[0]), fp32_ms=round(fp32_ms, 2),
+               ms_per_pair=round(fp32_ms / args[0].shape[0], 3), top=rows)
+    try:   # bf16 autocast: its time and how far its poses move
+        def forward_bf16():
+            with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16):
+                return model(*args)
+        row["bf16_ms"] = round(median_ms(forward_bf16, device, reps, warmup=2), 2)
+        a, b = forward(), forward_bf16()
+        row["bf16_max_dT_m"] = float((a.T.double() - b.T.double()).abs().max())
+        row["bf16_max_dR"] = float((a.R.double() - b.R.double()).abs().max())
+    except Exception as err:   # noqa: BLE001  (a diagnosis: report why it failed, go on)
+        row["bf16_error"] = f"{type(err).__name__}: {err}"[:300]
+    print(f"== {name}: batch {row['batch']}, {row['fp32_ms']} ms a forward "
+          f"({row['ms_per_pair']} ms a pair); bf16 autocast "
+          f"{row.get('bf16_ms', row.get('bf16_error'))}")
+    print(table)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--models", default="default,lite")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    device = torch.device(a.device)
+    if a.batch < 1 or a.reps < 1 or a.top < 1:
+        ap.error("--batch, --reps and --top must be positive")
+    name = torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
+    print(f"{name}, torch {torch.__version__}, {build_info()}")
+    out = dict(device=name, torch=torch.__version__,
+               rows=[profile_one(m, device, a.batch, a.reps, a.top)
+                     for m in a.models.split(",")])
+    if a.json:
+        a.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
