@@ -44,6 +44,23 @@ def timed(fn, reps: int, warmup: int = 2) -> float:
     return statistics.median(times)
 
 
+def device_ms(fn, reps: int = 10) -> float:
+    """Milliseconds of GPU work per fn() call: the durations of its kernels, memsets and
+    copies summed (torch.profiler, the way nsys reports kernel time), over reps calls. The
+    host's share of a call (Python, the dispatcher, launches, the wait for a data-dependent
+    check) is left out: timed() includes it."""
+    fn()
+    torch.cuda.synchronize()
+    acts = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    with torch.profiler.profile(activities=acts) as prof:
+        for _ in range(reps):
+            fn()
+        torch.cuda.synchronize()
+    us = sum(e.time_range.elapsed_us() for e in prof.events()
+             if e.device_type == torch.autograd.DeviceType.CUDA)
+    return us / reps / 1e3
+
+
 def peak_extra_mb(fn) -> float:
     """Peak memory allocated during fn() beyond what was allocated before it, in MB."""
     torch.cuda.synchronize()
@@ -227,6 +244,11 @@ def main() -> None:
     add("p2pl_solve", "1000 x 8192 rows", ours, "torch.linalg.pinv",
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
+    # The same call's GPU time alone (device_ms): what the floor compares with, the host's
+    # fixed share of a call shown by the 1-system row below and its own device time.
+    dev = device_ms(lambda: ops.p2pl_solve(src, tgt, nrm))
+    add("p2pl_solve", "1000 x 8192, device time", dev, "bandwidth floor", floor_ms,
+        "<= 2x floor", floor_ms=floor_ms, over_floor=dev / floor_ms)
 
     def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run,
         for kind in ("split", "fused", "twopass"):  # with each warp reduction (UNPWC_P2PL_REDUCE)
@@ -256,6 +278,8 @@ def main() -> None:
     add("p2pl_solve", "1 x 8192 rows", ours_1, "torch.linalg.lstsq",
         timed(lambda: torch_lstsq(s1, t1, n1), reps))
     p2pl_other("1 x 8192 rows", ours_1, lambda: ops.p2pl_solve(s1, t1, n1))
+    add("p2pl_solve", "1 x 8192, device time", device_ms(lambda: ops.p2pl_solve(s1, t1, n1)),
+        "the whole call (timed)", ours_1)
     sg, tg, ng = (t.clone().requires_grad_() for t in (src, tgt, nrm))
     x, _ = ops.p2pl_solve(sg, tg, ng)
     gx = torch.randn_like(x)
