@@ -6,7 +6,7 @@
 For each model (the shipped weights): the median forward time of a batch of frame pairs
 (the batch ``Odometry.run`` sends on CUDA), then one profiled forward with the ops ranked by
 their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
-forward under bf16 autocast timed beside it with its largest pose difference from float32
+forward with TF32 matmuls and under bf16 autocast timed beside it with its largest pose difference from float32
 (whether reduced precision is a road to issue 6's 200 frames/s; nothing here changes what
 ``Odometry`` runs). A diagnosis tool, not a claim: speed claims live in bench_odometry.py.
 """
@@ -60,6 +60,16 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
                          self_cpu_us=round(float(ev.self_cpu_time_total), 1)))
     row = dict(model=name, batch=int(args[0].shape[0]), fp32_ms=round(fp32_ms, 2),
                ms_per_pair=round(fp32_ms / args[0].shape[0], 3), top=rows)
+    if device.type == "cuda":   # TF32 matmuls (torch's default is full float32 for matmul)
+        before = torch.backends.cuda.matmul.allow_tf32
+        torch.backends.cuda.matmul.allow_tf32 = True
+        try:
+            row["tf32_ms"] = round(median_ms(forward, device, reps, warmup=2), 2)
+            c = forward()
+        finally:
+            torch.backends.cuda.matmul.allow_tf32 = before
+        a = forward()
+        row["tf32_max_dT_m"] = float((a.T.double() - c.T.double()).abs().max())
     try:   # bf16 autocast: its time and how far its poses move
         def forward_bf16():
             with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16):
@@ -71,7 +81,7 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
     except Exception as err:   # noqa: BLE001  (a diagnosis: report why it failed, go on)
         row["bf16_error"] = f"{type(err).__name__}: {err}"[:300]
     print(f"== {name}: batch {row['batch']}, {row['fp32_ms']} ms a forward "
-          f"({row['ms_per_pair']} ms a pair); bf16 autocast "
+          f"({row['ms_per_pair']} ms a pair); tf32 {row.get('tf32_ms')}; bf16 autocast "
           f"{row.get('bf16_ms', row.get('bf16_error'))}")
     print(table)
     return row
