@@ -244,11 +244,6 @@ def main() -> None:
     add("p2pl_solve", "1000 x 8192 rows", ours, "torch.linalg.pinv",
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
-    # The same call's GPU time alone (device_ms): what the floor compares with, the host's
-    # fixed share of a call shown by the 1-system row below and its own device time.
-    dev = device_ms(lambda: ops.p2pl_solve(src, tgt, nrm))
-    add("p2pl_solve", "1000 x 8192, device time", dev, "bandwidth floor", floor_ms,
-        "<= 2x floor", floor_ms=floor_ms, over_floor=dev / floor_ms)
 
     def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run,
         for kind in ("split", "fused", "twopass"):  # with each warp reduction (UNPWC_P2PL_REDUCE)
@@ -278,8 +273,6 @@ def main() -> None:
     add("p2pl_solve", "1 x 8192 rows", ours_1, "torch.linalg.lstsq",
         timed(lambda: torch_lstsq(s1, t1, n1), reps))
     p2pl_other("1 x 8192 rows", ours_1, lambda: ops.p2pl_solve(s1, t1, n1))
-    add("p2pl_solve", "1 x 8192, device time", device_ms(lambda: ops.p2pl_solve(s1, t1, n1)),
-        "the whole call (timed)", ours_1)
     sg, tg, ng = (t.clone().requires_grad_() for t in (src, tgt, nrm))
     x, _ = ops.p2pl_solve(sg, tg, ng)
     gx = torch.randn_like(x)
@@ -287,6 +280,15 @@ def main() -> None:
                  reps)
     add("p2pl_solve", "fwd+bwd 1000 x 8192", back, "bandwidth floor (fwd+bwd)",
         floor_ms * 3)
+    # The same calls' GPU time alone (device_ms), last: after torch.profiler has run, calls
+    # in the same process take longer (session 25, H100: split 0.17-0.18 ms before, 0.25
+    # after), so nothing is timed after it. What the floor compares with (decision 61); the
+    # 1-system row shows the host's fixed share of a call.
+    dev = device_ms(lambda: ops.p2pl_solve(src, tgt, nrm))
+    add("p2pl_solve", "1000 x 8192, device time", dev, "bandwidth floor", floor_ms,
+        "<= 2x floor", floor_ms=floor_ms, over_floor=dev / floor_ms)
+    add("p2pl_solve", "1 x 8192, device time", device_ms(lambda: ops.p2pl_solve(s1, t1, n1)),
+        "the whole call (timed)", ours_1)
 
     print(f"\n{card}, copy bandwidth {bw:.0f} GB/s")
     print(f"{'op':22s} {'case':28s} {'ours ms':>9s} {'peer':>26s} {'peer ms':>10s} {'ratio':>7s}")

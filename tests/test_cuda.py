@@ -413,15 +413,20 @@ def test_p2pl_cuda_bad_input_both_kernels(kernel):
        weighted=st.booleans(), dtype=dtypes)
 @settings(max_examples=15)
 def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weighted, dtype):
-    # UNPWC_P2PL_REDUCE=scatter sums a warp's 27 entries by a reduce-scatter that pairs the
-    # same lanes in the same order as the 27 shfl_down trees: the same bits everywhere, with
-    # blocks that are full, partial (n not a multiple of 2048) and nearly empty.
+    # The scatter reduction (the default since session 25) sums a warp's 27 entries by a
+    # reduce-scatter that pairs the same lanes in the same order as the 27 shfl_down trees
+    # (UNPWC_P2PL_REDUCE=tree): the same bits everywhere, with blocks that are full, partial
+    # (n not a multiple of 2048) and nearly empty; and unset means scatter.
     src, tgt, nrm, w = cu(*p2pl_problem(b, n, seed, dtype))
     w = w if weighted else None
     with p2pl_kernel(kernel):
-        want = _ops.p2pl_solve(src, tgt, nrm, w, None)
+        with scoped_env("UNPWC_P2PL_REDUCE", "tree"):
+            want = _ops.p2pl_solve(src, tgt, nrm, w, None)
         with scoped_env("UNPWC_P2PL_REDUCE", "scatter"):
             got = _ops.p2pl_solve(src, tgt, nrm, w, None)
+        default = _ops.p2pl_solve(src, tgt, nrm, w, None)
+    for g, d in zip(got, default):
+        assert torch.equal(g, d)
     for g, e in zip(got, want):
         assert torch.equal(g, e)
 

@@ -89,8 +89,8 @@ __device__ __forceinline__ double warp_scatter_sum(const T* acc, int lane) {
 
 // The row pass of block blockIdx.x (system blockIdx.x / S, segment blockIdx.x % S): its 27
 // sums in partial[blockIdx.x], written by threads 0..26 (every thread reaches the barrier).
-// kScatter: the warp sums by warp_scatter_sum (UNPWC_P2PL_REDUCE=scatter; the same bits),
-// else by 27 shfl_down trees.
+// kScatter: the warp sums by warp_scatter_sum (the default; the same bits), else
+// (UNPWC_P2PL_REDUCE=tree) by 27 shfl_down trees.
 template <typename T, bool kScatter>
 __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* __restrict__ t,
                                               const T* __restrict__ n, const T* __restrict__ w,
@@ -318,13 +318,14 @@ P2plKernel p2pl_kernel_choice() {
   return P2plKernel::kSplit;
 }
 
-// How the row pass sums a warp's 27 entries: by default 27 shfl_down trees (the reduction
-// tested and timed on GPUs); UNPWC_P2PL_REDUCE=scatter, a reduce-scatter with a sixth of the
-// shuffles and the same bits (written in session 22, not yet run on a GPU: docs/cuda.md).
+// How the row pass sums a warp's 27 entries: by default a reduce-scatter with a sixth of the
+// shuffles and the same bits (the default since session 25: on an H100 its bit-equality tests
+// passed for every forward and the row kernel took 99.3 us against the trees' 105.1 for
+// 1000 x 8192, at the 99 us floor: docs/cuda.md); UNPWC_P2PL_REDUCE=tree, 27 shfl_down trees.
 bool p2pl_scatter_choice() {
   const char* env = std::getenv("UNPWC_P2PL_REDUCE");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "tree") == 0) return false;
-  if (std::strcmp(env, "scatter") == 0) return true;
+  if (env == nullptr || *env == 0 || std::strcmp(env, "scatter") == 0) return true;
+  if (std::strcmp(env, "tree") == 0) return false;
   TORCH_CHECK_VALUE(false, "UNPWC_P2PL_REDUCE must be tree or scatter, got ", env);
   return false;
 }
