@@ -5,7 +5,9 @@
 //  rows: blocks of 256 threads own 2048 consecutive rows of one system; each thread
 //     accumulates the 27 sums (A^T W A upper triangle, A^T W b) of its 8 rows in the input
 //     precision (float32 partial sums over 8 rows, like the CPU twin's 8-row lane sums),
-//     then the block reduces them in double in a fixed tree and writes one partial per block.
+//     then the block reduces them in double in a fixed order (each warp's 27 sums by a
+//     reduce-scatter, by default, or 27 shfl_down trees: the same bits) and writes one
+//     partial per block.
 //     Negative or NaN weights are recorded (lowest row) for the error.
 //  finish: a system's partials added in order (deterministic), kept as normal_eqs, non-finite
 //     sums flagged, and the eigen-decomposition and pinv solve on 8 lanes of a warp
