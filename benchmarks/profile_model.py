@@ -8,7 +8,8 @@ For each model (the shipped weights): the median forward time of a batch of fram
 their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
 forward with TF32 matmuls and under bf16 autocast timed beside it, each with its largest
 pose difference from float32 (whether reduced precision is a road to issue 6's 200
-frames/s; nothing here changes what ``Odometry`` runs). A diagnosis tool, not a claim: speed claims live in bench_odometry.py.
+frames/s; nothing here changes what ``Odometry`` runs). A diagnosis tool, not a claim:
+speed claims live in bench_odometry.py.
 """
 
 from __future__ import annotations
