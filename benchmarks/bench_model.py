@@ -92,6 +92,14 @@ def frames(n: int, c0: int, device):
     return net, loss, [loss_normals(c) for c in loss]
 
 
+def pair_batch(net, b: int):
+    """The first b frame pairs of preprocessed frames ``net`` (as ``frames`` returns them)
+    stacked into the network's inputs (src_pts, src_nrm, tgt_pts, tgt_nrm)."""
+    src = [torch.stack([net[i][j] for i in range(b)]) for j in (0, 1)]
+    tgt = [torch.stack([net[i + 1][j] for i in range(b)]) for j in (0, 1)]
+    return src[0], src[1], tgt[0], tgt[1]
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -129,15 +137,14 @@ def bench(name: str, cfg: ModelConfig, device, data, reps: int, peer: bool, batc
     rows.append(row)
 
     b = min(batch, len(net) - 1)
-    src = [torch.stack([net[i][j] for i in range(b)]) for j in (0, 1)]
-    tgt = [torch.stack([net[i + 1][j] for i in range(b)]) for j in (0, 1)]
+    args = pair_batch(net, b)
     ls, lmask = pad_clouds(loss[:b])
     lt, ln, _ = pad_clouds(loss[1:b + 1], lnrm[1:b + 1])
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
     def step():
         model.train()
-        out = model(src[0], src[1], tgt[0], tgt[1])
+        out = model(*args)
         res = unsupervised_loss(out.rotations, out.translations, out.levels, ls, lt, ln, lmask)
         opt.zero_grad(set_to_none=True)
         res.total.backward()

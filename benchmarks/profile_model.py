@@ -22,29 +22,27 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_model import frames, median_ms, sync  # noqa: E402
+from bench_model import frames, median_ms, pair_batch, sync  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
 from unpwc_svdlo.odometry import Odometry  # noqa: E402
 
 
-def batch_args(data, b: int):
-    net = data[0]
-    b = min(b, len(net) - 1)
-    src = [torch.stack([net[i][j] for i in range(b)]) for j in (0, 1)]
-    tgt = [torch.stack([net[i + 1][j] for i in range(b)]) for j in (0, 1)]
-    return src[0], src[1], tgt[0], tgt[1]
+def max_dT(a, b) -> float:
+    """The largest translation difference (m) between two network outputs."""
+    return float((a.T.double() - b.T.double()).abs().max())
 
 
 def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
     odo = Odometry.from_pretrained(device=device, name=name)
     model = odo.model
-    args = batch_args(frames(batch + 1, odo.config.num_points[0], device), batch)
+    args = pair_batch(frames(batch + 1, odo.config.num_points[0], device)[0], batch)
 
     def forward():
         with torch.inference_mode():
             return model(*args)
     fp32_ms = median_ms(forward, device, reps, warmup=2)
+    ref = forward()   # the float32 poses the reduced-precision runs are compared with
     acts = [torch.profiler.ProfilerActivity.CPU]
     if device.type == "cuda":
         acts.append(torch.profiler.ProfilerActivity.CUDA)
@@ -66,19 +64,17 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
         torch.backends.cuda.matmul.allow_tf32 = True
         try:
             row["tf32_ms"] = round(median_ms(forward, device, reps, warmup=2), 2)
-            c = forward()
+            row["tf32_max_dT_m"] = max_dT(ref, forward())
         finally:
             torch.backends.cuda.matmul.allow_tf32 = before
-        a = forward()
-        row["tf32_max_dT_m"] = float((a.T.double() - c.T.double()).abs().max())
     try:   # bf16 autocast: its time and how far its poses move
         def forward_bf16():
             with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16):
                 return model(*args)
         row["bf16_ms"] = round(median_ms(forward_bf16, device, reps, warmup=2), 2)
-        a, b = forward(), forward_bf16()
-        row["bf16_max_dT_m"] = float((a.T.double() - b.T.double()).abs().max())
-        row["bf16_max_dR"] = float((a.R.double() - b.R.double()).abs().max())
+        low = forward_bf16()
+        row["bf16_max_dT_m"] = max_dT(ref, low)
+        row["bf16_max_dR"] = float((ref.R.double() - low.R.double()).abs().max())
     except Exception as err:   # noqa: BLE001  (a diagnosis: report why it failed, go on)
         row["bf16_error"] = f"{type(err).__name__}: {err}"[:300]
     print(f"== {name}: batch {row['batch']}, {row['fp32_ms']} ms a forward "
