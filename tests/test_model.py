@@ -164,15 +164,15 @@ def test_full_flow_carried_with_refine_would_double_the_motion(monkeypatch):
     import unpwc_svdlo.model.network as net
     src, sn, tgt, tn, R, T = pair(rot_deg=(0, 0, 0), t=(1.0, 0.0, 0.0))
     model = with_exact_flows(UnPWCSVDLO(ModelConfig(**TINY)), src[None], R, T, levels=(3,))
-    orig = net.upsample
+    orig = net.interpolate
     calls = []
 
-    def full_flow_upsample(dense, sparse, values):
-        if values.shape[-1] == 3 and calls is not None:
+    def full_flow_interpolate(values, weights):
+        if values.shape[-1] == 3:
             calls.append(1)
             values = values + torch.tensor([1.0, 0.0, 0.0])   # residual + rigid = full flow
-        return orig(dense, sparse, values)
-    monkeypatch.setattr(net, "upsample", full_flow_upsample)
+        return orig(values, weights)
+    monkeypatch.setattr(net, "interpolate", full_flow_interpolate)
     with torch.no_grad():
         out = model(*batch(src, sn, tgt, tn))
     assert calls and float(out.T[0, 0]) > 1.8     # counted twice at the finest level

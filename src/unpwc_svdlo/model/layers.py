@@ -9,6 +9,7 @@ the code is ours.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from unpwc_svdlo import ops
@@ -52,6 +53,11 @@ def gather_points(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(features, 1, idx[..., None].expand(-1, -1, features.shape[-1]))
 
 
+def relative(points: torch.Tensor, query: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Offsets ``points[idx] - query`` (B, M, k, 3) of each query's neighbours."""
+    return gather(points, idx) - query[:, :, None, :]
+
+
 class WeightNet(nn.Module):
     """Relative positions (..., 3) -> continuous convolution weights (..., out)."""
 
@@ -69,8 +75,13 @@ class PointConv(nn.Module):
     (k, W) and summed over neighbours into (C+3) x W values, then a Linear maps them to
     ``out`` channels.
 
-    forward(points (B, N, 3), features (B, N, C), query (B, M, 3), idx (B, M, k) optional)
-    -> (B, M, out).
+    The [relative xyz, features] block is never concatenated (docs/decisions.md #63): the
+    Linear of the flattened (C+3) x W values is the sum of its xyz columns applied to the
+    3 x W part and its feature columns applied to the C x W part, the same parameters and
+    the same function without the (B, M, k, C+3) copy.
+
+    forward(points (B, N, 3), features (B, N, C), query (B, M, 3), idx (B, M, k) optional,
+    rel (B, M, k, 3) optional: ``points[idx] - query`` when the caller has it) -> (B, M, out).
     """
 
     def __init__(self, in_ch: int, out: int, k: int, weights: int = 16):
@@ -80,14 +91,18 @@ class PointConv(nn.Module):
         self.linear = nn.Linear((in_ch + 3) * weights, out)
         self.act = nn.LeakyReLU(LEAK)
 
-    def forward(self, points, features, query, idx=None):
+    def forward(self, points, features, query, idx=None, rel=None):
         if idx is None:
             idx = neighbours(query, points, self.k)
-        rel = gather(points, idx) - query[:, :, None, :]
-        grouped = torch.cat([rel, gather(features, idx).to(rel.dtype)], -1)   # (B, M, k, C+3)
-        w = self.weightnet(rel)                                               # (B, M, k, W)
-        out = (grouped.transpose(-1, -2) @ w.to(grouped.dtype)).flatten(2)     # (B, M, (C+3)W)
-        return self.act(self.linear(out))
+        if rel is None:
+            rel = relative(points, query, idx)
+        w = self.weightnet(rel).to(rel.dtype)                                   # (B, M, k, W)
+        xyz = (rel.transpose(-1, -2) @ w).flatten(2)                            # (B, M, 3W)
+        feat = (gather(features, idx).to(rel.dtype).transpose(-1, -2) @ w).flatten(2)
+        n = xyz.shape[-1]                                                       # (B, M, CW)
+        weight = self.linear.weight
+        out = F.linear(feat, weight[:, n:], self.linear.bias) + F.linear(xyz, weight[:, :n])
+        return self.act(out)
 
 
 class CostVolume(nn.Module):
@@ -111,24 +126,44 @@ class CostVolume(nn.Module):
 
     def forward(self, src, src_feat, tgt, tgt_feat, src_idx):
         idx = neighbours(src, tgt, self.k)
-        rel = gather(tgt, idx) - src[:, :, None, :]                              # (B, N, k, 3)
-        f1 = src_feat[:, :, None, :].expand(-1, -1, idx.shape[-1], -1)
-        cost = self.mlp(torch.cat([f1.to(rel.dtype), gather(tgt_feat, idx).to(rel.dtype), rel],
-                                  -1))
+        rel = relative(tgt, src, idx)                                              # (B, N, k, 3)
+        # The first Linear of [f1(q), f2(t), t - q] is W1 f1(q) + W2 f2(t) + W3 (t - q) + b:
+        # its target part is computed once per target point and gathered, its source part
+        # once per source point and broadcast, so no (B, N, k, C1+C2+3) block is built
+        # (decision 63; the same parameters and function as the Linear of the concatenation).
+        first, c1, c2, dt = self.mlp[0], src_feat.shape[-1], tgt_feat.shape[-1], rel.dtype
+        w1, w2, w3 = first.weight[:, :c1], first.weight[:, c1:c1 + c2], first.weight[:, c1 + c2:]
+        at_tgt = F.linear(tgt_feat.to(dt), w2) + F.linear(tgt.to(dt), w3)          # (B, M, C0)
+        at_src = F.linear(src_feat.to(dt), w1, first.bias) - F.linear(src.to(dt), w3)
+        cost = self.mlp[1:](gather(at_tgt, idx) + at_src[:, :, None, :].to(dt))
         cost = (self.w_point(rel) * cost).sum(2)                                   # (B, N, C)
-        rel_s = gather(src, src_idx) - src[:, :, None, :]
+        rel_s = relative(src, src, src_idx)
         return (self.w_patch(rel_s) * gather(cost, src_idx).to(rel_s.dtype)).sum(2)
 
 
-def upsample(dense: torch.Tensor, sparse: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-    """Inverse-distance interpolation of ``values`` (B, M, C) given at ``sparse`` (B, M, 3)
-    onto ``dense`` (B, N, 3) from the 3 nearest sparse points -> (B, N, C)."""
+def interpolation(dense: torch.Tensor, sparse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse-distance weights from the 3 nearest ``sparse`` (B, M, 3) points to each
+    ``dense`` (B, N, 3) point: ``(idx, w)``, (B, N, 3) each, ``w`` summing to 1 (no
+    gradient). Computed once, applied to any number of value tensors by :func:`interpolate`."""
     k = min(3, sparse.shape[1])
     with torch.no_grad():
         d2, idx = ops.knn(_xyz32(dense.detach()), _xyz32(sparse.detach()), k)
         w = 1.0 / (d2.clamp(min=0).sqrt() + 1e-8)
         w = w / w.sum(-1, keepdim=True)
+    return idx, w
+
+
+def interpolate(values: torch.Tensor, weights: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """``values`` (B, M, C) at the sparse points -> (B, N, C) at the dense ones, by the
+    ``(idx, w)`` of :func:`interpolation`."""
+    idx, w = weights
     return (gather(values, idx) * w[..., None].to(values.dtype)).sum(2)
+
+
+def upsample(dense: torch.Tensor, sparse: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Inverse-distance interpolation of ``values`` (B, M, C) given at ``sparse`` (B, M, 3)
+    onto ``dense`` (B, N, 3) from the 3 nearest sparse points -> (B, N, C)."""
+    return interpolate(values, interpolation(dense, sparse))
 
 
 class FlowPredictor(nn.Module):
@@ -137,7 +172,7 @@ class FlowPredictor(nn.Module):
     update, clamped to +-``clamp`` metres).
 
     forward(points (B, N, 3), feats (B, N, Cf), cost (B, N, Cc), flow (B, N, 3) or None,
-    idx (B, N, k)) -> (features (B, N, mlp[-1]), delta (B, N, 3)).
+    idx (B, N, k) the predictor's neighbourhoods) -> (features (B, N, mlp[-1]), delta (B, N, 3)).
     """
 
     def __init__(self, feat_ch: int, cost_ch: int, with_flow: bool, channels: list[int],
@@ -161,7 +196,8 @@ class FlowPredictor(nn.Module):
     def forward(self, points, feats, cost, flow, idx):
         parts = [feats, cost] + ([flow.to(feats.dtype)] if self.with_flow else [])
         x = torch.cat(parts, -1)
+        rel = relative(points, points, idx) if self.convs else None   # shared by the convs
         for conv in self.convs:
-            x = conv(points, x, points, idx)
+            x = conv(points, x, points, idx, rel)
         x = self.mlp(x)
         return x, self.fc(x).clamp(-self.clamp, self.clamp)

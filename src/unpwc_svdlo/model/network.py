@@ -24,7 +24,7 @@ from unpwc_svdlo import ops
 from unpwc_svdlo.model.config import ModelConfig
 from unpwc_svdlo.model.heads import MLPPoseHead, p2pl_pose, po2po_pose, target_normals
 from unpwc_svdlo.model.layers import (CostVolume, FlowPredictor, PointConv, gather_points,
-                                      mlp, neighbours, upsample)
+                                      interpolate, interpolation, mlp, neighbours)
 
 
 @dataclass
@@ -59,7 +59,9 @@ class Pyramid:
     normals: list[torch.Tensor]   # (B, C_i, 3)
     feats: list[torch.Tensor]     # (B, C_i, F_i)
     context: list[torch.Tensor]   # (B, C_i, F_i + G_i): features with the coarser level's
-    idx: list[torch.Tensor]       # (B, C_i, k) neighbourhoods within the level (cost_k)
+    idx: list[torch.Tensor]       # (B, C_i, k) neighbourhoods within the level, nearest
+                                  # first (k = max(cost_k, predictor_k), capped at C_i)
+    interp: list[tuple[torch.Tensor, torch.Tensor]]  # level i+1 -> level i weights, i < 3
 
 
 def _ch(v: int, width: float) -> int:
@@ -100,15 +102,19 @@ class Encoder(nn.Module):
         feats = [self.level0(normals)]
         for i in range(self.levels - 1):
             feats.append(self.down[i](pts[i], self.pre[i](feats[i]), pts[i + 1]))
-        context = []
+        context, interp = [], []
         for i in range(4):
             if i < self.levels - 1:
-                up = self.deconv[i](upsample(pts[i], pts[i + 1], feats[i + 1]))
+                interp.append(interpolation(pts[i], pts[i + 1]))
+                up = self.deconv[i](interpolate(feats[i + 1], interp[i]))
                 context.append(torch.cat([feats[i], up.to(feats[i].dtype)], -1))
             else:
                 context.append(feats[i])
-        idx = [neighbours(p, p, self.cfg.cost_k) for p in pts[:4]]
-        return Pyramid(pts[:4], nrm[:4], feats[:4], context, idx)
+        # One search serves both the cost volume (cost_k) and the flow predictor
+        # (predictor_k): knn returns neighbours nearest first, so each takes a prefix.
+        k = max(self.cfg.cost_k, self.cfg.predictor_k)
+        idx = [neighbours(p, p, k) for p in pts[:4]]
+        return Pyramid(pts[:4], nrm[:4], feats[:4], context, idx, interp[:3])
 
 
 class UnPWCSVDLO(nn.Module):
@@ -160,7 +166,10 @@ class UnPWCSVDLO(nn.Module):
         split = lambda ts: [(t[:b], t[b:]) for t in ts]   # noqa: E731
         pts, nrm, ctx = split(both.points), split(both.normals), split(both.context)
         feats = [t[:b] for t in both.feats]
-        idx = [t[:b] for t in both.idx]
+        cost_idx = [t[:b, :, :self.cfg.cost_k].contiguous() for t in both.idx]
+        pred_idx = [t[:b, :, :self.cfg.predictor_k].contiguous() for t in both.idx]
+        # The source's level i+1 -> i interpolation, shared with the encoder's context.
+        interp = [(w_idx[:b], w[:b]) for w_idx, w in both.interp]
         head = self.cfg.head
         refine = head == "multi_svd_refine"
         per_level = head in ("multi_svd", "multi_svd_refine")
@@ -174,14 +183,14 @@ class UnPWCSVDLO(nn.Module):
             s, t = pts[i]
             s_ref = (s @ R.transpose(1, 2) + T[:, None]) if (refine and i < 3) else s
             if i < 3:
-                up_flow = upsample(s, pts[i + 1][0], carried)
-                up_feat = upsample(s, pts[i + 1][0], pred_feat)
+                up_flow = interpolate(carried, interp[i])
+                up_feat = interpolate(pred_feat, interp[i])
                 src_feat = torch.cat([feats[i], up_feat.to(feats[i].dtype)], -1)
             else:
                 up_flow, src_feat = None, feats[i]
             warped = s_ref if up_flow is None else s_ref + up_flow
-            cost = self.costs[i](warped, ctx[i][0], t, ctx[i][1], idx[i])
-            pred_feat, delta = self.predictors[i](s_ref, src_feat, cost, up_flow, idx[i])
+            cost = self.costs[i](warped, ctx[i][0], t, ctx[i][1], cost_idx[i])
+            pred_feat, delta = self.predictors[i](s_ref, src_feat, cost, up_flow, pred_idx[i])
             flow = delta.float() if up_flow is None else up_flow + delta.float()
             flows[i] = flow
             generated = s_ref + flow
