@@ -128,6 +128,36 @@ def test_knn_cuda_every_k_bucket_and_large_k(k):
     assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_knn_and_normals_buffered_scan_equal_the_plain_scan(monkeypatch, dtype):
+    """The buffered scan (the default for k >= 16, knn/knn_core.cuh) returns the plain
+    scan's bits: many tiles, exact ties (an integer grid), duplicates, every buffered k
+    bucket, a partial last warp (n not a multiple of 32), float32 and float64."""
+    g = torch.Generator().manual_seed(7)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(17.0)] * 3, indexing="ij"), -1)
+    clouds_ = [grid.reshape(1, -1, 3)[:, :4001],                              # ties
+               (torch.randn(2, 3000, 3, generator=g) * 20).round(),           # duplicates
+               torch.randn(2, 2777, 3, generator=g) * torch.tensor([30.0, 30.0, 2.0])]
+    for pts in clouds_:
+        pts = cu(pts.to(dtype).contiguous())
+        query = pts[:, ::3].contiguous()
+        for k in (16, 17, 32, 33, 64):
+            monkeypatch.delenv("UNPWC_KNN_SCAN", raising=False)
+            dist, idx = ops.knn(query, pts, k)
+            nrm = ops.estimate_normals(pts, k)
+            monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
+            pdist, pidx = ops.knn(query, pts, k)
+            assert torch.equal(dist, pdist) and torch.equal(idx, pidx), k
+            assert torch.equal(nrm, ops.estimate_normals(pts, k)), k
+        rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
+        monkeypatch.setenv("UNPWC_KNN_SCAN", "buffered")
+        dist, idx = ops.knn(query, pts, 32)
+        assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
+    monkeypatch.setenv("UNPWC_KNN_SCAN", "nope")
+    with pytest.raises(ValueError, match="UNPWC_KNN_SCAN must be"):
+        ops.knn(cu(torch.randn(1, 50, 3)), cu(torch.randn(1, 50, 3)), 16)
+
+
 def test_knn_cuda_no_range_cap_and_float64():
     refpts = torch.tensor([[[0.0, 0.0, 0.0], [5000.0, 0.0, 0.0]]], dtype=torch.float64)
     query = torch.tensor([[[-9000.0, 0.0, 0.0]]], dtype=torch.float64)
@@ -162,6 +192,30 @@ def test_group_cuda_equals_cpu(b, n, m, k, c, seed, dtype):
     gb = _ops.group_backward(*cu(grad, idx), n)
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(gb.cpu(), _ops.group_backward(grad, idx, n), rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("c", [1, 2, 3, 4, 8, 32, 131])
+def test_group_cuda_packed_and_unaligned(c, dtype):
+    """The 16-byte packed path (c a multiple of 4 floats or 2 doubles, aligned pointers)
+    and the element path for the same sizes on a features tensor that starts one element
+    past an aligned address (contiguous, so group does not copy it): the same bits as the
+    CPU, and a bad index still raises."""
+    g = torch.Generator().manual_seed(c)
+    b, n, m, k = 2, 300, 257, 9
+    feats = torch.randn(b, n, c, generator=g, dtype=torch.float64).to(dtype)
+    idx = torch.randint(0, n, (b, m, k), generator=g)
+    want = ops.group(feats, idx)
+    aligned = cu(feats)
+    unaligned = torch.empty(b * n * c + 1, dtype=dtype, device=DEV)[1:].view(b, n, c)
+    unaligned.copy_(aligned)
+    assert unaligned.is_contiguous() and unaligned.data_ptr() % 16 != 0
+    for f in (aligned, unaligned):
+        assert torch.equal(ops.group(f, cu(idx)).cpu(), want)
+    bad = idx.clone()
+    bad[1, 200, 3] = n
+    with pytest.raises(ValueError, match="outside"):
+        ops.group(aligned, cu(bad))
 
 
 # ---------------------------------------------------------------- voxel_mean

@@ -8,7 +8,22 @@
 // ascending index order and enter the list only when strictly closer than its last entry,
 // after all equal distances, so ties go to the lower index exactly as a stable sort of all
 // distances would give. Distances are ((dx*dx + dy*dy) + dz*dz), correctly rounded.
+//
+// The buffered scan (knn_scan with BUF > 0, the default for K >= 16) gives the same list
+// with far less work: inserting into a K-long register list costs about 2K instructions,
+// and in the plain scan nearly every candidate pays it, because some lane of the warp is
+// inserting at almost every step early on and the others wait for it. The buffered scan
+// only compares each candidate with `bound`, the list's last distance as of the last merge,
+// and keeps those strictly below it in a BUF-long per-thread buffer; when any lane's buffer
+// is full (a warp vote) or the scan ends, every lane pushes its buffer into its list in
+// arrival order. `bound` is never below the list's current last distance, so every
+// candidate the plain scan would insert reaches the list, in the same order, through the
+// same push: the result is the same bits (tests/test_cuda.py compares the two).
+// UNPWC_KNN_SCAN=plain selects the plain scan (knn and estimate_normals).
 #pragma once
+
+#include <cstdlib>
+#include <cstring>
 
 #include "cuda_common.cuh"
 
@@ -60,13 +75,34 @@ struct TopK {
   }
 };
 
+// The buffered scan's buffer for a K-long list (0: the plain scan). Small lists are cheap
+// to insert into, so they always take the plain scan.
+template <int K>
+constexpr int kKnnBuffer = K >= 64 ? 4 : (K >= 16 ? 8 : 0);
+
+// Whether the buffered scan runs (UNPWC_KNN_SCAN: "buffered", the default, or "plain").
+inline bool knn_scan_buffered() {
+  const char* env = std::getenv("UNPWC_KNN_SCAN");
+  if (env == nullptr || *env == 0 || std::strcmp(env, "buffered") == 0) return true;
+  if (std::strcmp(env, "plain") == 0) return false;
+  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be buffered or plain, got ", env);
+  return false;
+}
+
 // Streams the n reference points `ref` through shared memory `tile` (kKnnTile entries) and
-// pushes every one into `top` for a live query (qx, qy, qz). Every thread of the block must
-// call it (it synchronises the block).
-template <typename T, int K>
+// pushes every one into `top` for a live query (qx, qy, qz): directly (BUF == 0) or through
+// the BUF-long buffer described at the top of this file. Every thread of the block must call
+// it (it synchronises the block; the buffered scan also votes across each full warp, so the
+// block must be whole warps, as kKnnThreads is).
+template <typename T, int K, int BUF = 0>
 __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, bool live, T qx,
                                          T qy, T qz, Point4<T>* tile,
                                          TopK<T, K>& top) {
+  constexpr int kSlots = BUF > 0 ? BUF : 1;
+  T bd[kSlots];
+  uint32_t bi[kSlots];
+  int nb = 0;
+  T bound = top.d[K - 1];
   for (int64_t base = 0; base < n; base += kKnnTile) {
     const int count = static_cast<int>(n - base < kKnnTile ? n - base : kKnnTile);
     __syncthreads();
@@ -75,12 +111,45 @@ __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, b
       tile[j] = {p[0], p[1], p[2], T(0)};
     }
     __syncthreads();
-    if (live) {
+    if constexpr (BUF == 0) {
+      if (live) {
+#pragma unroll 4
+        for (int j = 0; j < count; ++j) {
+          const Point4<T> r = tile[j];
+          top.push(sqdist3_dev(qx, qy, qz, r.x, r.y, r.z), static_cast<uint32_t>(base + j));
+        }
+      }
+    } else {
+      // Every lane runs the loop (count is the same for the whole block) for the vote.
 #pragma unroll 4
       for (int j = 0; j < count; ++j) {
         const Point4<T> r = tile[j];
-        top.push(sqdist3_dev(qx, qy, qz, r.x, r.y, r.z), static_cast<uint32_t>(base + j));
+        const T v = sqdist3_dev(qx, qy, qz, r.x, r.y, r.z);
+        if (live && v < bound) {
+#pragma unroll
+          for (int s = 0; s < BUF; ++s) {
+            if (s == nb) {
+              bd[s] = v;
+              bi[s] = static_cast<uint32_t>(base + j);
+            }
+          }
+          ++nb;
+        }
+        if (__any_sync(0xffffffffu, nb == BUF)) {
+#pragma unroll
+          for (int s = 0; s < BUF; ++s) {
+            if (s < nb) top.push(bd[s], bi[s]);
+          }
+          nb = 0;
+          bound = top.d[K - 1];
+        }
       }
+    }
+  }
+  if constexpr (BUF > 0) {
+#pragma unroll
+    for (int s = 0; s < BUF; ++s) {
+      if (s < nb) top.push(bd[s], bi[s]);
     }
   }
 }
