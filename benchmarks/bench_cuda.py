@@ -217,20 +217,22 @@ def main() -> None:
     q1, r1 = q[:1].contiguous(), r[:1].contiguous()
     add("knn", "k=16 8192x8192 B=1", timed(lambda: ops.knn(q1, r1, 16), reps), "cdist+topk",
         timed(lambda: cdist_topk(q1, r1, 16), reps))
-    # The buffered scan (the default for k >= 16) against the plain one (UNPWC_KNN_SCAN), at
-    # the network's sizes: k=16 and k=32 over 8192 points, 32 clouds (16 frame pairs).
+    # The plain scan (the default) against the buffered one (UNPWC_KNN_SCAN=buffered) at the
+    # network's sizes, k=16 and k=32 over 8192 points, 32 clouds (16 frame pairs): random
+    # point order here (decision 65: the buffered scan wins on it, loses in the network).
     q32 = torch.randn(32, 8192, 3, device=DEV) * torch.tensor([30.0, 30.0, 2.0], device=DEV)
     for k in (16, 32):
-        buffered = timed(lambda: ops.knn(q32, q32, k), reps)
+        plain = timed(lambda: ops.knn(q32, q32, k), reps)
         want = ops.knn(q32, q32, k)
-        os.environ["UNPWC_KNN_SCAN"] = "plain"
+        os.environ["UNPWC_KNN_SCAN"] = "buffered"
         try:
-            plain = timed(lambda: ops.knn(q32, q32, k), reps)
+            buffered = timed(lambda: ops.knn(q32, q32, k), reps)
             got = ops.knn(q32, q32, k)
         finally:
             os.environ.pop("UNPWC_KNN_SCAN")
-        add("knn", f"k={k} 8192x8192 B=32, buffered scan", buffered, "ours, plain scan", plain,
-            same_bits=bool(torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])))
+        add("knn", f"k={k} 8192x8192 B=32, random order", plain, "ours, buffered scan",
+            buffered, same_bits=bool(torch.equal(got[0], want[0]) and
+                                     torch.equal(got[1], want[1])))
 
     # group at the network's largest gathers (16 pairs, 8192 points, k=32 neighbourhoods):
     # 131 channels (element path), 32 (16-byte packs), 3 (positions), against advanced
@@ -238,10 +240,10 @@ def main() -> None:
     nb = ops.knn(q32[:16], q32[:16], 32)[1]
     for c in (131, 32, 3):
         feats = torch.randn(16, 8192, c, device=DEV)
-        rows = torch.arange(16, device=DEV)[:, None, None]
+        clouds = torch.arange(16, device=DEV)[:, None, None]
         ours = timed(lambda: ops.group(feats, nb), reps)
-        peer = timed(lambda: feats[rows, nb], reps)
-        same = bool(torch.equal(ops.group(feats, nb), feats[rows, nb]))
+        peer = timed(lambda: feats[clouds, nb], reps)
+        same = bool(torch.equal(ops.group(feats, nb), feats[clouds, nb]))
         gbs = 2 * nb.numel() * c * 4 / ours / 1e6
         add("group", f"(16, 8192, 32, {c}) float32", ours, "advanced indexing", peer,
             same_bits=same, gb_per_s=round(gbs, 1))

@@ -5,6 +5,7 @@ flat.
     python benchmarks/bench_odometry.py [--device cpu|cuda] [--frames 30] [--models default,lite]
                                         [--refine p2pl] [--no-kiss] [--threads N] [--quick]
                                         [--prefetch N] [--repeat R] [--json out.json]
+                                        [--breakdown]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
                                         [--via step|run]
 
@@ -23,6 +24,13 @@ for bit. ``--repeat R`` alternates the two R times and keeps the faster of each.
 OpenMP's spinning barriers can make a 2-thread run 20x slower (measured on the 2-core VM);
 ``OMP_WAIT_POLICY=PASSIVE`` in the environment or ``--threads 1`` avoids it.
 
+``--breakdown``: one more pipelined run per model with timers on its parts, printed as
+seconds and shares of the wall time: on the calling thread the batched network call (its
+host syncs included), the per-frame steps, the waits for the stage's CUDA events and for
+frames from the pipeline; in the background the reading (the reader thread) and the
+preprocessing (the stage thread). A diagnosis of where the frames per second go, not a
+speed claim.
+
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
 ``--via run``, one pipelined ``Odometry.run`` whose reader takes them at most its prefetch
@@ -36,12 +44,15 @@ initialised: the speed does not depend on the values, the accuracy does (none is
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import sys
 import tempfile
+import threading
 import time
 import warnings
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +94,67 @@ def make_odometry(name: str, device: str, refine: str | None, batch_size: int | 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return odo_mod.Odometry(cfg, **kw), "random (not shipped yet)"
+
+
+@contextlib.contextmanager
+def part_timers(odo):
+    """Seconds spent in each part of ``odo.run`` (see ``--breakdown``), summed over threads:
+    the dict it yields fills while the run inside the ``with`` goes."""
+    spent: dict = defaultdict(float)
+    lock = threading.Lock()
+
+    def timed(name, fn):
+        def inner(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                with lock:
+                    spent[name] += time.perf_counter() - t0
+        return inner
+
+    parts = {"_lookahead": "network batch (main)", "_step_timed": "per-frame steps (main)",
+             "_adopt": "stage events (main)", "_try_prepare": "preprocessing (stage)"}
+    for attr, name in parts.items():
+        setattr(odo, attr, timed(name, getattr(odo, attr)))
+    base = odo_mod.Prefetcher
+
+    class TimedPrefetcher(base):
+        def __next__(self):
+            return timed("waiting for frames (main)", super().__next__)()
+    odo_mod.Prefetcher = TimedPrefetcher
+    try:
+        yield spent
+    finally:
+        odo_mod.Prefetcher = base
+        for attr in parts:
+            delattr(odo, attr)
+
+
+def timed_reads(seq, spent: dict):
+    """``seq``'s scans, the seconds taken to read each added to ``spent`` (reader thread)."""
+    it = iter(seq)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            scan = next(it)
+        except StopIteration:
+            return
+        spent["reading (reader)"] += time.perf_counter() - t0
+        yield scan
+
+
+def breakdown(odo, seq) -> dict:
+    """One pipelined run of ``odo`` over ``seq`` with :func:`part_timers`: the seconds per
+    part and the wall time."""
+    with warnings.catch_warnings(), part_timers(odo) as spent:
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        odo.run(timed_reads(seq, spent), progress=False)
+        wall = time.perf_counter() - t0
+    out = {"wall_s": round(wall, 3), "frames": len(seq)}
+    out.update({k: round(v, 3) for k, v in sorted(spent.items())})
+    return out
 
 
 def throughput(args, device: str) -> list[dict]:
@@ -131,6 +203,14 @@ def throughput(args, device: str) -> list[dict]:
                 if pf:
                     rows[-1].update(vs_prefetch_0=round(wall0 / wall, 3), same_as_prefetch_0=same,
                                     max_pose_diff=diff)
+                    if args.breakdown:
+                        parts = breakdown(odo, seq)
+                        rows[-1]["breakdown"] = parts
+                        print(f"  {label}, where a pipelined run's time goes ("
+                              f"{parts['wall_s']:.2f} s wall, {len(seq)} frames):", flush=True)
+                        for k, v in parts.items():
+                            if k not in ("wall_s", "frames"):
+                                print(f"    {k:34s} {v:7.3f} s  {v / parts['wall_s']:6.1%}")
                 print(json.dumps(rows[-1]), flush=True)
         if args.kiss:
             from unpwc_svdlo.eval.baselines import run_kiss_icp
@@ -237,6 +317,8 @@ def main(argv=None):
                    help="timed runs of each way, alternating; the faster is kept")
     p.add_argument("--via", default="step", choices=["step", "run"],
                    help="stream mode: frame by frame through step, or one pipelined run")
+    p.add_argument("--breakdown", action="store_true",
+                   help="throughput: one more pipelined run timing its parts (diagnosis)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if args.threads is not None:

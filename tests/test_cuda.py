@@ -130,8 +130,8 @@ def test_knn_cuda_every_k_bucket_and_large_k(k):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_knn_and_normals_buffered_scan_equal_the_plain_scan(monkeypatch, dtype):
-    """The buffered scan (the default for k >= 16, knn/knn_core.cuh) returns the plain
-    scan's bits: many tiles, exact ties (an integer grid), duplicates, every buffered k
+    """The buffered scan (UNPWC_KNN_SCAN=buffered, k >= 16, knn/knn_core.cuh) returns the
+    plain scan's (the default's) bits: many tiles, exact ties (an integer grid), duplicates, every buffered k
     bucket, a partial last warp (n not a multiple of 32), float32 and float64."""
     g = torch.Generator().manual_seed(7)
     grid = torch.stack(torch.meshgrid(*[torch.arange(17.0)] * 3, indexing="ij"), -1)
@@ -142,13 +142,14 @@ def test_knn_and_normals_buffered_scan_equal_the_plain_scan(monkeypatch, dtype):
         pts = cu(pts.to(dtype).contiguous())
         query = pts[:, ::3].contiguous()
         for k in (16, 17, 32, 33, 64):
-            monkeypatch.delenv("UNPWC_KNN_SCAN", raising=False)
+            monkeypatch.setenv("UNPWC_KNN_SCAN", "buffered")
             dist, idx = ops.knn(query, pts, k)
             nrm = ops.estimate_normals(pts, k)
-            monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
-            pdist, pidx = ops.knn(query, pts, k)
-            assert torch.equal(dist, pdist) and torch.equal(idx, pidx), k
-            assert torch.equal(nrm, ops.estimate_normals(pts, k)), k
+            for plain in ("plain", ""):           # by name and the unset default
+                monkeypatch.setenv("UNPWC_KNN_SCAN", plain)
+                pdist, pidx = ops.knn(query, pts, k)
+                assert torch.equal(dist, pdist) and torch.equal(idx, pidx), k
+                assert torch.equal(nrm, ops.estimate_normals(pts, k)), k
         rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
         monkeypatch.setenv("UNPWC_KNN_SCAN", "buffered")
         dist, idx = ops.knn(query, pts, 32)

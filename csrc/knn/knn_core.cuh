@@ -9,17 +9,22 @@
 // after all equal distances, so ties go to the lower index exactly as a stable sort of all
 // distances would give. Distances are ((dx*dx + dy*dy) + dz*dz), correctly rounded.
 //
-// The buffered scan (knn_scan with BUF > 0, the default for K >= 16) gives the same list
-// with far less work: inserting into a K-long register list costs about 2K instructions,
-// and in the plain scan nearly every candidate pays it, because some lane of the warp is
-// inserting at almost every step early on and the others wait for it. The buffered scan
+// The buffered scan (knn_scan with BUF > 0, opt-in with UNPWC_KNN_SCAN=buffered, K >= 16)
+// gives the same list with less work where the queries of a warp are far apart: inserting
+// into a K-long register list costs about 2K instructions, and in the plain scan nearly
+// every candidate pays it, because some lane of the warp is inserting at almost every step
+// early on and the others wait for it. The buffered scan
 // only compares each candidate with `bound`, the list's last distance as of the last merge,
 // and keeps those strictly below it in a BUF-long per-thread buffer; when any lane's buffer
 // is full (a warp vote) or the scan ends, every lane pushes its buffer into its list in
 // arrival order. `bound` is never below the list's current last distance, so every
 // candidate the plain scan would insert reaches the list, in the same order, through the
-// same push: the result is the same bits (tests/test_cuda.py compares the two).
-// UNPWC_KNN_SCAN=plain selects the plain scan (knn and estimate_normals).
+// same push: the result is the same bits (tests/test_cuda.py compares the two). Where a
+// warp's queries are spatial neighbours (the network's clouds) they insert at the same steps
+// and the plain scan wastes little; there the buffer's vote and merges made it slower
+// (H100, session 26: 12.2 ms against 9.4 for the default forward's eight k=32 searches; 4.6
+// against 6.5 ms on random-order clouds of the same size). So the plain scan stays the
+// default (docs/decisions.md 65). UNPWC_KNN_SCAN selects it for knn and estimate_normals.
 #pragma once
 
 #include <cstdlib>
@@ -80,11 +85,11 @@ struct TopK {
 template <int K>
 constexpr int kKnnBuffer = K >= 64 ? 4 : (K >= 16 ? 8 : 0);
 
-// Whether the buffered scan runs (UNPWC_KNN_SCAN: "buffered", the default, or "plain").
+// Whether the buffered scan runs (UNPWC_KNN_SCAN: "plain", the default, or "buffered").
 inline bool knn_scan_buffered() {
   const char* env = std::getenv("UNPWC_KNN_SCAN");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "buffered") == 0) return true;
-  if (std::strcmp(env, "plain") == 0) return false;
+  if (env == nullptr || *env == 0 || std::strcmp(env, "plain") == 0) return false;
+  if (std::strcmp(env, "buffered") == 0) return true;
   TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be buffered or plain, got ", env);
   return false;
 }
