@@ -217,27 +217,30 @@ def main() -> None:
     q1, r1 = q[:1].contiguous(), r[:1].contiguous()
     add("knn", "k=16 8192x8192 B=1", timed(lambda: ops.knn(q1, r1, 16), reps), "cdist+topk",
         timed(lambda: cdist_topk(q1, r1, 16), reps))
-    # The plain scan (the default) against the buffered one (UNPWC_KNN_SCAN=buffered) at the
-    # network's sizes, k=16 and k=32 over 8192 points, 32 clouds (16 frame pairs): random
-    # point order here (decision 65: the buffered scan wins on it, loses in the network).
+    # The scans (UNPWC_KNN_SCAN; pruned is the default) at the network's sizes, k=16 and 32
+    # over 8192 points, 32 clouds (16 frame pairs), in random order and sorted along x (the
+    # network's clouds come in voxel-cell order): each against the plain scan.
     q32 = torch.randn(32, 8192, 3, device=DEV) * torch.tensor([30.0, 30.0, 2.0], device=DEV)
-    for k in (16, 32):
-        plain = timed(lambda: ops.knn(q32, q32, k), reps)
-        want = ops.knn(q32, q32, k)
-        os.environ["UNPWC_KNN_SCAN"] = "buffered"
-        try:
-            buffered = timed(lambda: ops.knn(q32, q32, k), reps)
-            got = ops.knn(q32, q32, k)
-        finally:
-            os.environ.pop("UNPWC_KNN_SCAN")
-        add("knn", f"k={k} 8192x8192 B=32, random order", plain, "ours, buffered scan",
-            buffered, same_bits=bool(torch.equal(got[0], want[0]) and
-                                     torch.equal(got[1], want[1])))
-
+    order = q32[..., 0].argsort(-1)
+    sorted32 = torch.gather(q32, 1, order[..., None].expand(-1, -1, 3)).contiguous()
+    for label, cloud in (("random order", q32), ("sorted along x", sorted32)):
+        for k in (16, 32):
+            times, results = {}, {}
+            for mode in ("plain", "pruned", "buffered"):
+                os.environ["UNPWC_KNN_SCAN"] = mode
+                try:
+                    times[mode] = timed(lambda: ops.knn(cloud, cloud, k), reps)
+                    results[mode] = ops.knn(cloud, cloud, k)
+                finally:
+                    os.environ.pop("UNPWC_KNN_SCAN")
+            for mode in ("pruned", "buffered"):
+                same = all(torch.equal(a, b) for a, b in zip(results[mode], results["plain"]))
+                add("knn", f"k={k} 8192x8192 B=32, {label}", times[mode], f"ours, {mode} vs plain",
+                    times["plain"], same_bits=same)
     # group at the network's largest gathers (16 pairs, 8192 points, k=32 neighbourhoods):
     # 131 channels (element path), 32 (16-byte packs), 3 (positions), against advanced
     # indexing, with the bytes it moves per ms (output written plus output-sized reads).
-    nb = ops.knn(q32[:16], q32[:16], 32)[1]
+    nb = ops.knn(sorted32[:16], sorted32[:16], 32)[1]
     for c in (131, 32, 3):
         feats = torch.randn(16, 8192, c, device=DEV)
         clouds = torch.arange(16, device=DEV)[:, None, None]

@@ -129,29 +129,32 @@ def test_knn_cuda_every_k_bucket_and_large_k(k):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_knn_and_normals_buffered_scan_equal_the_plain_scan(monkeypatch, dtype):
-    """The buffered scan (UNPWC_KNN_SCAN=buffered, k >= 16, knn/knn_core.cuh) returns the
-    plain scan's (the default's) bits: many tiles, exact ties (an integer grid), duplicates, every buffered k
-    bucket, a partial last warp (n not a multiple of 32), float32 and float64."""
+def test_knn_and_normals_scans_give_the_same_bits(monkeypatch, dtype):
+    """The pruned scan (the default) and the buffered one (k >= 16) return the plain scan's
+    bits (knn/knn_core.cuh): many tiles, exact ties (an integer grid, in cell order so that
+    tiles are pruned), duplicates, random order (little pruning), every k bucket, partial
+    blocks and tiles, float32 and float64; and the reference's."""
     g = torch.Generator().manual_seed(7)
     grid = torch.stack(torch.meshgrid(*[torch.arange(17.0)] * 3, indexing="ij"), -1)
-    clouds_ = [grid.reshape(1, -1, 3)[:, :4001],                              # ties
+    street = torch.randn(2, 2777, 3, generator=g) * torch.tensor([30.0, 30.0, 2.0])
+    clouds_ = [grid.reshape(1, -1, 3)[:, :4001],                              # ties, in order
                (torch.randn(2, 3000, 3, generator=g) * 20).round(),           # duplicates
-               torch.randn(2, 2777, 3, generator=g) * torch.tensor([30.0, 30.0, 2.0])]
+               street,                                                        # random order
+               street[:, street[0, :, 0].argsort()]]                          # sorted along x
     for pts in clouds_:
         pts = cu(pts.to(dtype).contiguous())
         query = pts[:, ::3].contiguous()
-        for k in (16, 17, 32, 33, 64):
-            monkeypatch.setenv("UNPWC_KNN_SCAN", "buffered")
-            dist, idx = ops.knn(query, pts, k)
-            nrm = ops.estimate_normals(pts, k)
-            for plain in ("plain", ""):           # by name and the unset default
-                monkeypatch.setenv("UNPWC_KNN_SCAN", plain)
-                pdist, pidx = ops.knn(query, pts, k)
-                assert torch.equal(dist, pdist) and torch.equal(idx, pidx), k
-                assert torch.equal(nrm, ops.estimate_normals(pts, k)), k
+        for k in (1, 8, 16, 17, 32, 33, 64):
+            monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
+            want = ops.knn(query, pts, k)
+            want_n = ops.estimate_normals(pts, k)
+            for mode in ("pruned", "", "buffered"):    # "": the unset default
+                monkeypatch.setenv("UNPWC_KNN_SCAN", mode)
+                got = ops.knn(query, pts, k)
+                assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (mode, k)
+                assert torch.equal(ops.estimate_normals(pts, k), want_n), (mode, k)
+        monkeypatch.delenv("UNPWC_KNN_SCAN")
         rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
-        monkeypatch.setenv("UNPWC_KNN_SCAN", "buffered")
         dist, idx = ops.knn(query, pts, 32)
         assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
     monkeypatch.setenv("UNPWC_KNN_SCAN", "nope")

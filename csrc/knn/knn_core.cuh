@@ -9,7 +9,7 @@
 // after all equal distances, so ties go to the lower index exactly as a stable sort of all
 // distances would give. Distances are ((dx*dx + dy*dy) + dz*dz), correctly rounded.
 //
-// The buffered scan (knn_scan with BUF > 0, opt-in with UNPWC_KNN_SCAN=buffered, K >= 16)
+// The buffered scan (opt-in with UNPWC_KNN_SCAN=buffered, K >= 16)
 // gives the same list with less work where the queries of a warp are far apart: inserting
 // into a K-long register list costs about 2K instructions, and in the plain scan nearly
 // every candidate pays it, because some lane of the warp is inserting at almost every step
@@ -23,8 +23,8 @@
 // warp's queries are spatial neighbours (the network's clouds) they insert at the same steps
 // and the plain scan wastes little; there the buffer's vote and merges made it slower
 // (H100, session 26: 12.2 ms against 9.4 for the default forward's eight k=32 searches; 4.6
-// against 6.5 ms on random-order clouds of the same size). So the plain scan stays the
-// default (docs/decisions.md 65). UNPWC_KNN_SCAN selects it for knn and estimate_normals.
+// against 6.5 ms on random-order clouds of the same size), so it is not the default
+// (docs/decisions.md 65). UNPWC_KNN_SCAN selects the scan for knn and estimate_normals.
 #pragma once
 
 #include <cstdlib>
@@ -80,30 +80,61 @@ struct TopK {
   }
 };
 
+// The scans (UNPWC_KNN_SCAN): plain, pruned (the default) and buffered, all giving the same
+// bits. The pruned scan is the plain one that skips a tile when the block's queries cannot
+// use it: while the tile loads, the block reduces its bounding box; each live query bounds
+// its distance to every point of the tile from below by its distance to the box (the same
+// correctly rounded operations on per-axis gaps no larger than its offsets to any tile point,
+// so the bound is never above a computed distance: rounding is monotonic), and the tile is
+// skipped when no query's bound is below its list's last distance: none of its points would
+// have entered any list. The network's clouds come in voxel-cell order, so a block's queries
+// lie close together and most tiles are skipped; on random-order clouds nearly none is and
+// the box costs a few instructions per point of the tile.
+constexpr int kScanPlain = 0, kScanPruned = 1, kScanBuffered = 2;
+
 // The buffered scan's buffer for a K-long list (0: the plain scan). Small lists are cheap
 // to insert into, so they always take the plain scan.
 template <int K>
 constexpr int kKnnBuffer = K >= 64 ? 4 : (K >= 16 ? 8 : 0);
 
-// Whether the buffered scan runs (UNPWC_KNN_SCAN: "plain", the default, or "buffered").
-inline bool knn_scan_buffered() {
+// The scan UNPWC_KNN_SCAN selects: "pruned" (the default), "plain" or "buffered".
+inline int knn_scan_mode() {
   const char* env = std::getenv("UNPWC_KNN_SCAN");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "plain") == 0) return false;
-  if (std::strcmp(env, "buffered") == 0) return true;
-  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be buffered or plain, got ", env);
-  return false;
+  if (env == nullptr || *env == 0 || std::strcmp(env, "pruned") == 0) return kScanPruned;
+  if (std::strcmp(env, "plain") == 0) return kScanPlain;
+  if (std::strcmp(env, "buffered") == 0) return kScanBuffered;
+  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be pruned, plain or buffered, got ", env);
+  return kScanPruned;
+}
+
+// The kernel instance of the selected scan for a K-long list (buffered below K = 16: plain).
+#define UNPWC_KNN_SCAN_KERNEL(kernel, T, K)                                     \
+  (knn_scan_mode() == kScanPlain                                              \
+       ? kernel<T, K, kScanPlain>                                             \
+       : knn_scan_mode() == kScanPruned                                       \
+             ? kernel<T, K, kScanPruned>                                      \
+             : (kKnnBuffer<K> > 0 ? kernel<T, K, kScanBuffered> : kernel<T, K, kScanPlain>))
+
+// Per-axis gap from q to [lo, hi] (0 inside), with the sign of q - r for the box's points r.
+template <typename T>
+__device__ __forceinline__ T box_gap(T q, T lo, T hi) {
+  return q < lo ? sub_rn(q, lo) : (q > hi ? sub_rn(q, hi) : T(0));
 }
 
 // Streams the n reference points `ref` through shared memory `tile` (kKnnTile entries) and
-// pushes every one into `top` for a live query (qx, qy, qz): directly (BUF == 0) or through
-// the BUF-long buffer described at the top of this file. Every thread of the block must call
-// it (it synchronises the block; the buffered scan also votes across each full warp, so the
-// block must be whole warps, as kKnnThreads is).
-template <typename T, int K, int BUF = 0>
+// pushes every one into `top` for a live query (qx, qy, qz): directly (plain), skipping the
+// tiles no query of the block can use (pruned), or through the buffer described at the top
+// of this file (buffered). Every thread of the block must call it (it synchronises the
+// block; the buffered scan also votes across each full warp and the pruned one reduces
+// across the block, so the block must be whole warps, as kKnnThreads is).
+template <typename T, int K, int MODE = kScanPlain>
 __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, bool live, T qx,
                                          T qy, T qz, Point4<T>* tile,
                                          TopK<T, K>& top) {
+  constexpr int BUF = MODE == kScanBuffered ? kKnnBuffer<K> : 0;
   constexpr int kSlots = BUF > 0 ? BUF : 1;
+  constexpr int kWarps = kKnnThreads / 32;
+  __shared__ T part[kWarps][6];   // the pruned scan's per-warp box (lo xyz, hi xyz)
   T bd[kSlots];
   uint32_t bi[kSlots];
   int nb = 0;
@@ -111,11 +142,55 @@ __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, b
   for (int64_t base = 0; base < n; base += kKnnTile) {
     const int count = static_cast<int>(n - base < kKnnTile ? n - base : kKnnTile);
     __syncthreads();
-    for (int j = threadIdx.x; j < count; j += blockDim.x) {
-      const T* p = ref + 3 * (base + j);
-      tile[j] = {p[0], p[1], p[2], T(0)};
+    if constexpr (MODE == kScanPruned) {
+      T lo[3] = {dev_inf<T>(), dev_inf<T>(), dev_inf<T>()};
+      T hi[3] = {-dev_inf<T>(), -dev_inf<T>(), -dev_inf<T>()};
+      for (int j = threadIdx.x; j < count; j += blockDim.x) {
+        const T* p = ref + 3 * (base + j);
+        tile[j] = {p[0], p[1], p[2], T(0)};
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+          lo[a] = p[a] < lo[a] ? p[a] : lo[a];
+          hi[a] = p[a] > hi[a] ? p[a] : hi[a];
+        }
+      }
+#pragma unroll
+      for (int off = 16; off > 0; off >>= 1) {
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+          const T l = __shfl_xor_sync(0xffffffffu, lo[a], off);
+          const T h = __shfl_xor_sync(0xffffffffu, hi[a], off);
+          lo[a] = l < lo[a] ? l : lo[a];
+          hi[a] = h > hi[a] ? h : hi[a];
+        }
+      }
+      if (threadIdx.x % 32 == 0) {
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+          part[threadIdx.x / 32][a] = lo[a];
+          part[threadIdx.x / 32][3 + a] = hi[a];
+        }
+      }
+      __syncthreads();
+#pragma unroll
+      for (int w = 0; w < kWarps; ++w) {
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+          lo[a] = part[w][a] < lo[a] ? part[w][a] : lo[a];
+          hi[a] = part[w][3 + a] > hi[a] ? part[w][3 + a] : hi[a];
+        }
+      }
+      const T gx = box_gap(qx, lo[0], hi[0]), gy = box_gap(qy, lo[1], hi[1]),
+              gz = box_gap(qz, lo[2], hi[2]);
+      const T lb = add_rn(add_rn(mul_rn(gx, gx), mul_rn(gy, gy)), mul_rn(gz, gz));
+      if (!__syncthreads_or(live && lb < top.d[K - 1])) continue;   // block-uniform
+    } else {
+      for (int j = threadIdx.x; j < count; j += blockDim.x) {
+        const T* p = ref + 3 * (base + j);
+        tile[j] = {p[0], p[1], p[2], T(0)};
+      }
+      __syncthreads();
     }
-    __syncthreads();
     if constexpr (BUF == 0) {
       if (live) {
 #pragma unroll 4

@@ -22,7 +22,7 @@ namespace {
 
 constexpr const char* kOp = "knn";
 
-template <typename T, int K, int BUF>
+template <typename T, int K, int MODE>
 __global__ void __launch_bounds__(kKnnThreads)
     knn_kernel(const T* __restrict__ query, const T* __restrict__ ref, int64_t M, int64_t N,
                int64_t blocks_per_cloud, int k, T* __restrict__ dist, int64_t* __restrict__ idx) {
@@ -33,7 +33,7 @@ __global__ void __launch_bounds__(kKnnThreads)
   const T* qp = query + 3 * (b * M + (live ? qi : 0));
   TopK<T, K> top;
   top.init();
-  knn_scan<T, K, BUF>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top);
+  knn_scan<T, K, MODE>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top);
   if (!live) return;
   const int64_t o = (b * M + qi) * k;
 #pragma unroll
@@ -96,10 +96,7 @@ template <typename T, int K>
 void launch_knn(const Tensor& q, const Tensor& r, int64_t B, int64_t M, int64_t N, int64_t k,
                 Tensor& dist, Tensor& idx) {
   const int64_t per = ceil_div(M, kKnnThreads);
-  auto kernel = knn_kernel<T, K, 0>;
-  if constexpr (kKnnBuffer<K> > 0) {
-    if (knn_scan_buffered()) kernel = knn_kernel<T, K, kKnnBuffer<K>>;
-  }
+  auto kernel = UNPWC_KNN_SCAN_KERNEL(knn_kernel, T, K);
   kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       q.const_data_ptr<T>(), r.const_data_ptr<T>(), M, N, per, static_cast<int>(k),
       dist.data_ptr<T>(), idx.data_ptr<int64_t>());
