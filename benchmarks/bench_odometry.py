@@ -317,10 +317,17 @@ def main(argv=None):
                    help="timed runs of each way, alternating; the faster is kept")
     p.add_argument("--via", default="step", choices=["step", "run"],
                    help="stream mode: frame by frame through step, or one pipelined run")
+    p.add_argument("--switch-interval", type=float, default=None,
+                   help="sys.setswitchinterval seconds for this process (diagnosis: how much "
+                        "the pipeline's threads wait for the GIL; Python's default 0.005)")
     p.add_argument("--breakdown", action="store_true",
                    help="throughput: one more pipelined run timing its parts (diagnosis)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
+    if args.switch_interval is not None:
+        if not args.switch_interval > 0:
+            sys.exit("bench_odometry: --switch-interval must be positive")
+        sys.setswitchinterval(args.switch_interval)
     if args.threads is not None:
         if args.threads < 1:
             sys.exit("bench_odometry: --threads must be at least 1")
@@ -341,7 +348,8 @@ def main(argv=None):
     if args.device == "cuda" and not (torch.cuda.is_available() and build_info()["cuda"]):
         sys.exit("bench_odometry: --device cuda needs a GPU and a build with CUDA kernels")
     machine = torch.cuda.get_device_name() if args.device == "cuda" else cpu_model()
-    head = f"{machine}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+    head = f"{machine}, {torch.get_num_threads()} threads, torch {torch.__version__}" + (
+        f", switch interval {sys.getswitchinterval() * 1e3:g} ms" if args.switch_interval else "")
     print(head, flush=True)
     if args.stream is not None:
         if args.stream < 1:

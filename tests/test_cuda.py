@@ -147,12 +147,13 @@ def test_knn_and_normals_scans_give_the_same_bits(monkeypatch, dtype):
         for k in (1, 8, 16, 17, 32, 33, 64):
             monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
             want = ops.knn(query, pts, k)
-            want_n = ops.estimate_normals(pts, k)
+            want_n = ops.estimate_normals(pts, k) if k >= 3 else None   # a plane needs 3
             for mode in ("pruned", "", "buffered"):    # "": the unset default
                 monkeypatch.setenv("UNPWC_KNN_SCAN", mode)
                 got = ops.knn(query, pts, k)
                 assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (mode, k)
-                assert torch.equal(ops.estimate_normals(pts, k), want_n), (mode, k)
+                if want_n is not None:
+                    assert torch.equal(ops.estimate_normals(pts, k), want_n), (mode, k)
         monkeypatch.delenv("UNPWC_KNN_SCAN")
         rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
         dist, idx = ops.knn(query, pts, 32)
