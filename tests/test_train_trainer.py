@@ -209,6 +209,13 @@ def test_init_warm_starts_a_new_run_from_weights(root, straight, tmp_path):
     with pytest.raises(ValueError, match="different model"):
         run(root, tmp_path / "y", init=half,
             overrides={**TINY, "model": {**TINY["model"], "width": 0.25}})
+    # Neighbourhood sizes may change (decision 68: the same parameters), with a warning.
+    with pytest.warns(UserWarning, match="predictor_k 8 -> 3"):
+        out = run(root, tmp_path / "k3", epochs=1, time_budget=0.0, init=half,
+                  overrides={**TINY, "model": {**TINY["model"], "predictor_k": 3}})
+    assert same_state(params(out / "last.pt"),
+                      {k: v.float() for k, v in torch.load(half, weights_only=True)["model"]
+                       .items()})
 
 
 def test_ema_averages_the_weights_and_resumes_exactly(root, straight, tmp_path):

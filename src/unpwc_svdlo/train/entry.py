@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import time
 from pathlib import Path
@@ -97,16 +99,31 @@ def build_trainer(config: str | Path | None, data: str | Path, train_seqs, val_s
         raise
 
 
+# Config fields a warm start may change: neighbourhood sizes, which leave every parameter's
+# shape as it is (the network then computes a different function from the same weights).
+INIT_MAY_CHANGE = ("conv_k", "cost_k", "predictor_k")
+
+
 def _init_factory(init: Path, model_cfg, model_factory: Callable) -> tuple[Callable, dict]:
     """A model factory that loads ``init``'s weights (a checkpoint or exported weights, whose
-    model config must be the run's), and what to record about it."""
+    model config must be the run's but for :data:`INIT_MAY_CHANGE`, which is warned about),
+    and what to record about it."""
+    import warnings
+
     from unpwc_svdlo.loading import load_weights
     if not init.is_file():
         raise FileNotFoundError(f"init: no weights file {init}")
     icfg, state = load_weights(init)
-    if icfg != model_cfg:
+    changed = [f for f in INIT_MAY_CHANGE if getattr(icfg, f) != getattr(model_cfg, f)]
+    if dataclasses.replace(icfg, **{f: getattr(model_cfg, f) for f in changed}) != model_cfg:
         raise ValueError(f"init: {init} holds a different model ({icfg}) than the run's "
                          f"config asks for ({model_cfg}); pass the config it was trained with")
+    if changed:
+        warnings.warn("init: warm start with other neighbourhoods than the weights were "
+                      "trained with (" + ", ".join(f"{f} {getattr(icfg, f)} -> "
+                                                   f"{getattr(model_cfg, f)}" for f in changed)
+                      + "): the parameters are the same, the function they compute is not",
+                      stacklevel=2)
 
     def factory(cfg):
         model = model_factory(cfg)
