@@ -8,7 +8,8 @@
 #      match it first (pytest -k), the others after the benchmarks;
 #   3. bench_cuda.py (every op and every selectable kernel in one run);
 #   4. bench_odometry.py on CUDA (pipelined, with run's CUDA stage thread by default, and
-#      serial in one run), lite and default, then again with reading alone ahead
+#      serial in one run, plus --breakdown's timed parts), lite and default, then again with
+#      reading alone ahead
 #      (--no-prepare-ahead; AHEAD_S=0 skips it);
 #   5. with PROF_S > 0, benchmarks/profile_model.py (where the forward's time goes);
 #   6. with HIGH_S > 0, tests/test_cuda_highlevel.py (network, Odometry, trainer on CUDA).
@@ -39,7 +40,7 @@ echo "bench_cuda exit $?"; grep -E "farthest|p2pl|knn|voxel|normals|bandwidth|ta
 stamp "kernel bench"
 if [ "${ODO_S:-110}" -gt 0 ]; then   # ODO_S=0 skips it (timeout 0 would mean no limit)
   timeout "${ODO_S:-110}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
-    --models lite,default --no-kiss --json "$OUT/bench_odometry_cuda.json" \
+    --models lite,default --no-kiss --breakdown --json "$OUT/bench_odometry_cuda.json" \
     > "$OUT/bench_odometry.log" 2>&1
   echo "bench_odometry exit $?"; tail -n 8 "$OUT/bench_odometry.log"
   stamp "odometry bench"
