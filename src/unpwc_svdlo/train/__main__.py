@@ -38,7 +38,8 @@ def parser() -> argparse.ArgumentParser:
                    help="seconds; then save last.pt and exit (resume later)")
     p.add_argument("--init", default=None, metavar="WEIGHTS",
                    help="start a new run from these weights (a checkpoint or the shipped "
-                   "weights/*.pt, same model config), fresh optimiser; not with --resume")
+                   "weights/*.pt, same model config but for the neighbourhood sizes, "
+                   "which it warns about), fresh optimiser; not with --resume")
     p.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
                    metavar="KEY=VALUE", help="config override, e.g. --set batch_size=4 "
                    "--set model.width=0.5 (values parsed as JSON)")
