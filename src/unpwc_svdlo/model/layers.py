@@ -100,9 +100,11 @@ class PointConv(nn.Module):
         xyz = (rel.transpose(-1, -2) @ w).flatten(2)                            # (B, M, 3W)
         feat = (gather(features, idx).to(rel.dtype).transpose(-1, -2) @ w).flatten(2)
         n = xyz.shape[-1]                                                       # (B, M, CW)
+        # Contiguous copies of the two column blocks: a strided weight makes the CPU's
+        # backward matmuls several times slower (a lite training step 15 % slower in all).
         weight = self.linear.weight
-        out = F.linear(feat, weight[:, n:], self.linear.bias) + F.linear(xyz, weight[:, :n])
-        return self.act(out)
+        w_feat, w_xyz = weight[:, n:].contiguous(), weight[:, :n].contiguous()
+        return self.act(F.linear(feat, w_feat, self.linear.bias) + F.linear(xyz, w_xyz))
 
 
 class CostVolume(nn.Module):
@@ -132,7 +134,8 @@ class CostVolume(nn.Module):
         # once per source point and broadcast, so no (B, N, k, C1+C2+3) block is built
         # (decision 63; the same parameters and function as the Linear of the concatenation).
         first, c1, c2, dt = self.mlp[0], src_feat.shape[-1], tgt_feat.shape[-1], rel.dtype
-        w1, w2, w3 = first.weight[:, :c1], first.weight[:, c1:c1 + c2], first.weight[:, c1 + c2:]
+        w1, w2, w3 = (first.weight[:, a:b].contiguous()
+                      for a, b in ((0, c1), (c1, c1 + c2), (c1 + c2, None)))
         at_tgt = F.linear(tgt_feat.to(dt), w2) + F.linear(tgt.to(dt), w3)          # (B, M, C0)
         at_src = F.linear(src_feat.to(dt), w1, first.bias) - F.linear(src.to(dt), w3)
         cost = self.mlp[1:](gather(at_tgt, idx) + at_src[:, :, None, :].to(dt))
