@@ -28,8 +28,8 @@ OpenMP's spinning barriers can make a 2-thread run 20x slower (measured on the 2
 seconds and shares of the wall time: on the calling thread the batched network call (its
 host syncs included), the per-frame steps, the waits for the stage's CUDA events and for
 frames from the pipeline; in the background the reading (the reader thread) and the
-preprocessing (the stage thread). A diagnosis of where the frames per second go, not a
-speed claim.
+preprocessing (the stage thread; the calling thread where there is none, as on the CPU).
+A diagnosis of where the frames per second go, not a speed claim.
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
@@ -114,7 +114,7 @@ def part_timers(odo):
         return inner
 
     parts = {"_lookahead": "network batch (main)", "_step_timed": "per-frame steps (main)",
-             "_adopt": "stage events (main)", "_try_prepare": "preprocessing (stage)"}
+             "_adopt": "stage events (main)", "_try_prepare": "preprocessing (stage, else main)"}
     for attr, name in parts.items():
         setattr(odo, attr, timed(name, getattr(odo, attr)))
     base = odo_mod.Prefetcher

@@ -2,21 +2,16 @@
 pipelined run are written beside its row, the timers leave nothing patched behind, and a
 bad --switch-interval is refused (a diagnosis tool: its figures are not checked)."""
 
-import importlib.util
 import json
 import sys
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_odometry.py"
+from script_runs import BENCHMARKS, load_script
 
 
 def load():
-    spec = importlib.util.spec_from_file_location("bench_odometry", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("bench_odometry", BENCHMARKS)
 
 
 def test_breakdown_writes_the_parts_and_restores_the_pipeline(tmp_path, capsys):

@@ -1,20 +1,15 @@
 """benchmarks/profile_model.py runs end to end on the CPU and writes what it says it writes
 (a diagnosis tool: its figures are not checked, its shape is)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "profile_model.py"
+from script_runs import BENCHMARKS, load_script
 
 
 def load():
-    spec = importlib.util.spec_from_file_location("profile_model", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("profile_model", BENCHMARKS)
 
 
 def test_profile_model_cpu_writes_ranked_ops(tmp_path, capsys):

@@ -107,13 +107,19 @@ inline int knn_scan_mode() {
   return kScanPruned;
 }
 
-// The kernel instance of the selected scan for a K-long list (buffered below K = 16: plain).
-#define UNPWC_KNN_SCAN_KERNEL(kernel, T, K)                                     \
-  (knn_scan_mode() == kScanPlain                                              \
-       ? kernel<T, K, kScanPlain>                                             \
-       : knn_scan_mode() == kScanPruned                                       \
-             ? kernel<T, K, kScanPruned>                                      \
-             : (kKnnBuffer<K> > 0 ? kernel<T, K, kScanBuffered> : kernel<T, K, kScanPlain>))
+// The kernel instance of the selected scan, given the three (buffered: pass the plain one
+// where K is below the buffered scan's 16); UNPWC_KNN_SCAN is read once.
+template <typename Kernel>
+Kernel knn_scan_kernel(Kernel plain, Kernel pruned, Kernel buffered) {
+  switch (knn_scan_mode()) {
+    case kScanPlain:
+      return plain;
+    case kScanBuffered:
+      return buffered;
+    default:
+      return pruned;
+  }
+}
 
 // Per-axis gap from q to [lo, hi] (0 inside), with the sign of q - r for the box's points r.
 template <typename T>

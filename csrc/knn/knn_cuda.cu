@@ -96,7 +96,9 @@ template <typename T, int K>
 void launch_knn(const Tensor& q, const Tensor& r, int64_t B, int64_t M, int64_t N, int64_t k,
                 Tensor& dist, Tensor& idx) {
   const int64_t per = ceil_div(M, kKnnThreads);
-  auto kernel = UNPWC_KNN_SCAN_KERNEL(knn_kernel, T, K);
+  auto kernel = knn_scan_kernel(knn_kernel<T, K, kScanPlain>, knn_kernel<T, K, kScanPruned>,
+                                (kKnnBuffer<K> > 0 ? knn_kernel<T, K, kScanBuffered>
+                                                   : knn_kernel<T, K, kScanPlain>));
   kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       q.const_data_ptr<T>(), r.const_data_ptr<T>(), M, N, per, static_cast<int>(k),
       dist.data_ptr<T>(), idx.data_ptr<int64_t>());

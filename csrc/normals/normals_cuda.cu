@@ -76,7 +76,9 @@ __global__ void normals_from_idx_kernel(const T* __restrict__ points, const int6
 template <typename T, int K>
 void launch_normals(const Tensor& pts, int64_t B, int64_t N, int64_t k, Tensor& out) {
   const int64_t per = ceil_div(N, kKnnThreads);
-  auto kernel = UNPWC_KNN_SCAN_KERNEL(normals_kernel, T, K);
+  auto kernel = knn_scan_kernel(normals_kernel<T, K, kScanPlain>, normals_kernel<T, K, kScanPruned>,
+                                (kKnnBuffer<K> > 0 ? normals_kernel<T, K, kScanBuffered>
+                                                   : normals_kernel<T, K, kScanPlain>));
   kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       pts.const_data_ptr<T>(), N, per, static_cast<int>(k), out.data_ptr<T>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();

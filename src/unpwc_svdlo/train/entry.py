@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -108,8 +108,6 @@ def _init_factory(init: Path, model_cfg, model_factory: Callable) -> tuple[Calla
     """A model factory that loads ``init``'s weights (a checkpoint or exported weights, whose
     model config must be the run's but for :data:`INIT_MAY_CHANGE`, which is warned about),
     and what to record about it."""
-    import warnings
-
     from unpwc_svdlo.loading import load_weights
     if not init.is_file():
         raise FileNotFoundError(f"init: no weights file {init}")
