@@ -226,14 +226,14 @@ def main() -> None:
     for label, cloud in (("random order", q32), ("sorted along x", sorted32)):
         for k in (16, 32):
             times, results = {}, {}
-            for mode in ("plain", "pruned", "buffered"):
+            for mode in ("plain", "pruned", "buffered", "nearfirst"):
                 os.environ["UNPWC_KNN_SCAN"] = mode
                 try:
                     times[mode] = timed(lambda: ops.knn(cloud, cloud, k), reps)
                     results[mode] = ops.knn(cloud, cloud, k)
                 finally:
                     os.environ.pop("UNPWC_KNN_SCAN")
-            for mode in ("pruned", "buffered"):
+            for mode in ("pruned", "buffered", "nearfirst"):
                 same = all(torch.equal(a, b) for a, b in zip(results[mode], results["plain"]))
                 add("knn", f"k={k} 8192x8192 B=32, {label}", times[mode], f"ours, {mode} vs plain",
                     times["plain"], same_bits=same)

@@ -81,10 +81,11 @@ def memory_mib() -> tuple[float, float]:
         return float("nan"), peak
 
 
-def make_odometry(name: str, device: str, refine: str | None, batch_size: int | None = None):
+def make_odometry(name: str, device: str, refine: str | None, batch_size: int | None = None,
+                  cuda_graphs: bool | None = None):
     """``(Odometry, weights note)``: the shipped weights when there, else random ones."""
     path = Path(odo_mod.WEIGHTS_DIR) / f"{name}.pt"
-    kw = dict(device=device, refine=refine)
+    kw = dict(device=device, refine=refine, cuda_graphs=cuda_graphs)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if path.is_file():
@@ -161,17 +162,24 @@ def throughput(args, device: str) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_odometry_") as tmp:
         t0 = time.perf_counter()
-        simulate(tmp, seq="00", frames=args.frames, seed=5)
-        seq = open_sequence(tmp, "00")
-        print(f"simulated {len(seq)} frames in {time.perf_counter() - t0:.1f} s "
-              f"({len(seq[0])} points in frame 0), written to a KITTI layout", flush=True)
+        root = args.sim_dir or tmp
+        kept = args.sim_dir is not None and (Path(root) / f"{args.frames}.done").is_file()
+        if not kept:
+            simulate(root, seq="00", frames=args.frames, seed=5)
+            if args.sim_dir is not None:
+                (Path(root) / f"{args.frames}.done").write_text("simulate seq 00, seed 5\n")
+        seq = open_sequence(root, "00")
+        print(f"{'reused' if kept else 'simulated'} {len(seq)} frames in "
+              f"{time.perf_counter() - t0:.1f} s ({len(seq[0])} points in frame 0), in a KITTI "
+              f"layout", flush=True)
         t0 = time.perf_counter()
         for _ in seq:
             pass
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
         for name in args.models:
-            odo, note = make_odometry(name, device, args.refine, args.batch_size)
+            odo, note = make_odometry(name, device, args.refine, args.batch_size,
+                                      args.cuda_graphs)
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "")
             depth = odo._prefetch_depth(args.prefetch)
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
@@ -198,6 +206,7 @@ def throughput(args, device: str) -> list[dict]:
             for pf, w, t in ((depth, wall, traj), (0, wall0, traj0)):
                 rows.append(dict(method=label, model=name, device=device, weights=note,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
+                                 cuda_graphs=bool(getattr(odo._forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
                                  step_ms=round(float(np.median(t.runtime[1:])) * 1e3, 1)))
                 if pf:
@@ -313,6 +322,8 @@ def main(argv=None):
     p.add_argument("--prefetch", type=int, default=None,
                    help="Odometry.run's prefetch for the pipelined rows (default: its own, "
                         "twice the batch); every model also gets a prefetch-0 row")
+    p.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=None,
+                   help="Odometry's cuda_graphs (default: its own choice, on CUDA)")
     p.add_argument("--repeat", type=int, default=1,
                    help="timed runs of each way, alternating; the faster is kept")
     p.add_argument("--via", default="step", choices=["step", "run"],
@@ -322,6 +333,9 @@ def main(argv=None):
                         "the pipeline's threads wait for the GIL; Python's default 0.005)")
     p.add_argument("--breakdown", action="store_true",
                    help="throughput: one more pipelined run timing its parts (diagnosis)")
+    p.add_argument("--sim-dir", type=Path, default=None,
+                   help="throughput: simulate the drive into this folder once and reuse it "
+                        "in later runs with the same --frames (default: a temporary folder)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if args.switch_interval is not None:

@@ -4,7 +4,8 @@
                                        [--json out.json] [--top 25]
 
 For each model (the shipped weights): the median forward time of a batch of frame pairs
-(the batch ``Odometry.run`` sends on CUDA), then one profiled forward with the ops ranked by
+(the batch ``Odometry.run`` sends on CUDA; on CUDA also with the kernels' data checks off and
+replayed from a CUDA graph, as ``Odometry`` runs it), then one profiled forward with the ops ranked by
 their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
 forward with TF32 matmuls and under bf16 autocast timed beside it, each with its largest
 pose difference from float32 (whether reduced precision is a road to issue 6's 200
@@ -24,7 +25,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_model import frames, median_ms, pair_batch, sync  # noqa: E402
 
-from unpwc_svdlo import build_info  # noqa: E402
+from unpwc_svdlo import build_info, ops  # noqa: E402
+from unpwc_svdlo.model.graphed import GraphedForward  # noqa: E402
 from unpwc_svdlo.odometry import Odometry  # noqa: E402
 
 
@@ -43,6 +45,22 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
             return model(*args)
     fp32_ms = median_ms(forward, device, reps, warmup=2)
     ref = forward()   # the float32 poses the reduced-precision runs are compared with
+    extra = {}
+    if device.type == "cuda":
+        # What Odometry runs: the kernels' data checks off (no synchronisation per op), then
+        # the same forward replayed from a CUDA graph (model/graphed.py).
+        def forward_unchecked():
+            with torch.inference_mode(), ops.unchecked():
+                return model(*args)
+        graphed = GraphedForward(model)
+
+        def forward_graphed():
+            with torch.inference_mode():
+                return graphed(*args)
+        extra["unchecked_ms"] = round(median_ms(forward_unchecked, device, reps, warmup=2), 2)
+        extra["graphed_ms"] = round(median_ms(forward_graphed, device, reps, warmup=3), 2)
+        extra["graphed_max_dT_m"] = max_dT(ref, forward_graphed())
+        extra["graph_replays"] = graphed.replays
     acts = [torch.profiler.ProfilerActivity.CPU]
     if device.type == "cuda":
         acts.append(torch.profiler.ProfilerActivity.CUDA)
@@ -58,7 +76,7 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
                                                             getattr(ev, key, 0.0))), 1),
                          self_cpu_us=round(float(ev.self_cpu_time_total), 1)))
     row = dict(model=name, batch=int(args[0].shape[0]), fp32_ms=round(fp32_ms, 2),
-               ms_per_pair=round(fp32_ms / args[0].shape[0], 3), top=rows)
+               ms_per_pair=round(fp32_ms / args[0].shape[0], 3), top=rows, **extra)
     if device.type == "cuda":   # TF32 matmuls (torch's default is full float32 for matmul)
         before = torch.backends.cuda.matmul.allow_tf32
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -78,7 +96,8 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
     except Exception as err:   # noqa: BLE001  (a diagnosis: report why it failed, go on)
         row["bf16_error"] = f"{type(err).__name__}: {err}"[:300]
     print(f"== {name}: batch {row['batch']}, {row['fp32_ms']} ms a forward "
-          f"({row['ms_per_pair']} ms a pair); tf32 {row.get('tf32_ms')}; bf16 autocast "
+          f"({row['ms_per_pair']} ms a pair); unchecked {row.get('unchecked_ms')}; graphed "
+          f"{row.get('graphed_ms')}; tf32 {row.get('tf32_ms')}; bf16 autocast "
           f"{row.get('bf16_ms', row.get('bf16_error'))}")
     print(table)
     return row

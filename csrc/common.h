@@ -15,6 +15,17 @@ namespace unpwc_svdlo {
 
 using at::Tensor;
 
+// Whether this thread's CUDA kernels run their data-dependent input checks (non-finite
+// coordinates, indices out of range, negative weights). Each such check costs the call a
+// device-to-host synchronisation. On by default; unpwc_svdlo.ops.unchecked() turns them off
+// for a block of work on trusted tensors (Odometry's network forward on prepared clouds), so
+// that the host queues the kernels without waiting for each one. Unchecked, the kernels stay
+// memory-safe (an index out of range gathers zeros; a non-finite coordinate gives non-finite
+// results, and knn indices stay in range) but raise nothing. The CPU kernels always check:
+// there, the checks cost no synchronisation. Thread-local: autograd's backward threads check.
+bool data_checks();
+void set_data_checks(bool on);
+
 // Float32 or float64 only: integer, half and complex tensors raise TypeError.
 inline void check_float(const Tensor& t, const char* op, const char* name) {
   TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, op, ": ",

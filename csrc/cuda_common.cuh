@@ -86,8 +86,15 @@ __global__ void first_nonfinite_kernel(const T* __restrict__ p, int64_t n, int64
 // Device flags of one call: `count` int64 slots initialised to kNoBad.
 class DeviceFlags {
  public:
+  // Unchecked (data_checks() off on this thread): the slots are left uninitialised (the
+  // kernels may still write them), the scans for non-finite values are not launched, and
+  // read() reports no bad element without copying: the call synchronises nothing.
   DeviceFlags(const at::Tensor& like, int count)
-      : flags_(at::full({count}, kNoBad, like.options().dtype(at::kLong))) {}
+      : checking_(data_checks()),
+        flags_(checking_ ? at::full({count}, kNoBad, like.options().dtype(at::kLong))
+                         : at::empty({count}, like.options().dtype(at::kLong))) {}
+
+  bool checking() const { return checking_; }
 
   int64_t* slot(int i) { return flags_.data_ptr<int64_t>() + i; }
 
@@ -95,7 +102,7 @@ class DeviceFlags {
   template <typename T>
   void first_nonfinite(int i, const at::Tensor& t, int64_t group) {
     const int64_t n = t.numel();
-    if (n == 0) return;
+    if (n == 0 || !checking_) return;
     constexpr int kThreads = 256;
     first_nonfinite_kernel<T><<<grid_for(n, kThreads, 4096), kThreads, 0, current_stream()>>>(
         t.const_data_ptr<T>(), n, group, slot(i));
@@ -104,12 +111,14 @@ class DeviceFlags {
 
   // One device-to-host copy (the call's only synchronisation for its checks).
   std::vector<int64_t> read() const {
+    if (!checking_) return std::vector<int64_t>(flags_.numel(), kNoBad);
     const at::Tensor h = flags_.cpu();
     const int64_t* p = h.const_data_ptr<int64_t>();
     return std::vector<int64_t>(p, p + h.numel());
   }
 
  private:
+  bool checking_;
   at::Tensor flags_;
 };
 

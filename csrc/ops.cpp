@@ -6,6 +6,7 @@
 #include <torch/library.h>
 
 #include <nanoflann.hpp>
+#include "common.h"
 #include "cpu_pool.h"
 
 TORCH_LIBRARY(unpwc_svdlo, m) {
@@ -70,4 +71,8 @@ PYBIND11_MODULE(_C, m) {
   m.def("build_info", &build_info, "What this extension was compiled with.");
   m.def("_cpu_pool_bytes", &unpwc_svdlo::pooled_cached_bytes,
         "Bytes the CPU output-block cache holds now (cpu_pool.h; for the tests).");
+  m.def("_data_checks", &unpwc_svdlo::data_checks,
+        "Whether this thread's CUDA kernels check their inputs' values (common.h).");
+  m.def("_set_data_checks", &unpwc_svdlo::set_data_checks, pybind11::arg("on"),
+        "Turn this thread's CUDA data checks on or off (use unpwc_svdlo.ops.unchecked()).");
 }

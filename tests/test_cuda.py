@@ -148,7 +148,7 @@ def test_knn_and_normals_scans_give_the_same_bits(monkeypatch, dtype):
             monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
             want = ops.knn(query, pts, k)
             want_n = ops.estimate_normals(pts, k) if k >= 3 else None   # a plane needs 3
-            for mode in ("pruned", "", "buffered"):    # "": the unset default
+            for mode in ("pruned", "", "buffered", "nearfirst"):    # "": the unset default
                 monkeypatch.setenv("UNPWC_KNN_SCAN", mode)
                 got = ops.knn(query, pts, k)
                 assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (mode, k)
@@ -671,3 +671,54 @@ def test_preprocess_on_cuda_matches_cpu():
     assert float(dots.min()) > 1 - 1e-4
     loss_c = prepare_for_loss(scan.to(DEV))
     torch.testing.assert_close(loss_c.cpu(), prepare_for_loss(scan), rtol=0, atol=1e-5)
+
+
+# ---------------------------------------------------------------- ops.unchecked()
+def test_unchecked_ops_equal_checked_ones_on_good_input():
+    """Without the data checks the kernels compute the same bits (only the checks differ)."""
+    g = torch.Generator().manual_seed(3)
+    pts = cu(torch.randn(3, 700, 3, generator=g) * 10)
+    feats = cu(torch.randn(3, 700, 19, generator=g))
+    w = cu(torch.rand(3, 700, generator=g))
+    checked = (ops.knn(pts, pts, 16), ops.farthest_point_sample(pts, 64),
+               ops.estimate_normals(pts, 9), ops.p2pl_solve(pts, pts + 0.1, pts / 10, w))
+    nb = checked[0][1]
+    grouped = ops.group(feats, nb)
+    with ops.unchecked():
+        got = (ops.knn(pts, pts, 16), ops.farthest_point_sample(pts, 64),
+               ops.estimate_normals(pts, 9), ops.p2pl_solve(pts, pts + 0.1, pts / 10, w))
+        assert torch.equal(ops.group(feats, nb), grouped)
+    for a, b in zip(got, checked):
+        for x, y in zip(a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,)):
+            assert torch.equal(x, y)
+
+
+def test_unchecked_ops_raise_nothing_and_stay_in_range_on_bad_input():
+    """Inside ops.unchecked() bad values raise nothing and read nothing out of bounds: group
+    gathers zeros for indices out of range, knn and FPS return indices in range, p2pl_solve
+    solves the good systems; outside it the same calls raise as before."""
+    pts = torch.randn(2, 300, 3) * 5
+    pts[1, 17] = float("nan")
+    pts, feats = cu(pts), cu(torch.randn(2, 300, 8))
+    bad_idx = cu(torch.tensor([[[0, 300, -1]], [[5, 2, 10**9]]]))
+    with ops.unchecked():
+        d, i = ops.knn(pts, pts, 8)
+        assert bool(((i >= 0) & (i < 300)).all())
+        assert torch.isfinite(d[0]).all()
+        f = ops.farthest_point_sample(pts, 40)
+        assert bool(((f >= 0) & (f < 300)).all())
+        out = ops.group(feats, bad_idx)
+        assert torch.equal(out[0, 0, 0], feats[0, 0]) and torch.equal(out[1, 0, 1], feats[1, 2])
+        assert not out[0, 0, 1].any() and not out[0, 0, 2].any() and not out[1, 0, 2].any()
+        x, _ = ops.p2pl_solve(pts, pts + 0.1, pts / 5)
+        torch.cuda.synchronize()
+    good = pts[:1].contiguous()   # the good system's solution is untouched by the bad one's
+    assert torch.equal(x[0], ops.p2pl_solve(good, good + 0.1, good / 5)[0][0])
+    with pytest.raises(ValueError, match="non-finite"):
+        ops.knn(pts, pts, 8)
+    with pytest.raises(ValueError, match="outside"):
+        ops.group(feats, bad_idx)
+    with pytest.raises(ValueError, match="non-finite"):
+        ops.p2pl_solve(pts, pts + 0.1, pts / 5)
+    with pytest.raises(ValueError, match="non-finite"):
+        ops.farthest_point_sample(pts, 40)

@@ -75,6 +75,61 @@ def test_cuda_run_prepares_ahead_by_default_and_equals_serial_bit_for_bit(street
     assert serial.skipped.tolist() == [False, False, False, True, False, False, False]
 
 
+def _prepared_pairs(street, n):
+    from unpwc_svdlo.data.preprocess import preprocess
+    preps = [preprocess(torch.from_numpy(s).cuda(), PRE) for s in street[0][:n + 1]]
+    return [torch.stack([p[j] for p in part]) for part in (preps[:n], preps[1:])
+            for j in (0, 1)]
+
+
+def test_graphed_forward_replays_the_eager_forward(street):
+    """GraphedForward: eager on a shape's first call, captured on its second, replayed after;
+    every output equals the eager forward's (the same kernels); gradients and other shapes
+    run eagerly."""
+    from unpwc_svdlo import ops
+    from unpwc_svdlo.model.graphed import GraphedForward
+    torch.manual_seed(0)
+    model = UnPWCSVDLO(TINY).cuda().eval()
+    a = _prepared_pairs(street, 2)
+    b = [t.flip(1).contiguous() for t in a]     # the same shapes, other values
+    gf = GraphedForward(model)
+
+    def eager(args):
+        with ops.unchecked():
+            return model(*args)
+    with torch.inference_mode():
+        for i, args in enumerate((a, b, a, b)):
+            got, want = gf(*args), eager(args)
+            for x, y in zip([got.R, got.T, *got.flows], [want.R, want.T, *want.flows]):
+                torch.testing.assert_close(x, y, atol=1e-6, rtol=0)
+            assert (gf.captures, gf.replays) == (int(i >= 1), max(0, i))
+        one = [t[:1].contiguous() for t in a]
+        gf(*one)                                   # a new shape: eager first
+        assert (gf.captures, gf.replays) == (1, 3)
+    gf(*a)                                         # gradients on: eager
+    assert (gf.captures, gf.replays) == (1, 3)
+    with pytest.raises(ValueError, match="max_graphs"):
+        GraphedForward(model, max_graphs=0)
+
+
+def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
+    """Odometry on CUDA replays graphs by default (batches of the same size from the second
+    on); its trajectory is the eager one's, and cuda_graphs is validated."""
+    scans, _ = street
+    eager = odometry("cuda", batch_size=2, cuda_graphs=False).run(scans, progress=False)
+    odo = odometry("cuda", batch_size=2)
+    graphed = odo.run(scans, progress=False)
+    assert odo._forward.replays >= 1
+    np.testing.assert_allclose(graphed.poses, eager.poses, atol=1e-6)
+    np.testing.assert_allclose(graphed.score, eager.score, rtol=1e-6)
+    stepper = odometry("cuda")
+    stepped = np.stack([stepper.step(s) for s in scans])   # batch 1 from the third pair on
+    assert stepper._forward.replays >= 1
+    np.testing.assert_allclose(stepped, eager.poses, atol=1e-4)
+    with pytest.raises(ValueError, match="cuda_graphs"):
+        odometry("cuda", cuda_graphs="yes")
+
+
 def test_hybrid_refine_on_cuda_matches_cpu(street):
     scans, _ = street
     cpu = odometry("cpu", refine="p2pl").run(scans, progress=False)

@@ -78,6 +78,32 @@ struct TopK {
       i[0] = idx;
     }
   }
+
+  // The same list for candidates arriving in any index order (the nearfirst scan): ordered
+  // by (distance, index), so an equal distance goes before the entries of higher index.
+  // Infinite and NaN distances never enter, as in push.
+  __device__ __forceinline__ void push_any(T dist, uint32_t idx) {
+    if (!(dist < d[K - 1] || (dist == d[K - 1] && idx < i[K - 1] && dist < dev_inf<T>())))
+      return;
+    bool placed = false;
+#pragma unroll
+    for (int j = K - 1; j > 0; --j) {
+      if (!placed) {
+        if (d[j - 1] > dist || (d[j - 1] == dist && i[j - 1] > idx)) {
+          d[j] = d[j - 1];
+          i[j] = i[j - 1];
+        } else {
+          d[j] = dist;
+          i[j] = idx;
+          placed = true;
+        }
+      }
+    }
+    if (!placed) {
+      d[0] = dist;
+      i[0] = idx;
+    }
+  }
 };
 
 // The scans (UNPWC_KNN_SCAN): plain, pruned (the default) and buffered, all giving the same
@@ -90,32 +116,46 @@ struct TopK {
 // have entered any list. The network's clouds come in voxel-cell order, so a block's queries
 // lie close together and most tiles are skipped; on random-order clouds nearly none is and
 // the box costs a few instructions per point of the tile.
-constexpr int kScanPlain = 0, kScanPruned = 1, kScanBuffered = 2;
+//
+// The nearfirst scan (opt-in, UNPWC_KNN_SCAN=nearfirst; the same bits again) is the pruned one
+// visiting the tiles nearest first: it starts at the tile where the block's own queries would
+// sit if the reference cloud were laid out like the query cloud (the same tile when both are
+// one cloud) and wraps around. Candidates then arrive out of index order, so they enter by
+// (distance, index) (TopK::push_any), which gives the list the ascending scan builds, and a
+// tile is skipped only when every bound is above the list's last distance (an equal distance
+// of lower index may still enter). On clouds in cell or scan order the lists get short in the
+// first tile instead of shrinking through every ever-closer point.
+constexpr int kScanPlain = 0, kScanPruned = 1, kScanBuffered = 2, kScanNearFirst = 3;
 
 // The buffered scan's buffer for a K-long list (0: the plain scan). Small lists are cheap
 // to insert into, so they always take the plain scan.
 template <int K>
 constexpr int kKnnBuffer = K >= 64 ? 4 : (K >= 16 ? 8 : 0);
 
-// The scan UNPWC_KNN_SCAN selects: "pruned" (the default), "plain" or "buffered".
+// The scan UNPWC_KNN_SCAN selects: "pruned" (the default), "plain", "buffered" or
+// "nearfirst".
 inline int knn_scan_mode() {
   const char* env = std::getenv("UNPWC_KNN_SCAN");
   if (env == nullptr || *env == 0 || std::strcmp(env, "pruned") == 0) return kScanPruned;
   if (std::strcmp(env, "plain") == 0) return kScanPlain;
   if (std::strcmp(env, "buffered") == 0) return kScanBuffered;
-  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be pruned, plain or buffered, got ", env);
+  if (std::strcmp(env, "nearfirst") == 0) return kScanNearFirst;
+  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be pruned, plain, buffered or nearfirst, got ",
+                    env);
   return kScanPruned;
 }
 
-// The kernel instance of the selected scan, given the three (buffered: pass the plain one
+// The kernel instance of the selected scan, given the four (buffered: pass the plain one
 // where K is below the buffered scan's 16); UNPWC_KNN_SCAN is read once.
 template <typename Kernel>
-Kernel knn_scan_kernel(Kernel plain, Kernel pruned, Kernel buffered) {
+Kernel knn_scan_kernel(Kernel plain, Kernel pruned, Kernel buffered, Kernel nearfirst) {
   switch (knn_scan_mode()) {
     case kScanPlain:
       return plain;
     case kScanBuffered:
       return buffered;
+    case kScanNearFirst:
+      return nearfirst;
     default:
       return pruned;
   }
@@ -133,10 +173,12 @@ __device__ __forceinline__ T box_gap(T q, T lo, T hi) {
 // of this file (buffered). Every thread of the block must call it (it synchronises the
 // block; the buffered scan also votes across each full warp and the pruned one reduces
 // across the block, so the block must be whole warps, as kKnnThreads is).
+// `start`: the nearfirst scan's first tile (any value; taken modulo the tile count).
 template <typename T, int K, int MODE = kScanPlain>
 __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, bool live, T qx,
                                          T qy, T qz, Point4<T>* tile,
-                                         TopK<T, K>& top) {
+                                         TopK<T, K>& top, int64_t start = 0) {
+  constexpr bool kPrune = MODE == kScanPruned || MODE == kScanNearFirst;
   constexpr int BUF = MODE == kScanBuffered ? kKnnBuffer<K> : 0;
   constexpr int kSlots = BUF > 0 ? BUF : 1;
   constexpr int kWarps = kKnnThreads / 32;
@@ -145,10 +187,13 @@ __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, b
   uint32_t bi[kSlots];
   int nb = 0;
   T bound = top.d[K - 1];
-  for (int64_t base = 0; base < n; base += kKnnTile) {
+  const int64_t tiles = (n + kKnnTile - 1) / kKnnTile;
+  const int64_t first = MODE == kScanNearFirst && tiles > 0 ? start % tiles : 0;
+  for (int64_t t = 0; t < tiles; ++t) {
+    const int64_t base = (first + t < tiles ? first + t : first + t - tiles) * kKnnTile;
     const int count = static_cast<int>(n - base < kKnnTile ? n - base : kKnnTile);
     __syncthreads();
-    if constexpr (MODE == kScanPruned) {
+    if constexpr (kPrune) {
       T lo[3] = {dev_inf<T>(), dev_inf<T>(), dev_inf<T>()};
       T hi[3] = {-dev_inf<T>(), -dev_inf<T>(), -dev_inf<T>()};
       for (int j = threadIdx.x; j < count; j += blockDim.x) {
@@ -189,7 +234,9 @@ __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, b
       const T gx = box_gap(qx, lo[0], hi[0]), gy = box_gap(qy, lo[1], hi[1]),
               gz = box_gap(qz, lo[2], hi[2]);
       const T lb = add_rn(add_rn(mul_rn(gx, gx), mul_rn(gy, gy)), mul_rn(gz, gz));
-      if (!__syncthreads_or(live && lb < top.d[K - 1])) continue;   // block-uniform
+      // (nearfirst: <=, an equal distance of lower index may still enter through push_any)
+      const bool useful = MODE == kScanNearFirst ? lb <= top.d[K - 1] : lb < top.d[K - 1];
+      if (!__syncthreads_or(live && useful)) continue;   // block-uniform
     } else {
       for (int j = threadIdx.x; j < count; j += blockDim.x) {
         const T* p = ref + 3 * (base + j);
@@ -197,7 +244,15 @@ __device__ __forceinline__ void knn_scan(const T* __restrict__ ref, int64_t n, b
       }
       __syncthreads();
     }
-    if constexpr (BUF == 0) {
+    if constexpr (MODE == kScanNearFirst) {
+      if (live) {
+#pragma unroll 4
+        for (int j = 0; j < count; ++j) {
+          const Point4<T> r = tile[j];
+          top.push_any(sqdist3_dev(qx, qy, qz, r.x, r.y, r.z), static_cast<uint32_t>(base + j));
+        }
+      }
+    } else if constexpr (BUF == 0) {
       if (live) {
 #pragma unroll 4
         for (int j = 0; j < count; ++j) {

@@ -33,14 +33,20 @@ __global__ void __launch_bounds__(kKnnThreads)
   const T* qp = query + 3 * (b * M + (live ? qi : 0));
   TopK<T, K> top;
   top.init();
-  knn_scan<T, K, MODE>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top);
+  // The nearfirst scan starts where this block's queries would sit in the reference cloud.
+  const int64_t q0 = (blockIdx.x % blocks_per_cloud) * int64_t(blockDim.x);
+  const int64_t start = M > 0 ? (q0 * N / M) / kKnnTile : 0;
+  knn_scan<T, K, MODE>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top, start);
   if (!live) return;
   const int64_t o = (b * M + qi) * k;
 #pragma unroll
   for (int j = 0; j < K; ++j) {
     if (j < k) {
       dist[o + j] = top.d[j];
-      idx[o + j] = top.i[j];
+      // A slot no candidate entered (only a non-finite distance can leave one: an unchecked
+      // call on a non-finite cloud, or squared distances that overflow) gets index 0, so that
+      // every index the op returns is in range.
+      idx[o + j] = top.i[j] < N ? top.i[j] : 0;
     }
   }
 }
@@ -90,6 +96,9 @@ __global__ void __launch_bounds__(kKnnThreads)
       last = d[k - 1];
     }
   }
+  if (live) {
+    for (int64_t j = 0; j < k; ++j) ix[j] = ix[j] < 0 ? 0 : ix[j];  // as knn_kernel's empty slots
+  }
 }
 
 template <typename T, int K>
@@ -98,7 +107,8 @@ void launch_knn(const Tensor& q, const Tensor& r, int64_t B, int64_t M, int64_t 
   const int64_t per = ceil_div(M, kKnnThreads);
   auto kernel = knn_scan_kernel(knn_kernel<T, K, kScanPlain>, knn_kernel<T, K, kScanPruned>,
                                 (kKnnBuffer<K> > 0 ? knn_kernel<T, K, kScanBuffered>
-                                                   : knn_kernel<T, K, kScanPlain>));
+                                                   : knn_kernel<T, K, kScanPlain>),
+                                knn_kernel<T, K, kScanNearFirst>);
   kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       q.const_data_ptr<T>(), r.const_data_ptr<T>(), M, N, per, static_cast<int>(k),
       dist.data_ptr<T>(), idx.data_ptr<int64_t>());

@@ -31,7 +31,8 @@ __global__ void __launch_bounds__(kKnnThreads)
   const T* p = cloud + 3 * (live ? i : 0);
   TopK<T, K> top;
   top.init();
-  knn_scan<T, K, MODE>(cloud, N, live, p[0], p[1], p[2], tile, top);
+  const int64_t start = (blockIdx.x % blocks_per_cloud) * int64_t(blockDim.x) / kKnnTile;
+  knn_scan<T, K, MODE>(cloud, N, live, p[0], p[1], p[2], tile, top, start);   // nearfirst: own tile
   if (!live) return;
   // The list is indexed with compile-time positions only (it stays in registers).
   // A non-finite cloud (reported after the kernel) can leave slots unfilled: use the point.
@@ -78,7 +79,8 @@ void launch_normals(const Tensor& pts, int64_t B, int64_t N, int64_t k, Tensor& 
   const int64_t per = ceil_div(N, kKnnThreads);
   auto kernel = knn_scan_kernel(normals_kernel<T, K, kScanPlain>, normals_kernel<T, K, kScanPruned>,
                                 (kKnnBuffer<K> > 0 ? normals_kernel<T, K, kScanBuffered>
-                                                   : normals_kernel<T, K, kScanPlain>));
+                                                   : normals_kernel<T, K, kScanPlain>),
+                                normals_kernel<T, K, kScanNearFirst>);
   kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       pts.const_data_ptr<T>(), N, per, static_cast<int>(k), out.data_ptr<T>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();

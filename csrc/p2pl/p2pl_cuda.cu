@@ -395,16 +395,22 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
     unsigned* done = reinterpret_cast<unsigned*>(wp + 2);
     unsigned* counters = reinterpret_cast<unsigned*>(wp + 3);
     C10_CUDA_CHECK(cudaMemsetAsync(wp, 0xff, ws.numel() * sizeof(int64_t), current_stream()));
-    // Pinned host slots for the check values and the token (see wait_flags).
+    // Pinned host slots for the check values and the token (see wait_flags); none when this
+    // thread's data checks are off (the kernels then report nothing and nothing waits).
     static std::atomic<int64_t> next_token{1};
-    const int64_t token = next_token.fetch_add(1);
-    Tensor hb = at::empty({3}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
-    volatile int64_t* host = hb.data_ptr<int64_t>();
-    host[2] = 0;
+    const bool checking = data_checks();
+    const int64_t token = checking ? next_token.fetch_add(1) : 0;
+    Tensor hb;
+    volatile int64_t* host = nullptr;
     void* dev_host = nullptr;
-    if (cudaHostGetDevicePointer(&dev_host, hb.data_ptr(), 0) != cudaSuccess) {
-      (void)cudaGetLastError();  // not mapped: the copy fallback
-      dev_host = nullptr;
+    if (checking) {
+      hb = at::empty({3}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
+      host = hb.data_ptr<int64_t>();
+      host[2] = 0;
+      if (cudaHostGetDevicePointer(&dev_host, hb.data_ptr(), 0) != cudaSuccess) {
+        (void)cudaGetLastError();  // not mapped: the copy fallback
+        dev_host = nullptr;
+      }
     }
     volatile int64_t* kh = static_cast<volatile int64_t*>(dev_host);
     AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {
@@ -430,7 +436,11 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       }
     });
-    wait_flags(wp, host, kh != nullptr, token, bad);
+    if (checking) {
+      wait_flags(wp, host, kh != nullptr, token, bad);
+    } else {
+      bad[0] = bad[1] = kNoBad;
+    }
   } else {
     DeviceFlags flags(s, 2);
     AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {

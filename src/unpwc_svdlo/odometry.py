@@ -22,6 +22,7 @@ from unpwc_svdlo.geometry import to_matrix
 from unpwc_svdlo.loading import load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
+from unpwc_svdlo.model.graphed import graphed_or_eager
 from unpwc_svdlo.model.passes import finite_or_identity
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
@@ -127,13 +128,18 @@ class Odometry:
         batch_size: frame pairs ``run`` sends through the network at once (default 16 on
             CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
             hybrid mode always goes frame by frame.
+        cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
+            size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`;
+            None, the default: on CUDA). The same kernels and poses, launched at once
+            instead of one by one; False runs every forward eagerly.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
                  refine: str | None = None, preprocess: PreprocessConfig | None = None,
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
-                 model: torch.nn.Module | None = None, batch_size: int | None = None):
+                 model: torch.nn.Module | None = None, batch_size: int | None = None,
+                 cuda_graphs: bool | None = None):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -175,6 +181,12 @@ class Odometry:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"Odometry: batch_size must be a positive int, got {batch_size!r}")
         self.batch_size = batch_size
+        if cuda_graphs is not None and not isinstance(cuda_graphs, bool):
+            raise ValueError(f"Odometry: cuda_graphs must be None, True or False, got "
+                             f"{cuda_graphs!r}")
+        # The network's forward: its kernels unchecked (the clouds come from our
+        # preprocessing, and every pose is checked below), from CUDA graphs on CUDA.
+        self._forward = graphed_or_eager(self.model, self.device, cuda_graphs)
         self.reset()
 
     @classmethod
@@ -299,7 +311,7 @@ class Odometry:
         ``(None, nan, reason)`` where the network's output is not finite."""
         sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
-        out = self.model(sp, sn, tp, tn)
+        out = self._forward(sp, sn, tp, tn)
         R, T = out.R.double(), out.T.double()
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)

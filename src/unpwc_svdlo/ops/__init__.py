@@ -8,6 +8,9 @@ non-finite values) that names the argument. The pure-torch references in
 
 from __future__ import annotations
 
+import contextlib
+from typing import Iterator
+
 import torch
 
 import unpwc_svdlo._ext  # noqa: F401  (loads the kernels)
@@ -17,7 +20,31 @@ from unpwc_svdlo.ops import _registrations  # noqa: F401  (fake kernels, autogra
 _ops = torch.ops.unpwc_svdlo
 
 __all__ = ["drop_lowest", "estimate_normals", "estimate_normals_at", "farthest_point_sample", "group", "knn", "p2pl_solve",
-           "voxel_mean"]
+           "unchecked", "voxel_mean"]
+
+
+@contextlib.contextmanager
+def unchecked() -> Iterator[None]:
+    """Skip the CUDA kernels' data-dependent input checks on this thread, for a block of
+    work on tensors known to be good (``Odometry`` runs its network forward this way).
+
+    Every CUDA op checks its inputs' values on the device (non-finite coordinates, indices
+    out of range, negative weights) and reads the result back, which makes each call wait for
+    the GPU: a network forward of about a hundred ops then cannot queue its kernels ahead.
+    Inside this block those checks are not run and nothing is read back. The kernels stay
+    memory-safe: ``group`` gathers zeros for an index out of range, ``knn`` returns indices in
+    range (non-finite distances where the input was not finite), ``p2pl_solve`` returns
+    non-finite solutions for non-finite systems; but nothing raises, so check the results
+    (Odometry checks every pose it returns). The shape, dtype and device checks stay, the CPU
+    kernels always check (their checks cost no wait), and other threads are not affected
+    (autograd's backward runs checked). Nests; the previous setting comes back on exit.
+    """
+    before = unpwc_svdlo._ext._C._data_checks()
+    unpwc_svdlo._ext._C._set_data_checks(False)
+    try:
+        yield
+    finally:
+        unpwc_svdlo._ext._C._set_data_checks(before)
 
 
 def farthest_point_sample(points: torch.Tensor, m: int) -> torch.Tensor:

@@ -1,0 +1,121 @@
+"""The network's inference forward replayed from captured CUDA graphs.
+
+A batched forward of the default model launches about 500 kernels; with Python, the
+module calls and the launches themselves, the host needs about as long to issue them as the
+GPU needs to run them, and in ``Odometry.run`` that host time is shared with the thread that
+prepares the next scans. A CUDA graph captured once per input shape replays the same kernels
+with one launch. :class:`GraphedForward` wraps a model for that: eager on the first call of
+a shape (which also warms every lazy initialisation up), captured on the second, replayed
+from the third on; any failure to capture falls back to eager calls for good, with a warning.
+
+What a graph needs from the forward, and ours gives: no host synchronisation (the kernels'
+data checks are off inside :func:`unpwc_svdlo.ops.unchecked`, which the capture and every
+replay run under), the same shapes, and no host-side branching on tensor values.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Callable
+
+import torch
+
+from unpwc_svdlo import ops
+
+__all__ = ["GraphedForward"]
+
+
+class GraphedForward:
+    """``forward(*tensors)`` of ``model`` for inference on CUDA, replayed from CUDA graphs.
+
+    Args:
+        model: the module (``UnPWCSVDLO`` or one with its call signature); called in eval
+            mode without gradients (the caller's ``torch.inference_mode()``).
+        max_graphs: graphs kept at once (one per input shape; the oldest is dropped).
+
+    Calls with gradients enabled, CPU tensors or non-contiguous inputs run eagerly. The
+    output of a replay lives in the graph's own memory: it is overwritten by the next call of
+    the same shape, so use (or copy) what you need from it first. A replay gives the same
+    kernels, hence the same values, as the eager forward under ``ops.unchecked()``.
+    """
+
+    def __init__(self, model: torch.nn.Module, max_graphs: int = 4):
+        if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
+            raise ValueError(f"GraphedForward: max_graphs must be a positive int, got "
+                             f"{max_graphs!r}")
+        self.model = model
+        self.max_graphs = max_graphs
+        self.enabled = True
+        self._seen: set = set()
+        self._graphs: dict = {}    # key -> (graph, static inputs, static output)
+        self.replays = 0           # for the tests and the benchmark's report
+        self.captures = 0
+
+    @staticmethod
+    def _key(args):
+        return tuple((tuple(a.shape), a.dtype, a.device) for a in args)
+
+    def _eager(self, args):
+        with ops.unchecked():
+            return self.model(*args)
+
+    def __call__(self, *args: torch.Tensor):
+        cuda = all(isinstance(a, torch.Tensor) and a.is_cuda for a in args) and len(args) > 0
+        if not (self.enabled and cuda) or torch.is_grad_enabled():
+            return self._eager(args)
+        key = self._key(args)
+        entry = self._graphs.get(key)
+        if entry is None:
+            if key not in self._seen:              # first sight: eager (and warm)
+                self._seen.add(key)
+                return self._eager(args)
+            entry = self._capture(key, args)
+            if entry is None:
+                return self._eager(args)
+        graph, static_in, static_out = entry
+        for s, a in zip(static_in, args):
+            s.copy_(a)
+        graph.replay()
+        self.replays += 1
+        return static_out
+
+    def _capture(self, key, args):
+        try:
+            static_in = [a.clone() for a in args]
+            # torch's recipe: warm up on a side stream before capturing.
+            side = torch.cuda.Stream(args[0].device)
+            side.wait_stream(torch.cuda.current_stream(args[0].device))
+            with torch.cuda.stream(side):
+                self._eager(static_in)
+            torch.cuda.current_stream(args[0].device).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            # thread_local: Odometry's stage thread keeps using the GPU (and synchronising)
+            # on its own stream while this thread captures.
+            with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+                static_out = self._eager(static_in)
+        except Exception as err:   # noqa: BLE001  (any failure: eager from now on)
+            self.enabled = False
+            self._graphs.clear()
+            warnings.warn(f"GraphedForward: capturing a CUDA graph failed ({type(err).__name__}: "
+                          f"{err}); the network runs eagerly from now on", stacklevel=3)
+            return None
+        if len(self._graphs) >= self.max_graphs:
+            self._graphs.pop(next(iter(self._graphs)))
+        self._graphs[key] = (graph, static_in, static_out)
+        self.captures += 1
+        return self._graphs[key]
+
+
+def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool | None
+                     ) -> Callable:
+    """The forward ``Odometry`` calls: a :class:`GraphedForward` on CUDA when ``enabled``
+    (None: on CUDA), else the model under ``ops.unchecked()``."""
+    if enabled is None:
+        enabled = device.type == "cuda"
+    if enabled and device.type == "cuda":
+        return GraphedForward(model)
+
+    def eager(*args):
+        with ops.unchecked():
+            return model(*args)
+    return eager
