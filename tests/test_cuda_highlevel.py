@@ -113,16 +113,19 @@ def test_graphed_forward_replays_the_eager_forward(street):
 
 
 def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
-    """Odometry on CUDA replays graphs by default (batches of the same size from the second
-    on); its trajectory is the eager one's, and cuda_graphs is validated."""
+    """Odometry(cuda_graphs=True) on CUDA replays graphs (batches of the same size from the
+    second on); its trajectory is the eager one's (the default), and cuda_graphs is
+    validated."""
     scans, _ = street
-    eager = odometry("cuda", batch_size=2, cuda_graphs=False).run(scans, progress=False)
-    odo = odometry("cuda", batch_size=2)
+    plain = odometry("cuda", batch_size=2)
+    assert not hasattr(plain._forward, "replays")
+    eager = plain.run(scans, progress=False)
+    odo = odometry("cuda", batch_size=2, cuda_graphs=True)
     graphed = odo.run(scans, progress=False)
     assert odo._forward.replays >= 1
     np.testing.assert_allclose(graphed.poses, eager.poses, atol=1e-6)
     np.testing.assert_allclose(graphed.score, eager.score, rtol=1e-6)
-    stepper = odometry("cuda")
+    stepper = odometry("cuda", cuda_graphs=True)
     stepped = np.stack([stepper.step(s) for s in scans])   # batch 1 from the third pair on
     assert stepper._forward.replays >= 1
     np.testing.assert_allclose(stepped, eager.poses, atol=1e-4)

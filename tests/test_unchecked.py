@@ -61,7 +61,7 @@ def test_graphed_forward_runs_cpu_calls_eagerly():
     for bad in (0, -1, True, 2.0):
         with pytest.raises(ValueError, match="max_graphs"):
             GraphedForward(model, max_graphs=bad)
-    eager = graphed_or_eager(model, torch.device("cpu"), None)
+    eager = graphed_or_eager(model, torch.device("cpu"), True)
     assert not isinstance(eager, GraphedForward)
     with torch.inference_mode():
         assert torch.equal(eager(*args).T, want.T)

@@ -128,10 +128,11 @@ class Odometry:
         batch_size: frame pairs ``run`` sends through the network at once (default 16 on
             CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
             hybrid mode always goes frame by frame.
-        cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
-            size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`;
-            None, the default: on CUDA). The same kernels and poses, launched at once
-            instead of one by one; False runs every forward eagerly.
+        cuda_graphs: True replays the network's forward from CUDA graphs, one captured per
+            batch size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`):
+            the same kernels and poses, launched at once instead of one by one. Off by
+            default (None or False): in ``run``'s pipeline the graphs made the default model
+            slower, 153-179 against 175-214 frames/s (docs/decisions.md 70).
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
@@ -185,8 +186,8 @@ class Odometry:
             raise ValueError(f"Odometry: cuda_graphs must be None, True or False, got "
                              f"{cuda_graphs!r}")
         # The network's forward: its kernels unchecked (the clouds come from our
-        # preprocessing, and every pose is checked below), from CUDA graphs on CUDA.
-        self._forward = graphed_or_eager(self.model, self.device, cuda_graphs)
+        # preprocessing, and every pose is checked below), from CUDA graphs when asked.
+        self._forward = graphed_or_eager(self.model, self.device, bool(cuda_graphs))
         self.reset()
 
     @classmethod

@@ -4,7 +4,9 @@ A batched forward of the default model launches about 500 kernels; with Python, 
 module calls and the launches themselves, the host needs about as long to issue them as the
 GPU needs to run them, and in ``Odometry.run`` that host time is shared with the thread that
 prepares the next scans. A CUDA graph captured once per input shape replays the same kernels
-with one launch. :class:`GraphedForward` wraps a model for that: eager on the first call of
+with one launch. :class:`GraphedForward` wraps a model for that (``Odometry(...,
+cuda_graphs=True)``; off by default: in ``Odometry.run``'s pipeline it made the default model
+slower, docs/decisions.md 70): eager on the first call of
 a shape (which also warms every lazy initialisation up), captured on the second, replayed
 from the third on; any failure to capture falls back to eager calls for good, with a warning.
 
@@ -106,12 +108,10 @@ class GraphedForward:
         return self._graphs[key]
 
 
-def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool | None
+def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool
                      ) -> Callable:
-    """The forward ``Odometry`` calls: a :class:`GraphedForward` on CUDA when ``enabled``
-    (None: on CUDA), else the model under ``ops.unchecked()``."""
-    if enabled is None:
-        enabled = device.type == "cuda"
+    """The forward ``Odometry`` calls: a :class:`GraphedForward` on CUDA when ``enabled``,
+    else the model under ``ops.unchecked()``."""
     if enabled and device.type == "cuda":
         return GraphedForward(model)
 

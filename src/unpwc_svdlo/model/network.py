@@ -15,7 +15,6 @@ motion; handing down the full flow would count that motion twice. Without refine
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import torch
@@ -65,9 +64,6 @@ class Pyramid:
     interp: list[tuple[torch.Tensor, torch.Tensor]]  # level i+1 -> level i weights, i < 3
 
 
-_SORT_LEVELS = os.environ.get("UNPWC_SORT_LEVELS") == "1"
-
-
 def _ch(v: int, width: float) -> int:
     return max(4, int(round(v * width)))
 
@@ -101,8 +97,6 @@ class Encoder(nn.Module):
                                                   if self.levels == 5 else [])
         for m in sizes:
             idx = ops.farthest_point_sample(pts[-1].contiguous(), m)
-            if _SORT_LEVELS:   # experiment (session 27): each level in its parent's order
-                idx = idx.sort(dim=1).values
             pts.append(gather_points(pts[-1], idx))
             nrm.append(gather_points(nrm[-1], idx))
         feats = [self.level0(normals)]
