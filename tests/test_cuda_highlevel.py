@@ -114,10 +114,10 @@ def test_graphed_forward_replays_the_eager_forward(street):
 
 def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
     """Odometry(cuda_graphs=True) on CUDA replays graphs (batches of the same size from the
-    second on); its trajectory is the eager one's (the default), and cuda_graphs is
-    validated."""
+    second on); its trajectory is the eager one's; by default only one-pair forwards
+    (step) replay, run's batches do not; and cuda_graphs is validated."""
     scans, _ = street
-    plain = odometry("cuda", batch_size=2)
+    plain = odometry("cuda", batch_size=2, cuda_graphs=False)
     assert not hasattr(plain._forward, "replays")
     eager = plain.run(scans, progress=False)
     odo = odometry("cuda", batch_size=2, cuda_graphs=True)
@@ -125,7 +125,10 @@ def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
     assert odo._forward.replays >= 1
     np.testing.assert_allclose(graphed.poses, eager.poses, atol=1e-6)
     np.testing.assert_allclose(graphed.score, eager.score, rtol=1e-6)
-    stepper = odometry("cuda", cuda_graphs=True)
+    default = odometry("cuda", batch_size=2)
+    np.testing.assert_allclose(default.run(scans, progress=False).poses, eager.poses, atol=1e-6)
+    assert default._forward.replays == 0 and default._forward.max_batch == 1
+    stepper = odometry("cuda")
     stepped = np.stack([stepper.step(s) for s in scans])   # batch 1 from the third pair on
     assert stepper._forward.replays >= 1
     np.testing.assert_allclose(stepped, eager.poses, atol=1e-4)

@@ -58,9 +58,12 @@ def test_graphed_forward_runs_cpu_calls_eagerly():
             got = gf(*args)
             assert torch.equal(got.R, want.R) and torch.equal(got.T, want.T)
     assert (gf.captures, gf.replays) == (0, 0)
-    for bad in (0, -1, True, 2.0):
+    for bad in (0, -1, True, 2.0, None):
         with pytest.raises(ValueError, match="max_graphs"):
             GraphedForward(model, max_graphs=bad)
+        if bad is not None:
+            with pytest.raises(ValueError, match="max_batch"):
+                GraphedForward(model, max_batch=bad)
     eager = graphed_or_eager(model, torch.device("cpu"), True)
     assert not isinstance(eager, GraphedForward)
     with torch.inference_mode():

@@ -128,11 +128,13 @@ class Odometry:
         batch_size: frame pairs ``run`` sends through the network at once (default 16 on
             CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
             hybrid mode always goes frame by frame.
-        cuda_graphs: True replays the network's forward from CUDA graphs, one captured per
-            batch size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`):
-            the same kernels and poses, launched at once instead of one by one. Off by
-            default (None or False): in ``run``'s pipeline the graphs made the default model
-            slower, 153-179 against 175-214 frames/s (docs/decisions.md 70).
+        cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
+            size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`): the
+            same kernels and poses, launched at once instead of one by one. None (the
+            default): for one-pair forwards only (``step``, the hybrid mode; the default
+            model's 8.9 ms against 21.8 on an H100), not for ``run``'s batches, where graphs
+            made the pipeline slower (180 against 219-227 frames/s; docs/decisions.md 70);
+            True: for every batch size; False: never.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
@@ -187,7 +189,7 @@ class Odometry:
                              f"{cuda_graphs!r}")
         # The network's forward: its kernels unchecked (the clouds come from our
         # preprocessing, and every pose is checked below), from CUDA graphs when asked.
-        self._forward = graphed_or_eager(self.model, self.device, bool(cuda_graphs))
+        self._forward = graphed_or_eager(self.model, self.device, cuda_graphs)
         self.reset()
 
     @classmethod

@@ -4,9 +4,10 @@ A batched forward of the default model launches about 500 kernels; with Python, 
 module calls and the launches themselves, the host needs about as long to issue them as the
 GPU needs to run them, and in ``Odometry.run`` that host time is shared with the thread that
 prepares the next scans. A CUDA graph captured once per input shape replays the same kernels
-with one launch. :class:`GraphedForward` wraps a model for that (``Odometry(...,
-cuda_graphs=True)``; off by default: in ``Odometry.run``'s pipeline it made the default model
-slower, docs/decisions.md 70): eager on the first call of
+with one launch. :class:`GraphedForward` wraps a model for that. ``Odometry`` replays
+graphs for its one-pair forwards by default (``step``: the default model's batch-1 forward
+8.9 ms against 21.8 eager on an H100) but not for ``run``'s batches, where they made the
+pipeline slower (180 against 219-227 frames/s; docs/decisions.md 70). Eager on the first call of
 a shape (which also warms every lazy initialisation up), captured on the second, replayed
 from the third on; any failure to capture falls back to eager calls for good, with a warning.
 
@@ -34,6 +35,8 @@ class GraphedForward:
         model: the module (``UnPWCSVDLO`` or one with its call signature); called in eval
             mode without gradients (the caller's ``torch.inference_mode()``).
         max_graphs: graphs kept at once (one per input shape; the oldest is dropped).
+        max_batch: the largest batch (first dimension) run from a graph; larger ones run
+            eagerly (None: any).
 
     Calls with gradients enabled, CPU tensors or non-contiguous inputs run eagerly. The
     output of a replay lives in the graph's own memory: it is overwritten by the next call of
@@ -41,12 +44,14 @@ class GraphedForward:
     kernels, hence the same values, as the eager forward under ``ops.unchecked()``.
     """
 
-    def __init__(self, model: torch.nn.Module, max_graphs: int = 4):
-        if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
-            raise ValueError(f"GraphedForward: max_graphs must be a positive int, got "
-                             f"{max_graphs!r}")
+    def __init__(self, model: torch.nn.Module, max_graphs: int = 4, max_batch: int | None = None):
+        for name, v in (("max_graphs", max_graphs), ("max_batch", max_batch)):
+            if (v is not None or name == "max_graphs") and (
+                    isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"GraphedForward: {name} must be a positive int, got {v!r}")
         self.model = model
         self.max_graphs = max_graphs
+        self.max_batch = max_batch
         self.enabled = True
         self._seen: set = set()
         self._graphs: dict = {}    # key -> (graph, static inputs, static output)
@@ -63,7 +68,9 @@ class GraphedForward:
 
     def __call__(self, *args: torch.Tensor):
         cuda = all(isinstance(a, torch.Tensor) and a.is_cuda for a in args) and len(args) > 0
-        if not (self.enabled and cuda) or torch.is_grad_enabled():
+        if not (self.enabled and cuda) or torch.is_grad_enabled() or (
+                self.max_batch is not None and args[0].dim() > 0
+                and args[0].shape[0] > self.max_batch):
             return self._eager(args)
         key = self._key(args)
         entry = self._graphs.get(key)
@@ -108,12 +115,13 @@ class GraphedForward:
         return self._graphs[key]
 
 
-def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool
+def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool | None
                      ) -> Callable:
-    """The forward ``Odometry`` calls: a :class:`GraphedForward` on CUDA when ``enabled``,
-    else the model under ``ops.unchecked()``."""
-    if enabled and device.type == "cuda":
-        return GraphedForward(model)
+    """The forward ``Odometry`` calls, always under ``ops.unchecked()``: on CUDA a
+    :class:`GraphedForward` for every batch size when ``enabled`` is True, for batches of one
+    pair when it is None (``step`` and the hybrid mode), none when False."""
+    if enabled is not False and device.type == "cuda":
+        return GraphedForward(model, max_batch=None if enabled else 1)
 
     def eager(*args):
         with ops.unchecked():
