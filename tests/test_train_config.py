@@ -125,12 +125,12 @@ def test_overrides():
 @pytest.mark.parametrize("name", ["default", "lite"])
 def test_shipped_weights_config_matches_its_json(name):
     """Each shipped checkpoint's model config is the one its weights ran with, and the
-    config file shipped beside it says the same (decision 64: predictor_k 32 and 16, the
-    neighbourhoods the two were trained with)."""
+    config file shipped beside it says the same (decision 64: the neighbourhoods each was
+    trained with; since decision 72 default.pt has the paper's 9, lite keeps 16)."""
     import torch
 
     from unpwc_svdlo.odometry import WEIGHTS_DIR
     ck = torch.load(WEIGHTS_DIR / f"{name}.pt", weights_only=True, map_location="cpu")
     shipped = json.loads((WEIGHTS_DIR / f"{name}_config.json").read_text())["model"]
     assert ck["config"]["model"] == shipped
-    assert shipped["predictor_k"] == {"default": 32, "lite": 16}[name]
+    assert shipped["predictor_k"] == {"default": 9, "lite": 16}[name]
