@@ -1,6 +1,7 @@
 """benchmarks/bench_odometry.py --breakdown runs end to end on the CPU: the timed parts of a
 pipelined run are written beside its row, the timers leave nothing patched behind, and a
-bad --switch-interval is refused (a diagnosis tool: its figures are not checked)."""
+bad --switch-interval is refused, --sim-dir simulates once and reuses (a diagnosis tool:
+its figures are not checked)."""
 
 import json
 import sys
@@ -48,3 +49,22 @@ def test_switch_interval_must_be_positive():
     with pytest.raises(SystemExit, match="switch-interval"):
         load().main(["--quick", "--switch-interval", "0"])
     assert sys.getswitchinterval() == old
+
+
+def test_sim_dir_simulates_once_and_is_reused(tmp_path, capsys):
+    """--sim-dir: the first run simulates the drive there, a later one with the same --frames
+    reads it back (the rows say whether CUDA graphs ran: never on the CPU)."""
+    mod = load()
+    sim = tmp_path / "sim"
+    sim.mkdir()
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"o{i}.json"
+        mod.main(["--quick", "--no-kiss", "--threads", "1", "--frames", "4", "--sim-dir",
+                  str(sim), "--json", str(out)])
+        outs.append(json.loads(out.read_text())["rows"])
+    printed = capsys.readouterr().out
+    assert "simulated 4 frames" in printed and "reused 4 frames" in printed
+    assert (sim / "4.done").is_file()
+    assert all(r["cuda_graphs"] is False for rows in outs for r in rows)
+    assert outs[0][0]["frames"] == outs[1][0]["frames"] == 4
