@@ -38,7 +38,8 @@ class GraphedForward:
         max_batch: the largest batch (first dimension) run from a graph; larger ones run
             eagerly (None: any).
 
-    Calls with gradients enabled, CPU tensors or non-contiguous inputs run eagerly. The
+    Calls with gradients enabled, on CPU tensors or with more than ``max_batch`` pairs run
+    eagerly (always under ``ops.unchecked()``), as does every call after a failed capture. The
     output of a replay lives in the graph's own memory: it is overwritten by the next call of
     the same shape, so use (or copy) what you need from it first. A replay gives the same
     kernels, hence the same values, as the eager forward under ``ops.unchecked()``.
