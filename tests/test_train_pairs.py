@@ -194,7 +194,10 @@ def test_scale_multiplies_the_points_of_a_pair_by_one_factor(prepped):
     for i in range(len(ds)):
         item, ref = ds[i], plain[i]
         f = item["scale"]
-        assert 1 / 1.5 <= f <= 1.5 and f != 1.0 and item["yaw"] == 0.0 and item["gap"] == 1
+        assert 1 / 1.5 <= f <= 1.5
+        assert f != 1.0
+        assert item["yaw"] == 0.0
+        assert item["gap"] == 1
         scales.append(f)
         for key in ("src_points", "tgt_points", "src_loss", "tgt_loss"):
             torch.testing.assert_close(item[key], ref[key] * f, atol=1e-5, rtol=1e-6)

@@ -28,6 +28,11 @@ from unpwc_svdlo import ops
 __all__ = ["GraphedForward"]
 
 
+def _positive_int(name: str, v) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"GraphedForward: {name} must be a positive int, got {v!r}")
+
+
 class GraphedForward:
     """``forward(*tensors)`` of ``model`` for inference on CUDA, replayed from CUDA graphs.
 
@@ -46,10 +51,9 @@ class GraphedForward:
     """
 
     def __init__(self, model: torch.nn.Module, max_graphs: int = 4, max_batch: int | None = None):
-        for name, v in (("max_graphs", max_graphs), ("max_batch", max_batch)):
-            if (v is not None or name == "max_graphs") and (
-                    isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ValueError(f"GraphedForward: {name} must be a positive int, got {v!r}")
+        _positive_int("max_graphs", max_graphs)
+        if max_batch is not None:
+            _positive_int("max_batch", max_batch)
         self.model = model
         self.max_graphs = max_graphs
         self.max_batch = max_batch
@@ -69,9 +73,8 @@ class GraphedForward:
 
     def __call__(self, *args: torch.Tensor):
         cuda = all(isinstance(a, torch.Tensor) and a.is_cuda for a in args) and len(args) > 0
-        if not (self.enabled and cuda) or torch.is_grad_enabled() or (
-                self.max_batch is not None and args[0].dim() > 0
-                and args[0].shape[0] > self.max_batch):
+        too_big = self.max_batch is not None and cuda and args[0].shape[0] > self.max_batch
+        if not (self.enabled and cuda) or torch.is_grad_enabled() or too_big:
             return self._eager(args)
         key = self._key(args)
         entry = self._graphs.get(key)
