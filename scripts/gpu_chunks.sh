@@ -11,6 +11,11 @@
 #   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
 #   (default and lite warm-start; the lite_* ablation heads start fresh, so lite then no
 #   longer shares their schedule: compare heads only among fresh runs)
+#   SETS="lr=0.00025;scale_max=1.25": more config overrides for every run that starts fresh
+#   (a resumed run keeps its saved config)
+#   DEADLINE=540: train until this many seconds after the script started (instead of BUDGET
+#   seconds of training), so a slow simulation shortens the training, not the call
+#   SIM_WORKERS=12: simulation processes
 # Every phase writes the float16 weights of every run (default, lite, lite_*) to $OUT first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
@@ -59,14 +64,19 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
   timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > runs/tests_cuda.log 2>&1 &
   tests=$!
 fi
-[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers 12 --only "$TRAIN,$VAL,$TEST" \
+[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers "${SIM_WORKERS:-12}" --only "$TRAIN,$VAL,$TEST" \
   > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
 stamp simulated
+if [ -n "${DEADLINE:-}" ]; then
+  BUDGET=$(( DEADLINE - ($(date +%s) - t0) )); [ "$BUDGET" -lt 30 ] && BUDGET=30
+  stamp "training budget $BUDGET s"
+fi
 
 if [ "$BUDGET" -gt 0 ]; then
   pids=(); names=()
   for spec in $RUNS; do
     IFS=: read -r name config sets <<< "$spec"
+    [ -n "${SETS:-}" ] && sets="${sets:+$sets;}$SETS"
     args=(); for kv in ${sets//;/ }; do args+=(--set "$kv"); done
     if [ -f "runs/$name/last.pt" ]; then args=(--resume); else args=(--config "$config" "${args[@]}")
       # A fresh machine: warm-start from weights an earlier chunk brought back (INIT_DIR).
