@@ -172,6 +172,20 @@ def records(run):
     return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
 
 
+def test_unchecked_training_steps_match_checked_ones_on_cuda(root, tmp_path):
+    """unchecked_kernels on CUDA: the same losses and weights as the checked run (on good
+    input the kernels compute the same; the backward's atomics allow rounding)."""
+    runs = {flag: train_main(None, root, ["00"], ["07"], tmp_path / f"run_{flag}",
+                             device="cuda", epochs=1,
+                             overrides={**TRAIN_TINY, "unchecked_kernels": flag})
+            for flag in (False, True)}
+    losses = {flag: [r["loss"] for r in records(run) if r["event"] == "train"]
+              for flag, run in runs.items()}
+    assert len(losses[True]) == 2 and np.allclose(losses[True], losses[False], rtol=1e-5)
+    a, b = (torch.load(runs[f] / "last.pt", weights_only=True)["model"] for f in (False, True))
+    assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a)
+
+
 @pytest.mark.parametrize("amp", [False, True])
 def test_trainer_on_cuda_trains_resumes_and_its_weights_load_on_cpu(root, tmp_path, amp):
     overrides = {**TRAIN_TINY, "amp": amp}

@@ -318,6 +318,45 @@ def test_resuming_on_another_validation_set_restarts_best_and_keeps_the_old_best
     assert torch.load(out / "best.pt", weights_only=True)["epoch"] == 3
 
 
+def test_dataloader_workers_change_nothing(root, straight, tmp_path):
+    """num_workers > 0: the pairs are drawn and collated in worker processes, with the same
+    batches and the same (seed, epoch, index) draws, so the same weights."""
+    out = run(root, tmp_path / "run", epochs=2, overrides={**TINY, "num_workers": 2})
+    assert same_state(params(out / "last.pt"), params(straight / "last.pt"))
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_unchecked_kernels_scope_the_step_and_change_nothing_on_cpu(root, straight, tmp_path,
+                                                                  monkeypatch, flag):
+    """unchecked_kernels: the forward and the loss of every step run with the kernels' data
+    checks off, and only they (validation and everything after are checked again); on the
+    CPU, whose kernels check regardless, the run is bit-identical to a checked one."""
+    import unpwc_svdlo._ext as ext
+    import unpwc_svdlo.train.trainer as trainer_module
+    trainer = build_trainer(None, root, ["00"], ["07"], tmp_path / "run", device="cpu",
+                            epochs=2, overrides={**TINY, "unchecked_kernels": flag})
+    seen = {"forward": [], "loss": [], "validation": []}
+    forward, loss, validate_fn = (trainer.model.forward, trainer_module.unsupervised_loss,
+                                  trainer_module.validate)
+
+    def spy(name, fn, when=lambda: True):
+        def wrapped(*args, **kwargs):
+            if when():
+                seen[name].append(ext._C._data_checks())
+            return fn(*args, **kwargs)
+        return wrapped
+
+    # the training forwards (validation's run in eval mode)
+    trainer.model.forward = spy("forward", forward, lambda: trainer.model.training)
+    monkeypatch.setattr(trainer_module, "unsupervised_loss", spy("loss", loss))
+    monkeypatch.setattr(trainer_module, "validate", spy("validation", validate_fn))
+    assert trainer.fit() == "done"
+    assert seen["forward"] == seen["loss"] == [not flag] * 4
+    assert seen["validation"] == [True, True] and ext._C._data_checks()
+    assert TrainConfig.load(tmp_path / "run" / "config.json").unchecked_kernels is flag
+    assert same_state(params(tmp_path / "run" / "last.pt"), params(straight / "last.pt"))
+
+
 def test_resuming_with_other_optimiser_settings_applies_them(root, tmp_path):
     """Loading the optimiser and scheduler states would silently restore the checkpoint's
     learning rate and StepLR schedule; a resume that asks for others gets them, as if the

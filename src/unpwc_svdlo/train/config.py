@@ -44,7 +44,10 @@ class TrainConfig:
     two clouds as on an arc (docs/decisions.md 50), and ``tilt_max_deg`` (0, off) the same
     about the sensor's y axis, a change of pitch (docs/decisions.md 51). ``ema_decay`` (0, off, by default)
     keeps an exponential moving average of the weights, updated after every step with that decay; validation scores
-    it and ``best.pt`` holds it (docs/decisions.md 43).
+    it and ``best.pt`` holds it (docs/decisions.md 43). ``unchecked_kernels`` (off by
+    default) runs each training step's forward and loss under
+    :func:`unpwc_svdlo.ops.unchecked`: the CUDA kernels skip their synchronising data checks
+    (the CPU kernels check regardless; docs/decisions.md 75).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -73,6 +76,7 @@ class TrainConfig:
     turn_max_deg: float = 0.0
     tilt_max_deg: float = 0.0
     ema_decay: float = 0.0
+    unchecked_kernels: bool = False
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -105,6 +109,9 @@ class TrainConfig:
         if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"TrainConfig: ema_decay must be a number in [0, 1) (0: no "
                              f"weight average), got {self.ema_decay!r}")
+        if not isinstance(self.unchecked_kernels, bool):
+            raise ValueError(f"TrainConfig: unchecked_kernels must be true or false, got "
+                             f"{self.unchecked_kernels!r}")
         if self.loss_normal_k < 3:
             raise ValueError(f"TrainConfig: loss_normal_k must be >= 3, got {self.loss_normal_k}")
 

@@ -21,6 +21,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import BatchSampler, DataLoader, DistributedSampler
 
+from unpwc_svdlo.ops import unchecked
 from unpwc_svdlo.train.checkpoint import FORMAT, atomic_save, rng_state, set_rng_state
 from unpwc_svdlo.train.config import TrainConfig
 from unpwc_svdlo.train.distributed import DistInfo
@@ -251,12 +252,18 @@ class Trainer:
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         autocast = torch.autocast("cuda", dtype=torch.bfloat16) if self.amp \
             else contextlib.nullcontext()
-        with autocast:
-            out = self.model(batch["src_points"], batch["src_normals"], batch["tgt_points"],
-                             batch["tgt_normals"])
-        loss = unsupervised_loss(out.rotations, out.translations, out.levels,
-                                 batch["src_loss"], batch["tgt_loss"],
-                                 batch["tgt_loss_normals"], batch["src_mask"])
+        # unchecked_kernels: the forward's and the loss's CUDA kernels skip their
+        # synchronising data checks (the clouds come from the checked preprocessing, and
+        # the loss is checked for finiteness every log_interval steps). The backward runs
+        # on autograd's threads, checked.
+        checks = unchecked() if self.cfg.unchecked_kernels else contextlib.nullcontext()
+        with checks:
+            with autocast:
+                out = self.model(batch["src_points"], batch["src_normals"],
+                                 batch["tgt_points"], batch["tgt_normals"])
+            loss = unsupervised_loss(out.rotations, out.translations, out.levels,
+                                     batch["src_loss"], batch["tgt_loss"],
+                                     batch["tgt_loss_normals"], batch["src_mask"])
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
         self.optimizer.step()
