@@ -254,8 +254,8 @@ class Trainer:
             else contextlib.nullcontext()
         # unchecked_kernels: the forward's and the loss's CUDA kernels skip their
         # synchronising data checks (the clouds come from the checked preprocessing, and
-        # the loss is checked for finiteness every log_interval steps). The backward runs
-        # on autograd's threads, checked.
+        # the loss is checked for finiteness every log_interval steps). The backward, after
+        # the block, stays checked.
         checks = unchecked() if self.cfg.unchecked_kernels else contextlib.nullcontext()
         with checks:
             with autocast:
