@@ -43,8 +43,8 @@ VAL = ["11", "13", "14", "15", "16", "17", "18"]
 def share_cores(threads):
     """Each worker's threads: workers that each take every core fight (decision 53). numpy's
     OpenBLAS reads its thread count when it loads, which in a worker is after this (the
-    parent imports neither numpy nor torch), and the simulator's small (n, 3) @ (3, 3)
-    products run slower threaded: 30 frames took 3.1 s with 2 threads, 2.3 s with 1."""
+    parent imports neither numpy nor torch); workers with more threads than their share
+    of the cores ran 1.6x slower (docs/benchmarks.md, benchmarks/sim_threads.sh)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
     import torch
