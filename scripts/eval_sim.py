@@ -7,7 +7,8 @@ For each run folder: its ``best.pt`` (else ``last.pt``) over every test sequence
 10 pairs), the KITTI metric per sequence, the poses (KITTI format, lidar frame) in
 ``DIR/<run>/<seq>.txt``; all metrics in ``DIR/metrics.json``. ``--export RUN:FILE`` writes
 RUN's weights as a float16 state dict with its config (what ``Odometry`` loads; half the
-size of float32, see docs/decisions.md).
+size of float32, see docs/decisions.md); RUN may also be one checkpoint file (a
+``keep_epochs`` run's ``epoch_NNN.pt``).
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ import torch
 
 
 def export(run: Path, dest: Path) -> None:
-    """RUN's best.pt (else last.pt) as float16 weights: the weight average where a last.pt
-    has one (``inference_state``; a run cut by its time budget has no best.pt)."""
+    """RUN's best.pt (else last.pt), or the checkpoint file RUN, as float16 weights: the
+    weight average where a last.pt has one (``inference_state``; a run cut by its time
+    budget has no best.pt)."""
     from unpwc_svdlo.loading import inference_state
     from unpwc_svdlo.train import load_checkpoint
-    ck = load_checkpoint(pick(run))
+    ck = load_checkpoint(run if run.is_file() else pick(run))
     state = {k: (v.half() if v.is_floating_point() else v)
              for k, v in inference_state(ck).items()}
     meta = {k: ck[k] for k in ("kind", "epoch", "step", "best_t_rel", "metrics") if k in ck}

@@ -16,6 +16,8 @@
 #   DEADLINE=540: train until this many seconds after the script started (instead of BUDGET
 #   seconds of training), so a slow simulation shortens the training, not the call
 #   SIM_WORKERS=12: simulation processes
+#   KEEP=3: with keep_epochs=true in SETS, also export the KEEP latest epoch_NNN.pt this call
+#   wrote, as $OUT/<run>_eNNN.pt (14.5 MB each for default; $OUT brings back 8 files at most)
 # Every phase writes the float16 weights of every run (default, lite, lite_*) to $OUT first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
@@ -28,6 +30,7 @@ export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-300}; PHASE=${PHASE:-1}; DEV=${DEV:-cuda}
 TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11,13,14}; TEST=${TEST:-07,08,09,10}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
+touch runs/.call_start   # epoch_NNN.pt files newer than this are this call's
 H='model.head='
 RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"
 for h in multi_svd_refine multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
@@ -44,7 +47,7 @@ fi
 stamp built
 
 export_weights() {
-  python - "$OUT" <<'EOF'
+  python - "$OUT" "${KEEP:-3}" <<'EOF'
 import sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
@@ -54,6 +57,10 @@ for run in sorted(Path("runs").iterdir()):
     if name in ("default", "lite") or name.startswith("lite_"):
         if (run / "best.pt").exists() or (run / "last.pt").exists():
             export(run, Path(sys.argv[1]) / f"{name}.pt")
+        start = Path("runs/.call_start").stat().st_mtime
+        epochs = sorted(p for p in run.glob("epoch_*.pt") if p.stat().st_mtime > start)
+        for p in epochs[len(epochs) - int(sys.argv[2]):] if int(sys.argv[2]) > 0 else []:
+            export(p, Path(sys.argv[1]) / f"{name}_e{p.stem[len('epoch_'):]}.pt")
 EOF
   tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
 }

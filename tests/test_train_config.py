@@ -76,7 +76,7 @@ def test_bad_files_and_values(tmp_path):
                {"ema_decay": 1.0}, {"ema_decay": -0.1}, {"ema_decay": "0.9"},
                {"scale_max": 0.5}, {"scale_max": 3.0}, {"turn_max_deg": 20.0},
                {"tilt_max_deg": -1.0}, {"tilt_max_deg": 11.0}, {"unchecked_kernels": 1},
-               {"unchecked_kernels": "true"}):
+               {"unchecked_kernels": "true"}, {"keep_epochs": 1}, {"keep_epochs": "yes"}):
         with pytest.raises(ValueError, match=f"TrainConfig: {next(iter(kw))} must be"):
             TrainConfig(**kw)
 
@@ -99,6 +99,9 @@ def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
     del d["tilt_max_deg"]                            # nor the tilt
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").tilt_max_deg == 0.0
+    del d["keep_epochs"]                             # nor the epoch files: none
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert TrainConfig.load(tmp_path / "old.json").keep_epochs is False
     del d["unchecked_kernels"]                       # nor the unchecked step: checked
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").unchecked_kernels is False

@@ -288,6 +288,32 @@ def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
         inference_state(broken)
 
 
+def test_keep_epochs_writes_each_epochs_evaluated_network(root, tmp_path):
+    """keep_epochs: every epoch's weight average lands in epoch_NNN.pt (the best one equal
+    to best.pt, the last one to last.pt's average), resumed runs go on numbering, and
+    eval_sim's export takes such a file; off, no epoch file is written."""
+    keep = {**TINY, "ema_decay": 0.6, "keep_epochs": True}
+    out = run(root, tmp_path / "run", epochs=1, overrides=keep)
+    run(root, out, epochs=2, resume=True, overrides=keep)
+    assert sorted(p.name for p in out.glob("epoch_*.pt")) == ["epoch_001.pt", "epoch_002.pt"]
+    first, second = (torch.load(out / f"epoch_00{i}.pt", weights_only=True) for i in (1, 2))
+    assert (first["kind"], first["epoch"], second["epoch"]) == ("epoch", 1, 2)
+    assert not same_state(first["model"], second["model"])
+    last = torch.load(out / "last.pt", weights_only=True)
+    average = {k[len("module."):]: v for k, v in last["ema"].items() if k != "n_averaged"}
+    assert same_state(second["model"], average)
+    best = torch.load(out / "best.pt", weights_only=True)
+    assert same_state(best["model"], (first, second)[best["epoch"] - 1]["model"])
+    assert second["metrics"]["per_sequence"].keys() == {"07"}
+    load_script("eval_sim").export(out / "epoch_001.pt", tmp_path / "e1.pt")
+    shipped = torch.load(tmp_path / "e1.pt", weights_only=True)
+    assert shipped["meta"]["epoch"] == 1
+    assert same_state({k: v.float() for k, v in shipped["model"].items()},
+                      {k: v.half().float() for k, v in first["model"].items()})
+    plain = run(root, tmp_path / "plain", epochs=1)
+    assert not list(plain.glob("epoch_*.pt"))
+
+
 def test_resuming_on_another_validation_set_restarts_best_and_keeps_the_old_best(root, tmp_path):
     """A best score is only comparable on the set that gave it (decision 47): resumed on
     other validation sequences, the run logs the change, starts best tracking again and

@@ -3,7 +3,8 @@
 A checkpoint is a dict of tensors, numbers, strings, lists and dicts only (the config as a
 dict), so ``torch.load(path, weights_only=True)`` reads it:
 
-``format`` (int), ``kind`` ("last" or "best"), ``config`` (TrainConfig.to_dict()),
+``format`` (int), ``kind`` ("last", "best", or "epoch" for a ``keep_epochs`` run's
+``epoch_NNN.pt``, which holds what a best.pt holds), ``config`` (TrainConfig.to_dict()),
 ``model`` (state dict), ``epoch`` (epochs finished, or the epoch in progress when
 ``epoch_step`` > 0), ``epoch_step`` (steps done in that epoch), ``step`` (global steps),
 ``best_t_rel`` (float), ``metrics`` (the last validation, a dict), and for "last" also

@@ -47,7 +47,10 @@ class TrainConfig:
     it and ``best.pt`` holds it (docs/decisions.md 43). ``unchecked_kernels`` (off by
     default) runs each training step's forward and loss under
     :func:`unpwc_svdlo.ops.unchecked`: the CUDA kernels skip their synchronising data checks
-    (the CPU kernels check regardless; docs/decisions.md 75).
+    (the CPU kernels check regardless; docs/decisions.md 75). ``keep_epochs`` (off by
+    default) also writes each epoch's evaluated network (the weight average with EMA on)
+    as ``epoch_NNN.pt``, so that a run's epochs can be compared on other data than its
+    validation set (docs/decisions.md 78).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -77,6 +80,7 @@ class TrainConfig:
     tilt_max_deg: float = 0.0
     ema_decay: float = 0.0
     unchecked_kernels: bool = False
+    keep_epochs: bool = False
 
     def __post_init__(self):
         if isinstance(self.model, dict):
@@ -109,9 +113,10 @@ class TrainConfig:
         if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"TrainConfig: ema_decay must be a number in [0, 1) (0: no "
                              f"weight average), got {self.ema_decay!r}")
-        if not isinstance(self.unchecked_kernels, bool):
-            raise ValueError(f"TrainConfig: unchecked_kernels must be true or false, got "
-                             f"{self.unchecked_kernels!r}")
+        for name in ("unchecked_kernels", "keep_epochs"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"TrainConfig: {name} must be true or false, got "
+                                 f"{getattr(self, name)!r}")
         if self.loss_normal_k < 3:
             raise ValueError(f"TrainConfig: loss_normal_k must be >= 3, got {self.loss_normal_k}")
 

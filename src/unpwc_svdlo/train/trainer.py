@@ -205,8 +205,11 @@ class Trainer:
         return out
 
     def save(self, kind: str = "last") -> None:
+        """``last.pt``, ``best.pt``, or with kind "epoch" ``epoch_NNN.pt`` (NNN the epochs
+        done; the same content as a best.pt)."""
         if self.dist.main:
-            atomic_save(self.state(kind), self.run_dir / f"{kind}.pt")
+            name = f"epoch_{self.epoch:03d}" if kind == "epoch" else kind
+            atomic_save(self.state(kind), self.run_dir / f"{name}.pt")
 
     # logging --------------------------------------------------------------------------
     def log(self, record: dict, line: str | None = None) -> None:
@@ -377,6 +380,8 @@ class Trainer:
                       "seconds": seconds, "lr": self.optimizer.param_groups[0]["lr"]})
             if best:   # best first: a crash in between leaves last.pt one epoch behind
                 self.save("best")
+            if self.cfg.keep_epochs:
+                self.save("epoch")
             self.save("last")
         if self.dist.active:
             dist.barrier()
