@@ -52,14 +52,14 @@ import sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
 from eval_sim import export
+keep, start = int(sys.argv[2]), Path("runs/.call_start").stat().st_mtime
 for run in sorted(Path("runs").iterdir()):
     name = run.name
     if name in ("default", "lite") or name.startswith("lite_"):
         if (run / "best.pt").exists() or (run / "last.pt").exists():
             export(run, Path(sys.argv[1]) / f"{name}.pt")
-        start = Path("runs/.call_start").stat().st_mtime
         epochs = sorted(p for p in run.glob("epoch_*.pt") if p.stat().st_mtime > start)
-        for p in epochs[len(epochs) - int(sys.argv[2]):] if int(sys.argv[2]) > 0 else []:
+        for p in epochs[-keep:] if keep > 0 else []:
             export(p, Path(sys.argv[1]) / f"{name}_e{p.stem[len('epoch_'):]}.pt")
 EOF
   tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
