@@ -11,6 +11,6 @@ if ! python -c "import unpwc_svdlo,sys; sys.exit(0 if unpwc_svdlo.build_info()['
   t0=$(date +%s)
   python -m pip install -q --no-build-isolation --no-deps . > "${OUT:-/tmp}/build.log" 2>&1 \
     || { tail -40 "${OUT:-/tmp}/build.log"; exit 1; }
-  echo "built in $(( $(date +%s) - t0 )) s"
+  echo "built in $(( $(date +%s) - t0 )) s"; BUILT_NOW=1
 fi
 python -c "import unpwc_svdlo; print(unpwc_svdlo.build_info())"

@@ -65,9 +65,13 @@ EOF
   tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
 }
 
-if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
+# A build made in this call comes back as $OUT/_C.so (keep it as .carry/_C.so and carry it
+# into the next session's first call: that skips the 61-93 s build).
+if [ "${BUILT_NOW:-0}" = 1 ]; then
   so=$(python -c "import unpwc_svdlo._C as c; print(c.__file__)")
   [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT/_C.so"
+fi
+if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
   timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > runs/tests_cuda.log 2>&1 &
   tests=$!
 fi
