@@ -62,6 +62,10 @@ for run in sorted(Path("runs").iterdir()):
         for p in epochs[-keep:] if keep > 0 else []:
             export(p, Path(sys.argv[1]) / f"{name}_e{p.stem[len('epoch_'):]}.pt")
 EOF
+  pack_logs
+}
+# The weights do not change after training: later steps only pack the logs again.
+pack_logs() {
   tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
 }
 
@@ -109,9 +113,9 @@ export_weights; stamp exported
 if [ "$PHASE" = 3 ]; then
   python scripts/eval_sim.py "$DATA" --runs $(for s in $RUNS; do echo "runs/${s%%:*}"; done) \
     --seqs "$TEST" --out runs/eval --device "$DEV" 2>&1 | tail -n 30
-  export_weights; stamp evaluated
+  pack_logs; stamp evaluated
   [ "$DEV" = cuda ] && [ "${ODO_BENCH:-1}" = 1 ] && timeout 150 python benchmarks/bench_odometry.py --device cuda --frames 200 --models default,lite \
     --no-kiss --json runs/eval/bench_odometry_cuda.json 2>&1 | tail -n 6
-  export_weights; stamp benchmarked
+  pack_logs; stamp benchmarked
 fi
 ls -la "$OUT"
