@@ -15,7 +15,9 @@
 #   (a resumed run keeps its saved config)
 #   DEADLINE=540: train until this many seconds after the script started (instead of BUDGET
 #   seconds of training), so a slow simulation shortens the training, not the call
-#   SIM_WORKERS=12: simulation processes
+#   SIM_WORKERS=12: simulation processes; SIM=0: none (the streets are there from an earlier
+#   call); phases 1 and 2 simulate TRAIN and VAL only, phase 3 TEST too (SIM=1 in a phase-3
+#   call after phase-2 ones adds just the test streets)
 #   KEEP=3: with keep_epochs=true in SETS, also export the KEEP latest epoch_NNN.pt this call
 #   wrote, as $OUT/<run>_eNNN.pt (14.5 MB each for default; $OUT brings back 8 files at most)
 # Every phase writes the float16 weights of every run (default, lite, lite_*) to $OUT first.
@@ -79,7 +81,9 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
   timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > runs/tests_cuda.log 2>&1 &
   tests=$!
 fi
-[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers "${SIM_WORKERS:-12}" --only "$TRAIN,$VAL,$TEST" \
+# The test streets only for phase 3, which scores them (streets already there are kept).
+SEQS="$TRAIN,$VAL"; [ "$PHASE" = 3 ] && SEQS="$SEQS,$TEST"
+[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
   > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
 stamp simulated
 if [ -n "${DEADLINE:-}" ]; then
