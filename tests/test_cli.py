@@ -279,9 +279,10 @@ def test_train_wires_train_main(root, tiny_config, tmp_path):
     out = tmp_path / "run"
     r = invoke("train", "--config", tiny_config, "--data", root, "--train-seqs", "00",
                "--val-seqs", "00", "--out", out, "--device", "cpu", "--epochs", 1,
-               "--set", "lr=0.0005")
+               "--set", "lr=0.0005", "--preprocess-cache", tmp_path / "cache")
     assert r.exit_code == 0, r.output
     assert "run folder" in r.output and "last validation: t_rel" in r.output
+    assert len(list((tmp_path / "cache").glob("00-*.pt"))) == 2   # training and validation
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["epochs"] == 1 and cfg["lr"] == 0.0005 and cfg["model"]["width"] == 0.125
     assert (out / "last.pt").is_file() and (out / "best.pt").is_file()

@@ -1,5 +1,7 @@
 """Frame pairs: preprocessing once, pair indexing, padded collation, sequence errors."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -363,3 +365,86 @@ def test_sequence_errors_name_the_problem(root, tmp_path):
         PreprocessedSequence(name, seq, PRE)
     with pytest.raises(ValueError, match="no sequences"):
         FramePairs([])
+
+
+def _same(a, b):
+    assert torch.equal(a.points, b.points) and torch.equal(a.normals, b.normals)
+    assert len(a.loss_points) == len(b.loss_points)
+    for x, y in zip(a.loss_points + a.loss_normals, b.loss_points + b.loss_normals):
+        assert torch.equal(x, y)
+    assert np.array_equal(a.poses, b.poses)
+
+
+def test_preprocessing_cache_returns_what_preprocessing_computes(root, tmp_path, monkeypatch):
+    import unpwc_svdlo.train.pairs as pairs
+    (name, seq), = open_sequences(root, ["00"], need_poses=True)
+    fresh = PreprocessedSequence(name, seq, PRE, 16)
+    first = pairs.preprocessed_sequence(name, seq, PRE, 16, cache_dir=tmp_path / "c")
+    _same(first, fresh)
+    assert len(list((tmp_path / "c").glob("00-*.pt"))) == 1
+    # The second time nothing is preprocessed: the file is read.
+    monkeypatch.setattr(pairs, "preprocess", lambda *a, **k: pytest.fail("preprocessed"))
+    seen = []
+    again = pairs.preprocessed_sequence(name, seq, PRE, 16, cache_dir=tmp_path / "c",
+                                        progress=seen.append)
+    _same(again, fresh)
+    assert seen == [len(seq)]
+
+
+def test_preprocessing_cache_keys_on_settings_and_files(root, tmp_path):
+    from unpwc_svdlo.train.pairs import preprocessed_sequence
+    (name, seq), = open_sequences(root, ["01"])
+    c = tmp_path / "c"
+    preprocessed_sequence(name, seq, PRE, 16, cache_dir=c)
+    preprocessed_sequence(name, seq, PRE, 16, cache_dir=c)
+    assert len(list(c.glob("*.pt"))) == 1
+    other = PreprocessConfig(num_points=128)
+    s = preprocessed_sequence(name, seq, other, 16, cache_dir=c)
+    assert s.points.shape[1] == 128 and len(list(c.glob("*.pt"))) == 2
+    preprocessed_sequence(name, seq, PRE, 8, cache_dir=c)
+    v = preprocessed_sequence(name, seq, PRE, 16, with_loss=False, cache_dir=c)
+    assert v.loss_points == [] and len(list(c.glob("*.pt"))) == 4
+    # A scan rewritten (new modification time) is preprocessed again.
+    f = seq.files[2]
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    (name, seq), = open_sequences(root, ["01"])
+    preprocessed_sequence(name, seq, PRE, 16, cache_dir=c)
+    assert len(list(c.glob("*.pt"))) == 5
+    assert not list(c.glob("*.tmp"))
+
+
+def test_an_unreadable_cache_file_is_computed_again_and_replaced(root, tmp_path):
+    from unpwc_svdlo.train.pairs import preprocessed_sequence
+    (name, seq), = open_sequences(root, ["01"])
+    c = tmp_path / "c"
+    good = preprocessed_sequence(name, seq, PRE, 16, cache_dir=c)
+    f, = c.glob("*.pt")
+    f.write_bytes(b"not a torch file")
+    with pytest.warns(UserWarning, match="could not be used"):
+        again = preprocessed_sequence(name, seq, PRE, 16, cache_dir=c)
+    _same(again, good)
+    _same(preprocessed_sequence(name, seq, PRE, 16, cache_dir=c), good)   # rewritten
+
+
+def test_sequences_without_scan_files_are_not_cached(tmp_path):
+    from unpwc_svdlo.train.pairs import preprocessed_sequence
+
+    class Frames:    # a Sequence given as arrays, with no files to key on
+        poses = None
+
+        def __init__(self, scans):
+            self.scans = scans
+
+        def __len__(self):
+            return len(self.scans)
+
+        def __getitem__(self, i):
+            return self.scans[i]
+
+    rng = np.random.default_rng(0)
+    scans = [np.c_[rng.uniform(-20, 20, (4000, 2)), rng.uniform(-2, 2, (4000, 1)),
+                   np.zeros((4000, 1))].astype(np.float32) for _ in range(2)]
+    s = preprocessed_sequence("arrays", Frames(scans), PRE, 16, with_loss=False,
+                              cache_dir=tmp_path / "c")
+    assert len(s) == 2 and not (tmp_path / "c").exists()

@@ -410,3 +410,18 @@ def test_resuming_with_other_optimiser_settings_applies_them(root, tmp_path):
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert len([r for r in records if r["event"] == "schedule_changed"]) == 1
     assert lrs(out)[1] == [pytest.approx(2e-3 * 0.5 ** 3)]
+
+
+def test_a_preprocessing_cache_changes_nothing_and_serves_the_resumed_chunk(
+        root, straight, tmp_path, monkeypatch):
+    """--preprocess-cache: the first chunk writes the frames of 00 and 07, the resumed one
+    reads them (nothing is preprocessed again) and ends on the weights of one straight run."""
+    import unpwc_svdlo.train.pairs as pairs
+    cache = tmp_path / "cache"
+    out = run(root, tmp_path / "run", epochs=1, preprocess_cache=cache)
+    assert sorted(p.name.split("-")[0] for p in cache.glob("*.pt")) == ["00", "07"]
+    monkeypatch.setattr(pairs, "preprocess", lambda *a, **k: pytest.fail("preprocessed"))
+    argv = ["--data", str(root), "--train-seqs", "00", "--val-seqs", "07", "--out", str(out),
+            "--device", "cpu", "--epochs", "2", "--resume", "--preprocess-cache", str(cache)]
+    assert module_main(argv) == 0
+    assert same_state(params(out / "last.pt"), params(straight / "last.pt"))

@@ -198,7 +198,10 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
           set_: list[str] = typer.Option([], "--set", help="KEY=VALUE config override, e.g. "
                                          "--set model.width=0.5 (JSON values)."),
           init: Optional[Path] = typer.Option(None, help="Start a new run from these weights "
-                                              "(checkpoint or weights/*.pt), fresh optimiser.")):
+                                              "(checkpoint or weights/*.pt), fresh optimiser."),
+          preprocess_cache: Optional[Path] = typer.Option(
+              None, help="Keep the preprocessed frames in this folder; a later run or chunk "
+              "on the same data and settings reads them instead of preprocessing again.")):
     """Train UnPWC-SVDLO without ground truth (multi-GPU: torchrun -m unpwc_svdlo.train)."""
     overrides = dict(_override(s) for s in set_)
     with reported("train"):
@@ -211,7 +214,8 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
         from unpwc_svdlo.train import train_main
         folder = train_main(config, data, train_seqs, val_seqs, out, resume=resume,
                             device=device, epochs=epochs, time_budget=time_budget,
-                            overrides=overrides, init=init)
+                            overrides=overrides, init=init,
+                            preprocess_cache=preprocess_cache)
     val = _last_val(Path(folder) / "log.jsonl")
     typer.echo(f"run folder {folder} (config.json, log.jsonl, last.pt, best.pt)" +
                (f"; last validation: t_rel {val['t_rel']:.3f} %" if val else ""))

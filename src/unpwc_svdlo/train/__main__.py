@@ -40,6 +40,9 @@ def parser() -> argparse.ArgumentParser:
                    help="start a new run from these weights (a checkpoint or the shipped "
                    "weights/*.pt, same model config but for the neighbourhood sizes, "
                    "which it warns about), fresh optimiser; not with --resume")
+    p.add_argument("--preprocess-cache", default=None, metavar="DIR",
+                   help="keep the preprocessed frames in DIR; a later run or chunk on the "
+                   "same data and settings reads them instead of preprocessing again")
     p.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
                    metavar="KEY=VALUE", help="config override, e.g. --set batch_size=4 "
                    "--set model.width=0.5 (values parsed as JSON)")
@@ -54,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         run = train_main(args.config, args.data, args.train_seqs, args.val_seqs, args.out,
                          resume=args.resume, device=args.device, epochs=args.epochs,
                          time_budget=args.time_budget, overrides=dict(args.overrides),
-                         init=args.init)
+                         init=args.init, preprocess_cache=args.preprocess_cache)
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -14,7 +14,8 @@ import torch
 from unpwc_svdlo.train.checkpoint import load_checkpoint, model_config_diff
 from unpwc_svdlo.train.config import TrainConfig, apply_overrides
 from unpwc_svdlo.train.distributed import setup_distributed, teardown_distributed
-from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, open_sequences
+from unpwc_svdlo.train.pairs import (FramePairs, PreprocessedSequence, open_sequences,
+                                     preprocessed_sequence)
 from unpwc_svdlo.train.trainer import Trainer, default_model_factory
 
 __all__ = ["build_trainer", "resolve_config", "train_main"]
@@ -65,7 +66,8 @@ def resolve_config(config: str | Path | None, out: Path, resume: bool, epochs: i
 
 
 def _preprocess_all(opened: list, cfg: TrainConfig, with_loss: bool, device: torch.device,
-                    cache: torch.device, console, what: str) -> list[PreprocessedSequence]:
+                    cache: torch.device, console, what: str,
+                    cache_dir: Path | None = None) -> list[PreprocessedSequence]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     total = sum(len(s) for _, s in opened)
@@ -74,10 +76,10 @@ def _preprocess_all(opened: list, cfg: TrainConfig, with_loss: bool, device: tor
                   console=console, disable=console is None) as progress:
         task = progress.add_task(what, total=total)
         for name, seq in opened:
-            out.append(PreprocessedSequence(
+            out.append(preprocessed_sequence(
                 name, seq, cfg.preprocess, cfg.loss_normal_k, with_loss=with_loss,
                 device=device, cache_device=cache,
-                progress=lambda n: progress.advance(task, n)))
+                progress=lambda n: progress.advance(task, n), cache_dir=cache_dir))
     return out
 
 
@@ -86,14 +88,16 @@ def build_trainer(config: str | Path | None, data: str | Path, train_seqs, val_s
                   epochs: int | None = None, time_budget: float | None = None,
                   overrides: dict | None = None, model_factory: Callable = default_model_factory,
                   clock: Callable[[], float] = time.monotonic,
-                  init: str | Path | None = None) -> Trainer:
+                  init: str | Path | None = None,
+                  preprocess_cache: str | Path | None = None) -> Trainer:
     """Everything :func:`train_main` does before the loop: process group, config, sequences
     opened and preprocessed, run folder with ``config.json``; returns the :class:`Trainer`."""
     start = clock()
     info, dev = setup_distributed(device)
     try:
         return _build(config, data, train_seqs, val_seqs, Path(out), resume, epochs,
-                      time_budget, overrides, model_factory, clock, start, info, dev, init)
+                      time_budget, overrides, model_factory, clock, start, info, dev, init,
+                      preprocess_cache)
     except BaseException:
         teardown_distributed(info)
         raise
@@ -131,7 +135,8 @@ def _init_factory(init: Path, model_cfg, model_factory: Callable) -> tuple[Calla
 
 
 def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget, overrides,
-           model_factory, clock, start, info, dev, init=None) -> Trainer:
+           model_factory, clock, start, info, dev, init=None, preprocess_cache=None
+           ) -> Trainer:
     train_names, val_names = _names(train_seqs), _names(val_seqs)
     if not train_names:
         raise ValueError("no training sequences given")
@@ -156,9 +161,10 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
         cfg.save(out / "config.json")
         if init_record is not None:    # provenance: this run did not start from scratch
             (out / "init.json").write_text(json.dumps(init_record, indent=1) + "\n")
-    train = _preprocess_all(opened_train, cfg, True, pre_dev, cache, console, "training")
-    val = _preprocess_all(opened_val, cfg, False, pre_dev, cache, console, "validation") \
-        if info.main else []
+    cdir = None if preprocess_cache is None else Path(preprocess_cache)
+    train = _preprocess_all(opened_train, cfg, True, pre_dev, cache, console, "training", cdir)
+    val = _preprocess_all(opened_val, cfg, False, pre_dev, cache, console, "validation",
+                          cdir) if info.main else []
     pairs = FramePairs(train, cfg.frame_gaps, cfg.reverse_prob, cfg.yaw_max_deg, cfg.seed,
                        cfg.scale_max, cfg.turn_max_deg, cfg.tilt_max_deg)
     return Trainer(cfg, pairs, val, out, dev, info, checkpoint=ck, time_budget=time_budget,
@@ -168,7 +174,8 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
 def train_main(config: str | Path | None, data: str | Path, train_seqs: list[str],
                val_seqs: list[str], out: str | Path, resume: bool = False, device: str = "auto",
                epochs: int | None = None, time_budget: float | None = None,
-               overrides: dict | None = None, init: str | Path | None = None) -> Path:
+               overrides: dict | None = None, init: str | Path | None = None,
+               preprocess_cache: str | Path | None = None) -> Path:
     """Train (or resume) a run in the folder ``out``; returns it.
 
     Args:
@@ -187,10 +194,15 @@ def train_main(config: str | Path | None, data: str | Path, train_seqs: list[str
         init: weights to start a new run from (a checkpoint or the shipped
             ``weights/*.pt``; same model config), with a fresh optimiser and schedule; the
             run folder records it in ``init.json``. Not with ``resume``.
+        preprocess_cache: a folder for the preprocessed frames
+            (:func:`unpwc_svdlo.train.pairs.preprocessed_sequence`): a later run or chunk on
+            the same data reads them instead of preprocessing again. Not part of the config
+            (the results are the same either way).
     """
     trainer = build_trainer(config, data, train_seqs, val_seqs, out, resume=resume,
                             device=device, epochs=epochs, time_budget=time_budget,
-                            overrides=overrides, init=init)
+                            overrides=overrides, init=init,
+                            preprocess_cache=preprocess_cache)
     try:
         trainer.fit()
     finally:

@@ -11,7 +11,13 @@ clouds with masks.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
+import os
+import re
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -24,7 +30,8 @@ from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.train.loss import loss_normals, pad_clouds
 
-__all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences"]
+__all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences",
+           "preprocessed_sequence"]
 
 
 def open_sequences(root: str | Path, names: list[str], what: str = "training",
@@ -89,6 +96,100 @@ class PreprocessedSequence:
 
     def __len__(self) -> int:
         return self.points.shape[0]
+
+    def state(self) -> dict:
+        """The preprocessed tensors (on the CPU), for :func:`preprocessed_sequence`'s cache."""
+        cpu = [t.cpu() for t in self.loss_points], [t.cpu() for t in self.loss_normals]
+        return {"points": self.points.cpu(), "normals": self.normals.cpu(),
+                "loss_points": cpu[0], "loss_normals": cpu[1]}
+
+    @classmethod
+    def from_state(cls, name: str, state: dict, poses, cache_device="cpu"
+                   ) -> "PreprocessedSequence":
+        """The inverse of :meth:`state`; ``poses`` come from the sequence, not the state."""
+        self = cls.__new__(cls)
+        self.name = name
+        self.poses = None if poses is None else np.asarray(poses, dtype=np.float64)
+        self.points = state["points"].to(cache_device)
+        self.normals = state["normals"].to(cache_device)
+        self.loss_points = [t.to(cache_device) for t in state["loss_points"]]
+        self.loss_normals = [t.to(cache_device) for t in state["loss_normals"]]
+        return self
+
+
+# What a cached preprocessing depends on besides its inputs: the code that computes it.
+_CACHE_FORMAT = 1
+_CODE = ("data/preprocess.py", "data/scans.py", "ops/__init__.py", "train/loss.py",
+         "train/pairs.py")
+
+
+def _code_key() -> list:
+    root = Path(__file__).resolve().parents[1]
+    key = []
+    for rel in _CODE:
+        f = root / rel
+        key.append([rel, hashlib.sha256(f.read_bytes()).hexdigest() if f.is_file() else None])
+    from unpwc_svdlo import _C   # the kernels (voxel_mean, fps, knn, normals)
+    st = os.stat(_C.__file__)
+    return key + [["_C", st.st_size, st.st_mtime_ns]]
+
+
+def _cache_file(cache_dir: Path, name: str, seq, cfg: PreprocessConfig, loss_normal_k: int,
+                with_loss: bool, device) -> Path | None:
+    files = getattr(seq, "files", None)
+    if not files or len(files) != len(seq):
+        return None    # a sequence that is not a list of scan files: nothing to key on
+    src = []
+    for f in files:
+        st = os.stat(f)
+        src.append([str(Path(f).resolve()), st.st_size, st.st_mtime_ns])
+    key = json.dumps({"format": _CACHE_FORMAT, "code": _code_key(), "files": src,
+                      "preprocess": dataclasses.asdict(cfg), "loss_normal_k": loss_normal_k,
+                      "with_loss": with_loss, "device": torch.device(device).type},
+                     sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:24]
+    return Path(cache_dir) / f"{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}-{digest}.pt"
+
+
+def preprocessed_sequence(name: str, seq, cfg: PreprocessConfig, loss_normal_k: int = 16,
+                          with_loss: bool = True, device: str | torch.device = "cpu",
+                          cache_device: str | torch.device = "cpu",
+                          progress: Callable[[int], None] | None = None,
+                          cache_dir: str | Path | None = None) -> PreprocessedSequence:
+    """:class:`PreprocessedSequence` (same arguments), read from ``cache_dir`` when an
+    earlier run on this machine wrote it there, else computed and written there.
+
+    The file's name holds a hash of everything the result depends on: the scan files
+    (path, size, modification time), the preprocessing config, ``loss_normal_k``,
+    ``with_loss``, the device type it runs on, and the code (the preprocessing and loss
+    sources, the compiled kernels), so a changed input makes a new file rather than
+    reusing a stale one. Files are written atomically; one that cannot be read is computed
+    again (with a warning) and replaced. ``cache_dir=None``: no cache.
+    """
+    path = None if cache_dir is None else _cache_file(
+        Path(cache_dir), name, seq, cfg, loss_normal_k, with_loss, device)
+    if path is not None and path.is_file():
+        try:
+            out = PreprocessedSequence.from_state(
+                name, torch.load(path, map_location="cpu", weights_only=True), seq.poses,
+                cache_device)
+            if len(out) != len(seq):
+                raise ValueError(f"{len(out)} frames, the sequence has {len(seq)}")
+        except Exception as err:    # unreadable or wrong: compute it again
+            warnings.warn(f"preprocessing cache {path} could not be used ({err}); "
+                          f"preprocessing {name!r} again", stacklevel=2)
+        else:
+            if progress is not None:
+                progress(len(out))
+            return out
+    out = PreprocessedSequence(name, seq, cfg, loss_normal_k, with_loss=with_loss,
+                               device=device, cache_device=cache_device, progress=progress)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        torch.save(out.state(), tmp)
+        os.replace(tmp, path)
+    return out
 
 
 def check_frame_gaps(gaps, what: str) -> tuple[int, ...]:
