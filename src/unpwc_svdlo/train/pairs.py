@@ -12,6 +12,7 @@ clouds with masks.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -117,21 +118,22 @@ class PreprocessedSequence:
         return self
 
 
-# What a cached preprocessing depends on besides its inputs: the code that computes it.
+# What a cached preprocessing depends on besides its inputs: the code that computes it
+# (the readers and preprocessing in data/, the op wrappers in ops/, this file and the loss
+# normals, and the compiled kernels).
 _CACHE_FORMAT = 1
-_CODE = ("data/preprocess.py", "data/scans.py", "ops/__init__.py", "train/loss.py",
-         "train/pairs.py")
 
 
-def _code_key() -> list:
+@functools.lru_cache(maxsize=1)
+def _code_key() -> tuple:
     root = Path(__file__).resolve().parents[1]
-    key = []
-    for rel in _CODE:
-        f = root / rel
-        key.append([rel, hashlib.sha256(f.read_bytes()).hexdigest() if f.is_file() else None])
-    from unpwc_svdlo import _C   # the kernels (voxel_mean, fps, knn, normals)
+    files = sorted([*root.glob("data/*.py"), *root.glob("ops/*.py"),
+                    root / "train" / "loss.py", root / "train" / "pairs.py"])
+    key = [[f.relative_to(root).as_posix(), hashlib.sha256(f.read_bytes()).hexdigest()]
+           for f in files]
+    from unpwc_svdlo import _C
     st = os.stat(_C.__file__)
-    return key + [["_C", st.st_size, st.st_mtime_ns]]
+    return tuple(map(tuple, key)) + (("_C", st.st_size, st.st_mtime_ns),)
 
 
 def _cache_file(cache_dir: Path, name: str, seq, cfg: PreprocessConfig, loss_normal_k: int,
@@ -161,8 +163,8 @@ def preprocessed_sequence(name: str, seq, cfg: PreprocessConfig, loss_normal_k: 
 
     The file's name holds a hash of everything the result depends on: the scan files
     (path, size, modification time), the preprocessing config, ``loss_normal_k``,
-    ``with_loss``, the device type it runs on, and the code (the preprocessing and loss
-    sources, the compiled kernels), so a changed input makes a new file rather than
+    ``with_loss``, the device type it runs on, and the code (the sources of ``data/``,
+    ``ops/``, the loss and this module, and the compiled kernels), so a changed input makes a new file rather than
     reusing a stale one. Files are written atomically; one that cannot be read is computed
     again (with a warning) and replaced. ``cache_dir=None``: no cache.
     """
