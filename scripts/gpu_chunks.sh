@@ -15,8 +15,9 @@
 #   (a resumed run keeps its saved config)
 #   DEADLINE=540: train until this many seconds after the script started (instead of BUDGET
 #   seconds of training), so a slow simulation shortens the training, not the call
-#   Every run keeps its preprocessed frames in runs/.preprocessed (about 75 s of a default
-#   call's start on a fresh machine; a later call reads them back).
+#   Every run keeps its preprocessed frames in runs/.preprocessed, which a later call on the
+#   machine reads back (session 31's calls spent 75-90 s starting, mostly preprocessing, we
+#   expect; decision 81).
 #   SIM_WORKERS=12: simulation processes; SIM=0: none (the streets are there from an earlier
 #   call); phases 1 and 2 simulate TRAIN and VAL only, phase 3 TEST too (SIM=1 in a phase-3
 #   call after phase-2 ones adds just the test streets)

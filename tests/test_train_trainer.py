@@ -425,3 +425,6 @@ def test_a_preprocessing_cache_changes_nothing_and_serves_the_resumed_chunk(
             "--device", "cpu", "--epochs", "2", "--resume", "--preprocess-cache", str(cache)]
     assert module_main(argv) == 0
     assert same_state(params(out / "last.pt"), params(straight / "last.pt"))
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="preprocess_cache .*file.* is a file, not a folder"):
+        run(root, tmp_path / "other", preprocess_cache=tmp_path / "file")

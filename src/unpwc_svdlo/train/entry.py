@@ -143,6 +143,10 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
     if time_budget is not None and not time_budget >= 0:
         raise ValueError(f"time_budget must be >= 0 seconds, got {time_budget}")
     cfg, ck = resolve_config(config, out, resume, epochs, overrides)
+    if preprocess_cache is not None:    # before any preprocessing, so a bad folder costs none
+        if Path(preprocess_cache).exists() and not Path(preprocess_cache).is_dir():
+            raise ValueError(f"preprocess_cache {preprocess_cache} is a file, not a folder")
+        Path(preprocess_cache).mkdir(parents=True, exist_ok=True)
     init_record = None
     if init is not None:
         if resume:
