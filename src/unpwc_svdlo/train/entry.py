@@ -143,10 +143,11 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
     if time_budget is not None and not time_budget >= 0:
         raise ValueError(f"time_budget must be >= 0 seconds, got {time_budget}")
     cfg, ck = resolve_config(config, out, resume, epochs, overrides)
-    if preprocess_cache is not None:    # before any preprocessing, so a bad folder costs none
-        if Path(preprocess_cache).exists() and not Path(preprocess_cache).is_dir():
-            raise ValueError(f"preprocess_cache {preprocess_cache} is a file, not a folder")
-        Path(preprocess_cache).mkdir(parents=True, exist_ok=True)
+    cdir = None if preprocess_cache is None else Path(preprocess_cache)
+    if cdir is not None:    # before any preprocessing, so a bad folder costs none
+        if cdir.exists() and not cdir.is_dir():
+            raise ValueError(f"preprocess_cache {cdir} is a file, not a folder")
+        cdir.mkdir(parents=True, exist_ok=True)
     init_record = None
     if init is not None:
         if resume:
@@ -165,7 +166,6 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
         cfg.save(out / "config.json")
         if init_record is not None:    # provenance: this run did not start from scratch
             (out / "init.json").write_text(json.dumps(init_record, indent=1) + "\n")
-    cdir = None if preprocess_cache is None else Path(preprocess_cache)
     train = _preprocess_all(opened_train, cfg, True, pre_dev, cache, console, "training", cdir)
     val = _preprocess_all(opened_val, cfg, False, pre_dev, cache, console, "validation",
                           cdir) if info.main else []

@@ -29,6 +29,7 @@ from torch.utils.data import Dataset
 from unpwc_svdlo.data import open_sequence, prepare_for_loss, preprocess
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.geometry import euler_to_matrix
+from unpwc_svdlo.train.checkpoint import atomic_save
 from unpwc_svdlo.train.loss import loss_normals, pad_clouds
 
 __all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences",
@@ -100,9 +101,9 @@ class PreprocessedSequence:
 
     def state(self) -> dict:
         """The preprocessed tensors (on the CPU), for :func:`preprocessed_sequence`'s cache."""
-        cpu = [t.cpu() for t in self.loss_points], [t.cpu() for t in self.loss_normals]
         return {"points": self.points.cpu(), "normals": self.normals.cpu(),
-                "loss_points": cpu[0], "loss_normals": cpu[1]}
+                "loss_points": [t.cpu() for t in self.loss_points],
+                "loss_normals": [t.cpu() for t in self.loss_normals]}
 
     @classmethod
     def from_state(cls, name: str, state: dict, poses, cache_device="cpu"
@@ -188,9 +189,7 @@ def preprocessed_sequence(name: str, seq, cfg: PreprocessConfig, loss_normal_k: 
                                device=device, cache_device=cache_device, progress=progress)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        torch.save(out.state(), tmp)
-        os.replace(tmp, path)
+        atomic_save(out.state(), path)
     return out
 
 
