@@ -119,6 +119,7 @@ def test_demo_writes_poses_plot_metrics_and_config(weights, tmp_path, monkeypatc
     assert cfg["model"]["num_points"] == TINY["num_points"] and cfg["device"] == "cpu"
     assert cfg["simulator"]["seed"] == 1 and cfg["weights"] == "shipped default"
     assert (out / "demo.png").read_bytes()[:4] == b"\x89PNG"
+    assert "--lite" in r.output          # the default network on a CPU: the faster one named
 
 
 def test_demo_without_shipped_weights_says_so_in_one_line(tmp_path, monkeypatch):

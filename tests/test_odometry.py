@@ -671,7 +671,7 @@ def test_weights_errors(tmp_path):
 
 def test_from_pretrained(tmp_path, monkeypatch, street):
     monkeypatch.setattr(odometry_module, "WEIGHTS_DIR", tmp_path)
-    with pytest.raises(FileNotFoundError, match="no shipped weights 'lite'.*shipped: none"):
+    with pytest.raises(FileNotFoundError, match="no shipped weights 'default'.*shipped: none"):
         Odometry.from_pretrained(device="cpu")          # neither default nor lite shipped
     save_checkpoint(tmp_path / "lite.pt", tiny_model(seed=6), TINY)
     assert Odometry.from_pretrained(device="cpu", preprocess=PRE).config == TINY  # lite
@@ -686,14 +686,16 @@ def test_from_pretrained(tmp_path, monkeypatch, street):
                                                                         progress=False).poses)
     with pytest.raises(FileNotFoundError, match="shipped: \\['default'\\]"):
         Odometry.from_pretrained(name="lite", device="cpu")
-    # Both shipped: PREFERRED decides (lite first now), whatever the device.
+    # Both shipped: PREFERRED decides (default first now), whatever the device.
     save_checkpoint(tmp_path / "lite.pt", tiny_model(seed=6), TINY)
-    assert odometry_module.PREFERRED[0] == odometry_module.pretrained_name() == "lite"
-    lite = Odometry.from_pretrained(device="cpu", preprocess=PRE)
-    assert not np.allclose(lite.run(street[0][:2], progress=False).poses,
-                           odo.run(street[0][:2], progress=False).poses)
-    monkeypatch.setattr(odometry_module, "PREFERRED", ("default", "lite"))
-    assert odometry_module.pretrained_name() == "default"
+    assert odometry_module.PREFERRED[0] == odometry_module.pretrained_name() == "default"
+    picked = Odometry.from_pretrained(device="cpu", preprocess=PRE)
+    lite = Odometry.from_pretrained(name="lite", device="cpu", preprocess=PRE)
+    poses = make_odo(model=model).run(street[0][:2], progress=False).poses
+    np.testing.assert_allclose(picked.run(street[0][:2], progress=False).poses, poses)
+    assert not np.allclose(lite.run(street[0][:2], progress=False).poses, poses)
+    monkeypatch.setattr(odometry_module, "PREFERRED", ("lite", "default"))
+    assert odometry_module.pretrained_name() == "lite"
     with pytest.raises(TypeError, match="from_pretrained"):
         Odometry.from_pretrained(weights="x.pt")
 

@@ -109,7 +109,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
                f"demo_metrics.json, demo_config.json; ground truth: demo_gt.txt")
     if odo.device.type == "cpu" and used == "shipped default":
         typer.echo("note: on a CPU, --lite (where shipped) runs the smaller network about "
-                   "10x faster")
+                   "7x faster (docs/benchmarks.md)")
 
 
 def _frame_stats(traj, wall: float) -> dict:

@@ -91,10 +91,10 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
 
 
 # The order in which from_pretrained() without a name tries the shipped weights: the better
-# by validation t_rel first, ties to the smaller. On the validation sequence lite gets
-# 1.86 % and default 4.06 %; lite is also the more accurate on the test sequences and the
-# faster everywhere (docs/results.md), so lite leads until a default model beats it.
-PREFERRED = ("lite", "default")
+# by validation t_rel first, ties to the smaller (decision 29). Since session 32 the default
+# model leads: 0.198 % on the seven validation streets against lite's 0.280 (docs/results.md);
+# lite stays the faster on every device (--lite, name="lite").
+PREFERRED = ("default", "lite")
 
 
 def pretrained_name() -> str:
@@ -197,7 +197,7 @@ class Odometry:
                         ) -> "Odometry":
         """The shipped weights ``weights/<name>.pt`` on ``device``, with the constructor's
         keyword options. ``name``: "default" (PointPWC sizes) or "lite" (the CPU
-        configuration); None takes the first shipped of :data:`PREFERRED` (now lite, the
+        configuration); None takes the first shipped of :data:`PREFERRED` (now default, the
         more accurate of the two shipped models; docs/decisions.md)."""
         if "weights" in kwargs:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
