@@ -85,7 +85,7 @@ def torch_ops():
 
 
 def frames(n: int, c0: int, device):
-    scans, _, _ = simulate_sequence(SimConfig(frames=n, seed=3))
+    scans, _, _ = simulate_sequence(SimConfig(frames=n, seed=3, scene="legacy-street"))
     pc = PreprocessConfig(num_points=c0)
     net = [preprocess(torch.from_numpy(s).to(device), pc) for s in scans]
     loss = [prepare_for_loss(torch.from_numpy(s).to(device), pc) for s in scans]

@@ -165,7 +165,7 @@ def throughput(args, device: str) -> list[dict]:
         root = args.sim_dir or tmp
         kept = args.sim_dir is not None and (Path(root) / f"{args.frames}.done").is_file()
         if not kept:
-            simulate(root, seq="00", frames=args.frames, seed=5)
+            simulate(root, seq="00", frames=args.frames, seed=5, scene="legacy-street")
             if args.sim_dir is not None:
                 (Path(root) / f"{args.frames}.done").write_text("simulate seq 00, seed 5\n")
         seq = open_sequence(root, "00")
@@ -239,7 +239,7 @@ def throughput(args, device: str) -> list[dict]:
 def stream_frames(n: int, seed: int = 0):
     """``n`` scans: 8 simulated ones replayed back and forth (0..7..0), each moved by a
     small random rigid motion (up to ~0.3 deg of yaw, a few cm) and copied."""
-    scans, _, _ = simulate_sequence(SimConfig(frames=8, seed=seed))
+    scans, _, _ = simulate_sequence(SimConfig(frames=8, seed=seed, scene="legacy-street"))
     order = list(range(8)) + list(range(6, 0, -1))
     rng = np.random.default_rng(seed)
     for i in range(n):

@@ -119,7 +119,7 @@ def main(argv=None):
     name = torch.cuda.get_device_name() if dev.type == "cuda" else cpu_model()
     print(f"{name}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     sets = {"street": [street_scan(seed=i) for i in range(a.scans)],
-            "simulator": simulate_sequence(SimConfig(frames=a.scans, seed=7))[0]}
+            "simulator": simulate_sequence(SimConfig(frames=a.scans, seed=7, scene="legacy-street"))[0]}
     results = {}
     for label, raw in sets.items():
         results[label] = rows = stages(raw, cfg, dev, a.repeats, sync)

@@ -5,5 +5,5 @@
 t=$1; s=$(date +%s.%N)
 for seed in 1019 1020; do OMP_NUM_THREADS=$t ${PYTHON:-python} -c "
 from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
-simulate_sequence(SimConfig(frames=40, seed=$seed, scene='street'))" & done; wait
+simulate_sequence(SimConfig(frames=40, seed=$seed, scene='legacy-street'))" & done; wait
 echo "2 processes x $t threads: $(python3 -c "print(round($(date +%s.%N) - $s, 2))") s"

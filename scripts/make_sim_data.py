@@ -30,11 +30,11 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-SPLIT = {**{f"{i:02d}": (300, "street") for i in range(7)},
-         **{f"{i:02d}": (400, "street") for i in range(7, 11)},
-         "11": (150, "street"), "12": (200, "tunnel"),
-         "13": (150, "street"), "14": (150, "street"),
-         **{f"{i:02d}": (300, "street") for i in range(15, 91)}}
+SPLIT = {**{f"{i:02d}": (300, "legacy-street") for i in range(7)},
+         **{f"{i:02d}": (400, "legacy-street") for i in range(7, 11)},
+         "11": (150, "legacy-street"), "12": (200, "legacy-tunnel"),
+         "13": (150, "legacy-street"), "14": (150, "legacy-street"),
+         **{f"{i:02d}": (300, "legacy-street") for i in range(15, 91)}}
 TRAIN, TEST = [f"{i:02d}" for i in range(7)], ["07", "08", "09", "10"]
 TRAIN_MORE = [f"{i:02d}" for i in range(19, 91)]   # sessions 16 (19-30), 17 (31-42), 18 (43-54), 20 (55-66), 21 (67-78), 23 (79-90)
 VAL = ["11", "13", "14", "15", "16", "17", "18"]

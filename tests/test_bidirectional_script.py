@@ -53,7 +53,7 @@ def test_midpoint_halves_the_geodesic(probe, ra, rb, ta, tb):
 
 
 def test_two_way_motion_and_report_on_a_tiny_run(probe, tmp_path):
-    simulate(tmp_path / "sim", seq="00", frames=4, seed=3)
+    simulate(tmp_path / "sim", seq="00", frames=4, seed=3, scene="legacy-street")
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
                      epochs=1, overrides=TINY)
     weights = run / "last.pt"

@@ -24,7 +24,7 @@ TRAIN_TINY = {"model": TINY.to_dict(), "batch_size": 2, "log_interval": 1,
 
 @pytest.fixture(scope="module")
 def street():
-    scans, poses, _ = simulate_sequence(SimConfig(frames=6, seed=0, scene="street"))
+    scans, poses, _ = simulate_sequence(SimConfig(frames=6, seed=0, scene="legacy-street"))
     return scans, poses
 
 
@@ -146,7 +146,7 @@ def test_hybrid_refine_on_cuda_matches_cpu(street):
 def test_full_size_network_cuda_forward_matches_cpu():
     """The default configuration (8192 points) agrees across devices on a simulated pair."""
     from unpwc_svdlo.data.preprocess import preprocess
-    scans, _, _ = simulate_sequence(SimConfig(frames=2, seed=1))
+    scans, _, _ = simulate_sequence(SimConfig(frames=2, seed=1, scene="legacy-street"))
     cfg = ModelConfig()
     pre = PreprocessConfig()
     (p0, n0), (p1, n1) = (preprocess(s, pre) for s in scans)
@@ -163,8 +163,8 @@ def test_full_size_network_cuda_forward_matches_cpu():
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=5, seed=3)
-    simulate(out, seq="07", frames=4, seed=4)
+    simulate(out, seq="00", frames=5, seed=3, scene="legacy-street")
+    simulate(out, seq="07", frames=4, seed=4, scene="legacy-street")
     return out
 
 

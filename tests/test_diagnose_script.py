@@ -46,7 +46,7 @@ def test_axis_rotation_turns_about_that_axis(script, axis, deg):
 
 
 def test_report_levels_scale_and_loss_minimum(diagnose, tmp_path, capsys):
-    simulate(tmp_path / "sim", seq="00", frames=5, seed=3)
+    simulate(tmp_path / "sim", seq="00", frames=5, seed=3, scene="legacy-street")
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
                      epochs=1, overrides=TINY)
     out = tmp_path / "report.json"

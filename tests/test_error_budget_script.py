@@ -115,7 +115,7 @@ def test_axis_errors_find_a_pitch_bias_and_a_forward_offset(budget, seed, bias, 
 
 
 def test_report_on_a_tiny_run(budget, tmp_path, capsys):
-    simulate(tmp_path / "sim", seq="00", frames=6, seed=3)
+    simulate(tmp_path / "sim", seq="00", frames=6, seed=3, scene="legacy-street")
     run = train_main(None, tmp_path / "sim", ["00"], [], tmp_path / "run", device="cpu",
                      epochs=1, overrides=TINY)
     r = budget.main([str(tmp_path / "sim"), "--weights", str(run / "last.pt"), "--seqs", "00",

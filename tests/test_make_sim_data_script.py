@@ -16,9 +16,9 @@ def test_roles_are_disjoint_and_known(sim):
     assert not train & val and not train & test and not val & test
     assert train | val | test <= set(sim.SPLIT)
     assert len(sim.TRAIN_MORE) == len(set(sim.TRAIN_MORE)) == 72
-    assert all(sim.SPLIT[s] == (300, "street") for s in sim.TRAIN_MORE)
-    assert all(sim.SPLIT[s] == (400, "street") for s in sim.TEST)
-    assert sim.SPLIT["12"][1] == "tunnel"   # the degeneracy check, in no role
+    assert all(sim.SPLIT[s] == (300, "legacy-street") for s in sim.TRAIN_MORE)
+    assert all(sim.SPLIT[s] == (400, "legacy-street") for s in sim.TEST)
+    assert sim.SPLIT["12"][1] == "legacy-tunnel"   # the degeneracy check, in no role
 
 
 def test_unknown_sequence_is_a_clear_error(sim, tmp_path):

@@ -30,7 +30,7 @@ class _Seq:
 def setup():
     torch.manual_seed(0)
     model = UnPWCSVDLO(TINY).eval()
-    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=2))
+    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=2, scene="legacy-street"))
     seq = PreprocessedSequence("s", _Seq(scans, poses), PreprocessConfig(num_points=256),
                                with_loss=False)
     return model, seq

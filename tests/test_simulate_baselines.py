@@ -1,4 +1,5 @@
-"""The lidar simulator (the built-in default data) and the ICP baselines on it."""
+"""The legacy street simulator (the shipped weights' training data) and the ICP baselines on
+it; the current simulator's tests are in test_simulate.py."""
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from unpwc_svdlo.geometry import kabsch
 
 
 def test_simulator_is_deterministic_and_lidar_like():
-    cfg = SimConfig(frames=3, seed=4, azimuth_steps=500)
+    cfg = SimConfig(frames=3, seed=4, azimuth_steps=500, scene="legacy-street")
     a_scans, a_poses, a_t = simulate_sequence(cfg)
     b_scans, b_poses, _ = simulate_sequence(cfg)
     for a, b in zip(a_scans, b_scans):
@@ -32,7 +33,7 @@ def test_simulator_is_deterministic_and_lidar_like():
 
 
 def test_simulated_kitti_layout_reads_back(tmp_path):
-    cfg_kw = dict(frames=4, seed=1, azimuth_steps=300)
+    cfg_kw = dict(frames=4, seed=1, azimuth_steps=300, scene="legacy-street")
     folder = simulate(tmp_path, "07", **cfg_kw)
     assert (folder / "velodyne" / "000003.bin").is_file()
     scans, poses, stamps = simulate_sequence(SimConfig(**cfg_kw))
@@ -54,9 +55,10 @@ def _translation_constraint(scan):
 
 
 def test_tunnel_constrains_translation_less_than_a_street():
-    street = simulate_sequence(SimConfig(frames=2, seed=3, azimuth_steps=500))[0][1]
+    street = simulate_sequence(SimConfig(frames=2, seed=3, azimuth_steps=500,
+                                         scene="legacy-street"))[0][1]
     tunnel = simulate_sequence(SimConfig(frames=2, seed=3, azimuth_steps=500,
-                                         scene="tunnel"))[0][1]
+                                         scene="legacy-tunnel"))[0][1]
     # Measured (seed 3): street 9.4e-4, tunnel 1.2e-4: the tunnel's walls, ceiling and floor
     # leave the motion along its axis almost unobserved.
     assert _translation_constraint(tunnel) < 0.3 * _translation_constraint(street)
@@ -77,7 +79,8 @@ def test_kabsch_recovers_a_rigid_motion():
 def test_icp_po2pl_tracks_a_simulated_street(method):
     # About 120 m at 5-15 m/s; the stated bound: t_rel under 1 % (0.18 % measured on a
     # 150-frame street at full resolution, docs/results.md).
-    scans, gt, _ = simulate_sequence(SimConfig(frames=120, seed=2, azimuth_steps=1000))
+    scans, gt, _ = simulate_sequence(SimConfig(frames=120, seed=2, azimuth_steps=1000,
+                                                 scene="legacy-street"))
     est, seconds = run_icp_odometry(scans, method)
     m = kitti_metrics(gt, est)
     assert est.shape == gt.shape and len(seconds) == len(scans)
@@ -86,7 +89,8 @@ def test_icp_po2pl_tracks_a_simulated_street(method):
 
 def test_gicp_baseline_through_small_gicp():
     pytest.importorskip("small_gicp", reason="small_gicp is an optional extra")
-    scans, gt, _ = simulate_sequence(SimConfig(frames=40, seed=2, azimuth_steps=1000))
+    scans, gt, _ = simulate_sequence(SimConfig(frames=40, seed=2, azimuth_steps=1000,
+                                                 scene="legacy-street"))
     est, _ = run_icp_odometry(scans, "gicp")
     m = kitti_metrics(gt, est)
     assert m["t_rel"] < 2.0 and m["r_rel"] < 2.0, m

@@ -41,7 +41,7 @@ def worker(root, out):
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=5, seed=3)
+    simulate(out, seq="00", frames=5, seed=3, scene="legacy-street")
     return out
 
 

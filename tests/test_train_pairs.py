@@ -18,8 +18,8 @@ PRE = PreprocessConfig(num_points=256)
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=5, seed=1)
-    simulate(out, seq="01", frames=4, seed=2)
+    simulate(out, seq="00", frames=5, seed=1, scene="legacy-street")
+    simulate(out, seq="01", frames=4, seed=2, scene="legacy-street")
     return out
 
 

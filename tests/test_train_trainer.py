@@ -27,8 +27,8 @@ TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=5, seed=3)      # 4 pairs: 2 steps an epoch
-    simulate(out, seq="07", frames=4, seed=4)
+    simulate(out, seq="00", frames=5, seed=3, scene="legacy-street")      # 4 pairs: 2 steps an epoch
+    simulate(out, seq="07", frames=4, seed=4, scene="legacy-street")
     return out
 
 

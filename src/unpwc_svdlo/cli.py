@@ -55,19 +55,53 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 
 
 @app.command()
-def simulate(out: Path = typer.Option(..., help="Root of the KITTI layout to write."),
+def simulate(out: Optional[Path] = typer.Option(None, help="Root of the KITTI layout to "
+                                                "write."),
              seq: str = typer.Option("00", help="Sequence name."),
              frames: int = typer.Option(200, min=2, help="Number of frames."),
              seed: int = typer.Option(0, help="Random seed (the output is deterministic)."),
-             scene: str = typer.Option("street", help="street or tunnel.")):
+             scene: str = typer.Option("urban", help="Scene family (--list shows them)."),
+             sensor: str = typer.Option("hdl64", help="Sensor model (--list shows them)."),
+             azimuth_steps: Optional[int] = typer.Option(
+                 None, help="Columns a sweep (default: the sensor's)."),
+             traffic: Optional[float] = typer.Option(
+                 None, help="Traffic and pedestrian density, 0-5 (default: drawn, 0.3-1.5)."),
+             weather: Optional[float] = typer.Option(
+                 None, help="Share of returns lost to rain or fog, 0-0.9 (default: drawn)."),
+             mount_height: Optional[float] = typer.Option(
+                 None, help="Sensor height above the ground in m (default: drawn, 1.4-2.2)."),
+             mount_pitch: Optional[float] = typer.Option(
+                 None, help="Sensor pitch on the vehicle in degrees (default: drawn)."),
+             motion_compensated: bool = typer.Option(
+                 False, help="Write scans in the frame's sensor pose, as KITTI odometry does "
+                 "(default: raw, each point in the pose of its own firing time)."),
+             list_: bool = typer.Option(False, "--list", help="List scenes and sensors.")):
     """Simulate a lidar sequence and write it in the KITTI odometry layout."""
-    from unpwc_svdlo.data.simulate import SCENES
-    from unpwc_svdlo.data.simulate import simulate as run
+    from unpwc_svdlo.data.simulate import SimConfig, choices, simulate_sequence, \
+        write_kitti_layout
 
-    if scene not in SCENES:
-        raise typer.BadParameter(f"scene must be one of {', '.join(SCENES)}", param_hint="--scene")
-    folder = run(out, seq=seq, frames=frames, seed=seed, scene=scene)
-    typer.echo(f"wrote {frames} frames to {folder}")
+    if list_:
+        for what, table in choices().items():
+            typer.echo(f"{what}:")
+            for name, line in table.items():
+                typer.echo(f"  {name:15s} {line}")
+        return
+    with reported("simulate"):
+        if out is None:
+            raise CliError("--out is required (the root of the KITTI layout to write)")
+        cfg = SimConfig(frames=frames, seed=seed, scene=scene, sensor=sensor,
+                        azimuth_steps=azimuth_steps, traffic=traffic, weather=weather,
+                        mount_height=mount_height, mount_pitch_deg=mount_pitch,
+                        motion_compensated=motion_compensated)
+        try:
+            cfg.check()
+        except ValueError as err:   # the library's "simulate: ..." without the repeat
+            raise CliError(str(err).removeprefix("simulate: ")) from None
+        result = simulate_sequence(cfg)
+        folder = write_kitti_layout(out, seq, *result)
+        (folder / "simulation.json").write_text(json.dumps(
+            {"config": vars(cfg), "drawn": result.info}, indent=1))
+    typer.echo(f"wrote {frames} frames ({result.info['metres']:.0f} m) to {folder}")
 
 
 def write_results(out: Path, name: str, poses_lidar, seconds, seq, config=None) -> dict | None:
@@ -95,7 +129,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
 
     with reported("demo"):
         odo, used = make_odometry(weights, lite, None, device, refine, "demo", batch_size)
-        sim = SimConfig(frames=frames, seed=seed)
+        sim = SimConfig(frames=frames, seed=seed, scene="legacy-street")
         scans, gt, stamps = simulate_sequence(sim)
         typer.echo(f"simulated {frames} frames (seed {seed}, {len(scans[0])} points in frame 0)")
         traj, wall = run_odometry(odo, scans, stamps, progress)
