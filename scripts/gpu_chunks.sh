@@ -86,7 +86,7 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
 fi
 # The test streets only for phase 3, which scores them (streets already there are kept).
 SEQS="$TRAIN,$VAL"; [ "$PHASE" = 3 ] && SEQS="$SEQS,$TEST"
-[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
+[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --split legacy --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
   > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
 stamp simulated
 if [ -n "${DEADLINE:-}" ]; then

@@ -21,7 +21,7 @@ so=$(python -c "import unpwc_svdlo._C as c; print(c.__file__)")
 [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT/_C.so"
 stamp built
 
-python scripts/make_sim_data.py "$DATA" --workers 12 --only 00,01,02,03,04,05,06,07,08,09,10,11,13,14 \
+python scripts/make_sim_data.py "$DATA" --split legacy --workers 12 --only 00,01,02,03,04,05,06,07,08,09,10,11,13,14 \
   > runs/sim.log 2>&1 &
 sim=$!
 timeout 200 python -m pytest -q -rf -p no:cacheprovider -m cuda tests > "$OUT/tests_cuda.log" 2>&1

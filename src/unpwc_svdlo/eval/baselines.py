@@ -6,6 +6,7 @@ reference, not one of the paper's rows) through kiss-icp: both optional extras."
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -111,15 +112,26 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
     return np.stack(poses), np.asarray(times)
 
 
+def sweep_times(points: np.ndarray) -> np.ndarray:
+    """(N,) firing time of each point as a fraction of the sweep, from its azimuth, for a
+    lidar that spins clockwise seen from above and faces forward (+x) at mid-sweep (0.5),
+    as Velodyne and Ouster units do and the simulator's sensors do."""
+    az = np.arctan2(points[:, 1], points[:, 0])
+    return (math.pi - az) / (2.0 * math.pi)
+
+
 def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
                  drop_lowest: float = 0.0):
     """KISS-ICP (Vizzo et al., 2023; ``pip install kiss-icp``, an optional extra) over an
     iterable of (N, >=3) scans, with its default adaptive configuration (the voxel size
-    follows ``max_range``); no deskewing by default: simulated scans have no motion
-    distortion. ``drop_lowest`` removes that fraction of each scan's lowest points first (the
-    paper's U-drop; 0.5 is what the network sees). On the simulator's flat ground the ring
-    pattern of ground returns moves with the sensor, and point-to-point registration locks
-    onto it at zero motion unless the ground is dropped (docs/results.md).
+    follows ``max_range``). ``deskew`` corrects each scan's sweep distortion with KISS-ICP's
+    constant-velocity model, each point's time taken from its azimuth
+    (:func:`sweep_times`); off by default, as KISS-ICP runs on KITTI's scans, which carry
+    no per-point time. ``drop_lowest`` removes that fraction of each scan's lowest points
+    first (the paper's U-drop; 0.5 is what the network sees). On the legacy simulator's flat
+    ground the ring pattern of ground returns moves with the sensor, and point-to-point
+    registration locks onto it at zero motion unless the ground is dropped
+    (docs/results.md).
 
     Returns ``(poses, seconds)`` as :func:`run_icp_odometry` does.
     """
@@ -139,7 +151,7 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
         if drop_lowest > 0:
             keep = np.argsort(pts[:, 2], kind="stable")[int(len(pts) * drop_lowest):]
             pts = pts[np.sort(keep)]
-        odo.register_frame(pts, np.zeros(len(pts)))
+        odo.register_frame(pts, sweep_times(pts) if deskew else np.zeros(len(pts)))
         times.append(time.perf_counter() - t0)
         poses.append(np.array(odo.last_pose, dtype=np.float64))
     poses = np.stack(poses)

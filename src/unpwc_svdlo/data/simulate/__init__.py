@@ -40,11 +40,12 @@ from unpwc_svdlo.data.simulate.scenes import FAMILIES
 from unpwc_svdlo.data.simulate.sensors import SENSORS, measure, mount
 from unpwc_svdlo.data.simulate.trajectory import drive
 
-__all__ = ["LEGACY_SCENES", "SCENES", "SENSORS", "SimConfig", "SimResult", "TR_VELO_TO_CAM",
+__all__ = ["FAMILY_NAMES", "LEGACY_SCENES", "SCENES", "SENSORS", "SimConfig", "SimResult", "TR_VELO_TO_CAM",
            "choices", "simulate", "simulate_sequence", "write_kitti_layout"]
 
 LEGACY_SCENES = ("legacy-street", "legacy-tunnel")
-SCENES = tuple(FAMILIES) + LEGACY_SCENES
+FAMILY_NAMES = tuple(FAMILIES)
+SCENES = FAMILY_NAMES + LEGACY_SCENES
 
 
 @dataclass

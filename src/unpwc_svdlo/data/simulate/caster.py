@@ -126,16 +126,17 @@ def cast_boxes(sweep: Sweep, boxes: Boxes, rng: np.random.Generator):
             org = org - sweep.ray_time(idx)[:, None] * v
         o = org @ rot.T
         d = sweep.flat[idx] @ rot.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (-h - o) / d, (h - o) / d
+        d = np.where(np.abs(d) < 1e-12, 1e-12, d)     # no 0/0: rays parallel to a face
+        inv = 1.0 / d
+        t1, t2 = (-h - o) * inv, (h - o) * inv
         near = np.minimum(t1, t2)
-        tmin = np.nanmax(near, axis=1)
-        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+        tmin = near.max(1)
+        tmax = np.maximum(t1, t2).min(1)
         hit = (tmin <= tmax) & (tmin > 0) & (tmin < sweep.best[idx])
         if not hit.any():
             continue
         idx, tmin, d, o, near = idx[hit], tmin[hit], d[hit], o[hit], near[hit]
-        axis = np.nanargmax(near, axis=1)
+        axis = near.argmax(1)
         cos = np.abs(d[np.arange(len(idx)), axis])
         refl = np.full(len(idx), boxes.refl[k])
         fac = boxes.facade[k]
