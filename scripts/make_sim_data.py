@@ -36,21 +36,12 @@ def share_cores(threads):
 
 
 def one(args):
-    """Simulate and write one sequence unless its last scan is there; returns its manifest
-    entry (None when it was already written)."""
+    """One sequence in a worker: ``(name, manifest entry or None if already written)``."""
     root, spec_dict = args
-    from unpwc_svdlo.data.simulate import simulate_sequence, write_kitti_layout
-    from unpwc_svdlo.data.splits import SeqSpec
+    from unpwc_svdlo.data.splits import SeqSpec, write_sequence
 
     spec = SeqSpec(**spec_dict)
-    done = Path(root) / "sequences" / spec.name / "velodyne" / f"{spec.frames - 1:06d}.bin"
-    if done.exists():
-        return spec.name, None
-    t0 = time.perf_counter()
-    result = simulate_sequence(spec.config())
-    write_kitti_layout(root, spec.name, *result)
-    return spec.name, {**spec.as_dict(), "metres": result.info["metres"], "drawn": result.info,
-                       "seconds": round(time.perf_counter() - t0, 1)}
+    return spec.name, write_sequence(root, spec)
 
 
 def main(argv=None):

@@ -21,7 +21,9 @@ Half of the sequences (drawn from the seed) write motion-compensated scans, half
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -120,3 +122,19 @@ def names(name: str, role: str) -> list:
     if role not in ROLES:
         raise ValueError(f"splits: role must be one of {', '.join(ROLES)}, got {role!r}")
     return [k for k, v in split(name).items() if v.role == role]
+
+
+def write_sequence(root, spec: SeqSpec):
+    """Simulate ``spec`` and write it under ``root`` in the KITTI layout, unless its last
+    scan is already there. Returns its manifest entry (the spec, metres driven, what the
+    simulator drew, seconds taken), or None when it was already written."""
+    from unpwc_svdlo.data.simulate import simulate_sequence, write_kitti_layout
+
+    done = Path(root) / "sequences" / spec.name / "velodyne" / f"{spec.frames - 1:06d}.bin"
+    if done.exists():
+        return None
+    t0 = time.perf_counter()
+    result = simulate_sequence(spec.config())
+    write_kitti_layout(root, spec.name, *result)
+    return {**spec.as_dict(), "metres": result.info["metres"], "drawn": result.info,
+            "seconds": round(time.perf_counter() - t0, 1)}

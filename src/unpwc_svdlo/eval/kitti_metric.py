@@ -157,3 +157,20 @@ def kitti_metrics_multi(sequences: dict) -> dict:
                    "segments": int(sum(m["segments"] for m in per.values()))},
         "mode": modes.pop() if len(modes) == 1 else "mixed",
     }
+
+
+def frame_errors(a, b) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-to-frame disagreement of two trajectories of the same K frames: for every
+    consecutive pair, the translation (m) and rotation (deg) of ``inv(rel_a) @ rel_b`` where
+    ``rel = inv(pose_k) @ pose_k+1``; (K-1,) each. Against ground truth it is the per-frame
+    error; between two estimates it is how far they agree (no ground truth needed)."""
+    a, b = _as_poses("a", a), _as_poses("b", b)
+    if a.shape != b.shape:
+        raise ValueError(f"frame_errors: {len(a)} poses against {len(b)}")
+    rel_a = _inv(a[:-1]) @ a[1:]
+    rel_b = _inv(b[:-1]) @ b[1:]
+    e = _inv(rel_a) @ rel_b
+    r = e[:, :3, :3]
+    skew = np.linalg.norm(r - np.swapaxes(r, 1, 2), axis=(1, 2)) / (2.0 * math.sqrt(2.0))
+    angle = np.arctan2(skew, (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0)
+    return np.linalg.norm(e[:, :3, 3], axis=1), np.degrees(angle)

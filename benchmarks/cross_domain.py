@@ -1,0 +1,210 @@
+"""The cross-domain benchmark: odometry on data from scene families and sensors that no
+training sequence comes from, and on real scans.
+
+    python benchmarks/cross_domain.py ROOT OUT [--methods default,lite,default+p2pl,po2pl,gicp,kiss]
+                                               [--seqs NAME,...] [--real DIR] [--threads N]
+                                               [--device cpu|cuda]
+
+ROOT holds (or receives: missing sequences are simulated first) the test sequences of the
+``cross-domain`` split (``unpwc_svdlo.data.splits``: the held-out family with seen sensors,
+seen families with the held-out sensor, both at once, and a tunnel scored apart), each at
+least 200 m so that the KITTI metric applies. Every method runs on the same frames:
+
+- ``default``, ``lite``: the shipped networks alone, through ``Odometry`` (what a user gets);
+  ``default+p2pl``, ``lite+p2pl``: the hybrid mode (``refine="p2pl"``);
+- ``po2pl``: frame-to-frame ICP-po2pl; ``gicp``: GICP (small_gicp); ``kiss``: KISS-ICP as
+  it runs on KITTI (scan to map, no deskewing); all on the CPU.
+
+``--real DIR``: a folder of real scans without ground truth (the 22 KITTI scans in
+``shared/realdata/kitti_unlabeled_22``: ``.bin`` or ``.bin.xz``, checked against its
+``SHA256SUMS`` when there). Every method runs on them too, and the table gives each one's
+per-frame disagreement with KISS-ICP and with ICP-po2pl (mean translation, cm, and rotation,
+deg, of ``inv(rel_a) rel_b`` over the frame pairs), with the two classical methods' own
+disagreement for scale.
+
+Results go to ``OUT/cross_domain.json`` as each run finishes (a rerun skips what is there)
+and the tables to ``OUT/cross_domain.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import lzma
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+LEARNED = ("default", "lite", "default+p2pl", "lite+p2pl")
+CLASSICAL = ("po2pl", "gicp", "kiss")
+METHODS = LEARNED + CLASSICAL
+DEFAULT_METHODS = ("default", "lite", "default+p2pl", "po2pl", "gicp", "kiss")
+
+
+def ensure_test_data(root: Path, names) -> dict:
+    """Simulate any missing sequence; returns ``{name: metres}`` from ``root/manifest.json``
+    (kept up to date here as make_sim_data.py does)."""
+    from unpwc_svdlo.data.splits import split, write_sequence
+
+    specs = split("cross-domain")
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text()) if path.exists() else {"split": "cross-domain"}
+    entries = manifest.setdefault("sequences", {})
+    for name in names:
+        entry = write_sequence(root, specs[name])
+        if entry is not None:
+            entries[name] = entry
+            path.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+            print(f"simulated {name}: {entry['frames']} frames, {entry['metres']:.0f} m",
+                  flush=True)
+    return {n: entries.get(n, {}).get("metres") for n in names}
+
+
+def run_method(method: str, seq, device: str) -> tuple[np.ndarray, float]:
+    """Poses (K, 4, 4) in the first frame's lidar frame and frames per second."""
+    from unpwc_svdlo import Odometry
+    from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
+
+    t0 = time.perf_counter()
+    if method in LEARNED:
+        name, _, refine = method.partition("+")
+        odo = Odometry.from_pretrained(device, name=name, refine=refine or None)
+        poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
+    elif method == "kiss":
+        poses = run_kiss_icp(iter(seq))[0]
+    else:
+        poses = run_icp_odometry(iter(seq), method)[0]
+    return poses, len(seq) / (time.perf_counter() - t0)
+
+
+def real_scans(folder: Path, work: Path) -> Path:
+    """A folder of plain ``.bin`` scans: ``folder`` itself, or its ``velodyne/*.bin.xz``
+    decompressed into ``work`` (and checked against ``SHA256SUMS`` when it is there)."""
+    xz = sorted((folder / "velodyne").glob("*.bin.xz")) if (folder / "velodyne").is_dir() else []
+    if not xz:
+        return folder
+    work.mkdir(parents=True, exist_ok=True)
+    sums = {}
+    if (folder / "SHA256SUMS").is_file():
+        for line in (folder / "SHA256SUMS").read_text().splitlines():
+            digest, name = line.split()
+            sums[Path(name).name] = digest
+    for f in xz:
+        out = work / f.name[:-3]
+        if not out.exists():
+            data = lzma.decompress(f.read_bytes())
+            want = sums.get(out.name)
+            if want and hashlib.sha256(data).hexdigest() != want:
+                raise ValueError(f"{f}: does not match its SHA256SUMS entry")
+            out.write_bytes(data)
+    return work
+
+
+def _md(results: dict, names: list, methods: list) -> str:
+    lines = ["## Simulated test sequences (held-out family and sensor), t_rel % / r_rel "
+             "deg/100 m", ""]
+    head = "| sequence | metres | " + " | ".join(methods) + " |"
+    lines += [head, "|" + " --- |" * (len(methods) + 2)]
+    mean = {m: [] for m in methods}
+    for n in names:
+        cells = []
+        for m in methods:
+            r = results.get(f"{m}/{n}")
+            cells.append(f"{r['t_rel']:.2f} / {r['r_rel']:.2f}" if r else "–")
+            if r and not n.startswith("other-"):
+                mean[m].append(r["t_rel"])
+        metres = next((results[k]["length"] for k in results if k.endswith("/" + n)), None)
+        lines.append(f"| {n} | {metres:.0f} | " if metres else f"| {n} | – | ")
+        lines[-1] += " | ".join(cells) + " |"
+    lines.append("| **mean t_rel, tunnel apart** | | " + " | ".join(
+        f"**{np.mean(v):.2f}**" if v else "–" for v in mean.values()) + " |")
+    real = {k: v for k, v in results.items() if k.startswith("real/")}
+    if real:
+        frames = next(iter(real.values())).get("frames", "")
+        lines += ["", f"## {frames} real scans: per-frame disagreement, cm / deg", "",
+                  "| method | with KISS-ICP | with ICP-po2pl |", "| --- | --- | --- |"]
+        for m in methods:
+            r = real.get(f"real/{m}")
+            if r:
+                lines.append(f"| {m} | {r['vs_kiss'][0]:.1f} / {r['vs_kiss'][1]:.3f} | "
+                             f"{r['vs_po2pl'][0]:.1f} / {r['vs_po2pl'][1]:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    from unpwc_svdlo.data import FolderSequence, open_sequence
+    from unpwc_svdlo.data.splits import names as split_names
+    from unpwc_svdlo.eval import frame_errors, kitti_metrics
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("root", type=Path)
+    p.add_argument("out", type=Path)
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
+    p.add_argument("--seqs", default="", help="test sequences (default: all, tunnel too)")
+    p.add_argument("--real", type=Path, default=None)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    a = p.parse_args(argv)
+    methods = a.methods.split(",")
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(METHODS)}")
+    every = split_names("cross-domain", "test") + split_names("cross-domain", "other")
+    names = a.seqs.split(",") if a.seqs else every
+    bad = [n for n in names if n not in every]
+    if bad:
+        sys.exit(f"cross_domain: unknown test sequences {bad}; known: {', '.join(every)}")
+    if a.real is not None and not a.real.is_dir():
+        sys.exit(f"cross_domain: --real {a.real}: no such folder")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / "cross_domain.json"
+    results = json.loads(path.read_text()) if path.exists() else {}
+    results["_machine"] = f"{platform.processor() or platform.machine()}, torch threads " \
+                          f"{torch.get_num_threads()}, device {a.device}"
+    ensure_test_data(a.root, names)
+    for n in names:
+        seq = open_sequence(a.root, n)
+        gt = np.linalg.inv(seq.poses[0]) @ seq.poses
+        for m in methods:
+            key = f"{m}/{n}"
+            if key in results:
+                continue
+            poses, fps = run_method(m, seq, a.device)
+            met = kitti_metrics(gt, poses)
+            te, re = frame_errors(gt, poses)
+            results[key] = {**{k: (round(v, 4) if isinstance(v, float) else v)
+                               for k, v in met.items()}, "fps": round(fps, 2),
+                            "frame_cm": round(float(te.mean()) * 100, 2),
+                            "frame_deg": round(float(re.mean()), 4)}
+            print(key, f"t_rel {met['t_rel']:.3f} % r_rel {met['r_rel']:.3f}, {fps:.1f} fps",
+                  flush=True)
+            path.write_text(json.dumps(results, indent=1))
+    if a.real is not None:
+        seq = FolderSequence(real_scans(a.real, a.out / "real_scans"))
+        traj = {}
+        for m in sorted(set(methods) | {"kiss", "po2pl"}):
+            key = f"real/{m}"
+            if key in results and "poses" in results[key]:
+                traj[m] = np.asarray(results[key]["poses"])
+                continue
+            traj[m], fps = run_method(m, seq, a.device)
+            results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq)}
+        for m, poses in traj.items():
+            res = results[f"real/{m}"]
+            for ref in ("kiss", "po2pl"):
+                te, re = frame_errors(traj[ref], poses)
+                res[f"vs_{ref}"] = [round(float(te.mean()) * 100, 2), round(float(re.mean()), 4)]
+        path.write_text(json.dumps(results, indent=1))
+    (a.out / "cross_domain.md").write_text(_md(results, names, methods))
+    print(_md(results, names, methods))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""benchmarks/cross_domain.py on tiny inputs: it simulates the missing test sequences, runs
+learned and classical methods on the same frames, scores them, reads real scans from
+.bin.xz checked against SHA256SUMS, and writes its tables; a rerun reuses the results."""
+
+import hashlib
+import json
+import lzma
+
+import numpy as np
+import pytest
+
+from script_runs import BENCHMARKS, load_script
+from unpwc_svdlo.data import splits
+from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
+from unpwc_svdlo.data.splits import SeqSpec
+
+
+@pytest.fixture
+def xd(monkeypatch):
+    tiny = {"test-a": SeqSpec("test-a", "test", "rural", 4, 5, "vlp16"),
+            "other-b": SeqSpec("other-b", "other", "tunnel", 3, 6, "vlp16")}
+    monkeypatch.setitem(splits.SPLITS, "cross-domain", tiny)
+    monkeypatch.setattr(SeqSpec, "config", lambda s: SimConfig(
+        frames=s.frames, seed=s.seed, scene=s.scene, sensor=s.sensor, azimuth_steps=200))
+    return load_script("cross_domain", BENCHMARKS)
+
+
+def _real(folder, corrupt=False):
+    velo = folder / "velodyne"
+    velo.mkdir(parents=True)
+    scans = simulate_sequence(SimConfig(frames=3, seed=9, scene="urban", sensor="hdl64",
+                                        azimuth_steps=300))[0]
+    lines = []
+    for i, s in enumerate(scans):
+        raw = s.tobytes()
+        (velo / f"{i:06d}.bin.xz").write_bytes(lzma.compress(raw[:-16] if corrupt and i == 1
+                                                             else raw))
+        lines.append(f"{hashlib.sha256(raw).hexdigest()}  velodyne/{i:06d}.bin")
+    (folder / "SHA256SUMS").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_scores_every_method_on_the_same_frames(xd, tmp_path):
+    real = _real(tmp_path / "real")
+    out = tmp_path / "out"
+    xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,po2pl,kiss",
+             "--real", str(real), "--threads", "1"])
+    res = json.loads((out / "cross_domain.json").read_text())
+    for m in ("lite", "po2pl", "kiss"):
+        for n in ("test-a", "other-b"):
+            r = res[f"{m}/{n}"]
+            assert r["frames"] == (4 if n == "test-a" else 3) and np.isfinite(r["t_rel"])
+        assert len(res[f"real/{m}"]["poses"]) == 3
+    # Agreement with itself is exact; the two classical references are each other's scale.
+    assert res["real/kiss"]["vs_kiss"] == [0.0, 0.0]
+    assert res["real/po2pl"]["vs_kiss"] == res["real/kiss"]["vs_po2pl"]
+    md = (out / "cross_domain.md").read_text()
+    assert "| test-a |" in md and "3 real scans" in md and "mean t_rel, tunnel apart" in md
+    manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    assert set(manifest["sequences"]) == {"test-a", "other-b"}
+    # A rerun keeps the results and runs nothing again.
+    before = (out / "cross_domain.json").read_text()
+    xd.run_method = None   # would fail if called
+    xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,po2pl,kiss",
+             "--real", str(real)])
+    assert json.loads(before).keys() == json.loads((out / "cross_domain.json").read_text()).keys()
+
+
+def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path):
+    with pytest.raises(SystemExit, match="unknown methods"):
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "lite,icp"])
+    with pytest.raises(SystemExit, match="unknown test sequences"):
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--seqs", "test-z"])
+    with pytest.raises(SystemExit, match="no such folder"):
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--real", str(tmp_path / "none")])
+    real = _real(tmp_path / "bad", corrupt=True)
+    with pytest.raises(ValueError, match="does not match its SHA256SUMS"):
+        xd.real_scans(real, tmp_path / "work")
