@@ -29,13 +29,13 @@ PRE = PreprocessConfig(num_points=256)
 
 @pytest.fixture(scope="module")
 def street():
-    scans, poses, stamps = simulate_sequence(SimConfig(frames=8, seed=0, scene="street"))
+    scans, poses, stamps = simulate_sequence(SimConfig(frames=8, seed=0, scene="legacy-street"))
     return scans, poses, stamps
 
 
 @pytest.fixture(scope="module")
 def tunnel():
-    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=0, scene="tunnel"))
+    scans, poses, _ = simulate_sequence(SimConfig(frames=4, seed=0, scene="legacy-tunnel"))
     return scans, poses
 
 
