@@ -193,7 +193,7 @@ def test_run_reports_bad_input(weights, root, tmp_path):
                   tmp_path / "x.pt"), "--weights", "x.pt", "no such checkpoint")
     (tmp_path / "bad.pt").write_text("not a checkpoint")
     failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",
-                  tmp_path / "bad.pt"), "bad.pt", "not a loadable checkpoint")
+                  tmp_path / "bad.pt"), "bad.pt", "is not a unpwc_svdlo checkpoint")
     (tmp_path / "empty").mkdir()
     failed(invoke("run", "--scans", tmp_path / "empty", "--out", tmp_path, "--weights", ckpt),
            "no scans")

@@ -657,13 +657,15 @@ def test_weights_round_trip(tmp_path, street):
 
 
 def test_weights_errors(tmp_path):
+    """The basic cases; every kind of file that is not a checkpoint:
+    tests/test_checkpoint_errors.py."""
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         odometry_module.load_weights(tmp_path / "missing.pt")
     torch.save({"something": 1}, tmp_path / "odd.pt")
-    with pytest.raises(ValueError, match="lacks"):
+    with pytest.raises(ValueError, match="not a unpwc_svdlo checkpoint.*no 'config'"):
         odometry_module.load_weights(tmp_path / "odd.pt")
     (tmp_path / "junk.pt").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="not a loadable checkpoint"):
+    with pytest.raises(ValueError, match="not a unpwc_svdlo checkpoint"):
         odometry_module.load_weights(tmp_path / "junk.pt")
     with pytest.raises(TypeError, match="checkpoint path"):
         odometry_module.load_weights(42)

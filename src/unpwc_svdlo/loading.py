@@ -1,15 +1,23 @@
 """Devices and weights for inference: ``resolve_device`` and ``load_weights`` (checkpoints
-read with ``weights_only=True``, never unpickled blindly)."""
+read with ``weights_only=True``, never unpickled blindly). A file that is not a checkpoint,
+or one whose weights do not fit its network, is refused with one line naming the file, what
+was expected and why."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import torch
 
 from unpwc_svdlo.model.config import ModelConfig
 
-__all__ = ["inference_state", "load_weights", "resolve_device"]
+__all__ = ["inference_state", "load_state", "load_weights", "resolve_device"]
+
+_EXPECTED = ("is not a unpwc_svdlo checkpoint (expected a file written by torch.save with "
+             "'config' and 'model' entries)")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_ENFORCE = re.compile(r"^\s*\[enforce fail at [^\]]*\]\s*\.?\s*")
 
 
 def resolve_device(device, what: str = "Odometry") -> torch.device:
@@ -55,6 +63,76 @@ def inference_state(ckpt: dict) -> dict:
     return state
 
 
+def _one_line(text: str, limit: int = 120) -> str:
+    """The first sentence of ``text``'s first non-empty line, at most ``limit`` characters."""
+    line = next((ln.strip() for ln in _ANSI.sub("", text).splitlines() if ln.strip()), "")
+    line = line.split(". ")[0].rstrip(".")
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def _load_failure(path: Path, err: BaseException) -> str:
+    """Why ``torch.load`` refused ``path``, in a few words: what the file begins with when
+    that is neither of torch.save's formats, else the first sentence of torch's reason."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if not head:
+        return "the file is empty"
+    if not head.startswith((b"PK", b"\x80")):
+        return (f"it is neither a zip archive nor a pickle, the formats torch.save writes (it "
+                f"begins with {head!r})")
+    text = str(err).split("WeightsUnpickler error:", 1)[-1]
+    return f"torch.load failed ({type(err).__name__}: " \
+           f"{_one_line(_ENFORCE.sub('', text)) or 'no message'})"
+
+
+def _read_checkpoint(path: Path) -> tuple[dict, dict]:
+    """``(config dict, state dict)`` of the checkpoint file ``path``; ValueError in one line
+    (:data:`_EXPECTED`) when it is not one."""
+    def refused(reason: str) -> ValueError:
+        return ValueError(f"weights: {path} {_EXPECTED}: {reason}")
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:   # noqa: BLE001 - torch raises many kinds for a file not its own
+        raise refused(_load_failure(path, err)) from None
+    if not isinstance(ckpt, dict):
+        raise refused(f"it holds a {type(ckpt).__name__}, not a dict")
+    missing = [k for k in ("config", "model") if k not in ckpt]
+    if missing:
+        keys = sorted(str(k) for k in ckpt)
+        raise refused(f"its dict has no {' and no '.join(repr(k) for k in missing)} entry "
+                      f"(keys: {', '.join(keys[:8]) or 'none'}{', ...' if len(keys) > 8 else ''})")
+    config = ckpt["config"].get("model") if isinstance(ckpt["config"], dict) else None
+    if not isinstance(config, dict):
+        raise refused("its 'config' entry holds no 'model' dict (the network's configuration)")
+    if not isinstance(ckpt["model"], dict) or not all(
+            isinstance(v, torch.Tensor) for v in ckpt["model"].values()):
+        raise refused("its 'model' entry is not a state dict (a dict of tensors)")
+    try:
+        state = inference_state(ckpt)
+    except ValueError as err:
+        raise refused(str(err)) from None
+    return config, state
+
+
+def load_state(model: torch.nn.Module, state: dict, source="the weights") -> None:
+    """``model.load_state_dict(state)``, refused in one line that counts the missing,
+    unexpected and reshaped entries (and names the first of each) when they do not fit;
+    ``source`` names where the weights came from."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        own = model.state_dict()
+        shape = lambda v: tuple(getattr(v, "shape", ()))   # noqa: E731
+        problems = [(sorted(set(own) - set(state)), "missing"),
+                    (sorted(set(state) - set(own)), "unexpected"),
+                    (sorted(k for k in set(own) & set(state) if shape(own[k]) !=
+                            shape(state[k])), "of another shape")]
+        parts = [f"{len(keys)} {what} (first {keys[0]!r})" for keys, what in problems if keys]
+        raise ValueError(f"weights: {source}: the state dict does not fit the network of its "
+                         f"configuration: {', '.join(parts) or _one_line(str(err))}") from None
+
+
 def load_weights(source) -> tuple[ModelConfig, dict]:
     """``(ModelConfig, float32 state dict)`` from a checkpoint path or a ``(config,
     state_dict)`` pair (config a ModelConfig or its dict).
@@ -63,21 +141,19 @@ def load_weights(source) -> tuple[ModelConfig, dict]:
     state_dict}``, read with ``weights_only=True`` (a run's ``last.pt`` with a weight
     average gives the average, see :func:`inference_state`); float16 tensors become
     float32, and a ``module.`` / ``_orig_mod.`` prefix on every key (DDP, torch.compile) is
-    dropped.
+    dropped. A file that is not such a checkpoint raises a one-line ValueError: ``weights:
+    PATH is not a unpwc_svdlo checkpoint (expected ...): why``.
     """
     if isinstance(source, (str, Path)):
         path = Path(source)
         if not path.is_file():
-            raise FileNotFoundError(f"Odometry: no checkpoint at {path}")
+            raise FileNotFoundError(f"weights: no checkpoint at {path}")
+        config, state = _read_checkpoint(path)
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise ValueError(f"Odometry: {path} is not a loadable checkpoint ({err})") from None
-        try:
-            config, state = ckpt["config"]["model"], inference_state(ckpt)
-        except (TypeError, KeyError):
-            raise ValueError(f"Odometry: {path} lacks the 'config' -> 'model' and 'model' "
-                             f"entries of a checkpoint") from None
+            config = ModelConfig.from_dict(config)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"weights: {path} {_EXPECTED}: its 'config' -> 'model' entry is "
+                             f"not a network configuration ({_one_line(str(err))})") from None
     elif isinstance(source, (tuple, list)) and len(source) == 2:
         config, state = source
     else:

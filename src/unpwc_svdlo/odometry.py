@@ -19,7 +19,7 @@ from unpwc_svdlo import ops
 from unpwc_svdlo._prefetch import Prefetcher
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
 from unpwc_svdlo.geometry import to_matrix
-from unpwc_svdlo.loading import load_weights, resolve_device
+from unpwc_svdlo.loading import load_state, load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
 from unpwc_svdlo.model.graphed import graphed_or_eager
@@ -166,7 +166,8 @@ class Odometry:
                               "(Odometry.from_pretrained() loads the shipped weights)",
                               stacklevel=2)
         if state is not None:
-            model.load_state_dict(state)
+            load_state(model, state, weights if isinstance(weights, (str, Path))
+                       else "the (config, state_dict) pair")
         self.model = model.to(self.device).eval()
         c0 = config.num_points[0]
         self.preprocess_config = preprocess or PreprocessConfig(num_points=c0)
