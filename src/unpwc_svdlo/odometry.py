@@ -2,7 +2,9 @@
 
 Conventions (docs/odometry.md): the network's ``(R, T)`` maps points of frame k into frame
 k+1 (``p_{k+1} = R p_k + T``); the sensor moved by its inverse, so the pose of frame k+1
-in the first frame's lidar frame is ``pose_k @ inv([R | T])``. Poses are float64.
+in the first frame's lidar frame is ``pose_k @ inv([R | T])``. Poses are float64, and every
+motion and pose is projected onto SE(3) as it is made (``geometry.nearest_rigid``), so its
+rotation is orthonormal to float64 precision however many frames it accumulates.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 from unpwc_svdlo import ops
 from unpwc_svdlo._prefetch import Prefetcher
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
-from unpwc_svdlo.geometry import to_matrix
+from unpwc_svdlo.geometry import compose, nearest_rigid, to_matrix
 from unpwc_svdlo.loading import load_state, load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
@@ -265,19 +267,20 @@ class Odometry:
                     pose = self.local_map.register(down, pose)
             if not np.all(np.isfinite(pose)):
                 raise _BadFrame("the estimated pose is not finite")
+            pose = nearest_rigid(pose)
         except _BadFrame as bad:
             if self.bad_frames == "raise":
                 raise ValueError(f"Odometry: frame {self._index}: {bad}") from None
             warnings.warn(f"Odometry: frame {self._index} skipped ({bad}); constant-velocity "
                           f"guess", stacklevel=3)
-            self._pose = self._pose @ self._velocity
+            self._pose = compose(self._pose, self._velocity)
             info.skipped, info.reason = True, str(bad)
             self._index += 1
             return info
         if down is not None:
             self.local_map.add(down, pose)
         if motion is not None and self._index - self._prev_index == 1:
-            self._velocity = np.linalg.inv(self._prev_pose) @ pose
+            self._velocity = compose(np.linalg.inv(self._prev_pose), pose)
         self._pose, self._prev_pose = pose, pose
         self._prev, self._prev_index = cur, self._index
         info.score, info.degenerate = score, bool(score > self.degeneracy_threshold)
@@ -311,8 +314,9 @@ class Odometry:
         return motion, score
 
     def _motions(self, prevs, curs) -> list[tuple[np.ndarray | None, float, str | None]]:
-        """Motions of several pairs in one batch: ``(motion, score, None)`` each, or
-        ``(None, nan, reason)`` where the network's output is not finite."""
+        """Motions of several pairs in one batch: ``(motion, score, None)`` each (the
+        motion a rigid transform to float64 precision), or ``(None, nan, reason)`` where the
+        network's output is not finite."""
         sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
         out = self._forward(sp, sn, tp, tn)
@@ -338,8 +342,8 @@ class Odometry:
                 res.append((None, math.nan,
                             "the network's point-to-plane eigenvalues are not finite"))
             else:
-                res.append((np.linalg.inv(mats[j]), degeneracy_score(eig[j], sp.shape[1]),
-                            None))
+                res.append((nearest_rigid(np.linalg.inv(mats[j])),
+                            degeneracy_score(eig[j], sp.shape[1]), None))
         return res
 
     def _lookahead(self, preps) -> dict:

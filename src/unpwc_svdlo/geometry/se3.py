@@ -1,7 +1,14 @@
-"""Rotations and poses as the paper writes them."""
+"""Rotations and poses as the paper writes them, and their float64 composition.
+
+Products of rotations that are orthonormal only to float32 precision (the network's) drift
+further from orthonormal with every frame: :func:`nearest_rigid` projects a motion or a pose
+back onto SE(3), and :func:`compose` and :func:`accumulate` apply it at every step, so that
+every pose holds a rotation to float64 precision however long the drive.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -61,14 +68,45 @@ def accumulate(motions: torch.Tensor, start: torch.Tensor | None = None) -> torc
     ``motions[k]`` (4, 4) maps points of frame k into frame k+1 (``p_{k+1} = M_k p_k``), as
     the network's ``(R, T)`` do; the sensor's own motion is its inverse. Returns (K+1, 4, 4)
     poses of every frame in the frame of the first one (``start``, default the identity):
-    ``pose_{k+1} = pose_k @ inv(M_k)``, in float64.
+    ``pose_{k+1} = pose_k @ inv(M_k)``, in float64, each inverted motion and each pose
+    projected onto SE(3) (:func:`compose`); non-finite motions give non-finite poses.
     """
     if motions.dim() != 3 or motions.shape[1:] != (4, 4):
         raise ValueError(f"accumulate: motions must be (K, 4, 4), got {tuple(motions.shape)}")
     m = motions.detach().to(torch.float64).cpu()
-    poses = torch.empty((m.shape[0] + 1, 4, 4), dtype=torch.float64)
-    poses[0] = torch.eye(4, dtype=torch.float64) if start is None else start.to(poses)
-    inv = torch.linalg.inv(m)
+    inv = nearest_rigid(torch.linalg.inv(m).numpy())
+    poses = np.empty((m.shape[0] + 1, 4, 4), dtype=np.float64)
+    poses[0] = np.eye(4) if start is None else \
+        nearest_rigid(start.detach().to("cpu", torch.float64).numpy())
     for k in range(m.shape[0]):
-        poses[k + 1] = poses[k] @ inv[k]
-    return poses
+        poses[k + 1] = compose(poses[k], inv[k])
+    return torch.from_numpy(poses)
+
+
+def nearest_rigid(m: np.ndarray) -> np.ndarray:
+    """The rigid transforms nearest to (..., 4, 4) matrices ``m``, float64: each rotation
+    block replaced by the rotation nearest to it in the Frobenius norm (``U Vᵀ`` of its SVD
+    ``U S Vᵀ``, with the last column of U negated where that has determinant -1), the
+    translation kept, the last row ``[0, 0, 0, 1]``. A rotation stays itself to float64
+    rounding; matrices holding NaN or inf are returned as they are."""
+    m = np.array(m, dtype=np.float64)          # a copy
+    if m.shape[-2:] != (4, 4):
+        raise ValueError(f"nearest_rigid: m must have shape (..., 4, 4), got {m.shape}")
+    ok = np.isfinite(m).all(axis=(-2, -1))
+    if not ok.any():
+        return m
+    rot = m[..., :3, :3][ok]                   # (n, 3, 3)
+    u, _, vt = np.linalg.svd(rot)
+    u[..., :, 2] *= np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)[..., None]
+    rigid = m[ok]
+    rigid[..., :3, :3] = u @ vt
+    rigid[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    m[ok] = rigid
+    return m
+
+
+def compose(pose: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """``pose @ motion`` of two (4, 4) transforms, projected onto SE(3) in float64
+    (:func:`nearest_rigid`): how poses accumulate without drifting from rigid."""
+    return nearest_rigid(np.asarray(pose, dtype=np.float64) @
+                         np.asarray(motion, dtype=np.float64))
