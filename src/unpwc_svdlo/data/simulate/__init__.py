@@ -172,7 +172,7 @@ def _simulate(cfg: SimConfig) -> SimResult:
         cols = path.poses(t + col_dt, sensor.height, sensor.pitch)
         mid = path.poses(np.array([t]), sensor.height, sensor.pitch)[0]
         rot, org = cols[:, :3, :3], cols[:, :3, 3]
-        dirs = np.einsum("cij,bcj->bci", rot, true_dirs)
+        dirs = np.matmul(true_dirs.transpose(1, 0, 2), rot.transpose(0, 2, 1)).transpose(1, 0, 2)
         tilt = math.acos(min(1.0, float(np.min(rot[:, 2, 2])))) + abs(sensor.pitch)
         yaw_c = np.unwrap(np.arctan2(rot[:, 1, 0], rot[:, 0, 0]))
         sweep = Sweep(org, col_dt, dirs, sensor.elevation_true, mid[:3, 3],

@@ -66,36 +66,56 @@ class Sweep:
         self._order = np.argsort(-self.elevation, kind="stable")
         self._el_sorted = -self.elevation[self._order]
 
-    def rays_towards(self, xy, radius, z0, z1):
-        """Flat indices of the rays that can reach an object of horizontal radius ``radius``
-        around ``xy`` spanning heights ``z0..z1`` (None: too far)."""
-        dx, dy = xy[0] - self.centre[0], xy[1] - self.centre[1]
-        dist = math.hypot(dx, dy)
+    def pairs(self, xy, radius, z0, z1):
+        """The (ray, object) pairs worth testing for M objects of horizontal radius
+        ``radius`` (M,) around ``xy`` (M, 2), spanning heights ``z0..z1`` (M,): the rays of
+        the columns and beams that can see each object and that have not hit anything
+        nearer than it can be. Returns flat ray indices (P,) and object indices (P,)."""
+        dx, dy = xy[:, 0] - self.centre[0], xy[:, 1] - self.centre[1]
+        dist = np.hypot(dx, dy)
         reach = radius + self.pad_dist + 0.3
-        if dist - reach > self.max_range:
-            return None
-        if dist <= reach:
-            cols = np.arange(self.columns)
-            near = 0.05
-        else:
-            half = math.asin(min(1.0, reach / dist)) + self.pad_angle
-            bearing = math.atan2(dy, dx) - self.yaw
-            width = 2.0 * math.pi / self.columns
-            # column c looks at azimuth pi - (c + 0.5) width
-            c_mid = (math.pi - bearing) / width - 0.5
-            span = half / width
-            cols = np.arange(math.floor(c_mid - span), math.ceil(c_mid + span) + 1) % self.columns
-            near = dist - reach
+        width = 2.0 * math.pi / self.columns
+        around = dist <= reach
+        with np.errstate(invalid="ignore", divide="ignore"):
+            half = np.arcsin(np.minimum(1.0, reach / np.maximum(dist, 1e-9))) + self.pad_angle
+        bearing = np.arctan2(dy, dx) - self.yaw
+        c_mid = (math.pi - bearing) / width - 0.5          # column c looks at pi - (c+.5) w
+        c0 = np.floor(c_mid - half / width).astype(np.int64)
+        ncols = np.ceil(c_mid + half / width).astype(np.int64) - c0 + 1
+        around |= ncols >= self.columns
+        c0 = np.where(around, 0, c0)
+        ncols = np.where(around, self.columns, ncols)
+        near = np.where(around, 0.05, dist - reach)
         far = dist + reach
         dz0, dz1 = z0 - self.centre[2], z1 - self.centre[2]
-        lo = min(math.atan2(dz0, near), math.atan2(dz0, far)) - self.pad_angle
-        hi = max(math.atan2(dz1, near), math.atan2(dz1, far)) + self.pad_angle
+        lo = np.minimum(np.arctan2(dz0, near), np.arctan2(dz0, far)) - self.pad_angle
+        hi = np.maximum(np.arctan2(dz1, near), np.arctan2(dz1, far)) + self.pad_angle
         a = np.searchsorted(self._el_sorted, -hi, "left")
-        b = np.searchsorted(self._el_sorted, -lo, "right")
-        rows = self._order[a:b]
-        if len(rows) == 0 or len(cols) == 0:
-            return None
-        return (rows[:, None] * self.columns + cols[None, :]).reshape(-1)
+        nrows = np.searchsorted(self._el_sorted, -lo, "right") - a
+        n = np.where(dist - reach <= self.max_range, nrows * ncols, 0)
+        obj = np.repeat(np.arange(len(xy)), n)
+        local = np.arange(len(obj)) - np.repeat(np.cumsum(n) - n, n)
+        nc = ncols[obj]
+        row = self._order[a[obj] + local // nc]
+        ray = row * self.columns + (c0[obj] + local % nc) % self.columns
+        keep = self.best[ray] > near[obj] - 0.05           # occluded by what was hit so far
+        return ray[keep], obj[keep]
+
+    def near_first(self, xy, chunk: int = 48):
+        """Objects at ``xy`` (M, >=2) in chunks by horizontal distance from the sweep's
+        centre: casting the near ones first lets them occlude the far ones."""
+        order = np.argsort(np.hypot(xy[:, 0] - self.centre[0], xy[:, 1] - self.centre[1]),
+                           kind="stable")
+        return [order[i:i + chunk] for i in range(0, len(order), chunk)]
+
+    def offer_nearest(self, ray, t, cos, refl):
+        """Offer hits of which several may fall on one ray: the nearest of each ray."""
+        if not len(ray):
+            return
+        order = np.lexsort((t, ray))
+        ray, t, cos, refl = ray[order], t[order], cos[order], refl[order]
+        first = np.r_[True, ray[1:] != ray[:-1]]
+        self.offer(ray[first], t[first], cos[first], refl[first])
 
     def offer(self, idx, t, cos, refl):
         hit = t < self.best[idx]
@@ -111,56 +131,67 @@ class Sweep:
         return self.time[idx % self.columns]
 
 
+def _to_local(vec, yaw):
+    """World vectors (P, 3) into the frames of objects turned by ``yaw`` (P,) about z."""
+    ca, sa = np.cos(yaw), np.sin(yaw)
+    return np.stack([ca * vec[:, 0] + sa * vec[:, 1], -sa * vec[:, 0] + ca * vec[:, 1],
+                     vec[:, 2]], -1)
+
+
 def cast_boxes(sweep: Sweep, boxes: Boxes, rng: np.random.Generator):
-    for k in range(len(boxes.yaw)):
-        c, h, yaw = boxes.centre[k], boxes.half[k], boxes.yaw[k]
-        v = boxes.velocity[k]
-        rad = math.hypot(h[0], h[1]) + 0.06 * float(np.linalg.norm(v))
-        idx = sweep.rays_towards(c, rad, c[2] - h[2], c[2] + h[2])
-        if idx is None:
+    speed = np.linalg.norm(boxes.velocity, axis=1)
+    radius = np.hypot(boxes.half[:, 0], boxes.half[:, 1]) + 0.06 * speed
+    for ks in sweep.near_first(boxes.centre):
+        c, h = boxes.centre[ks], boxes.half[ks]
+        ray, k = sweep.pairs(c[:, :2], radius[ks], c[:, 2] - h[:, 2], c[:, 2] + h[:, 2])
+        if not len(ray):
             continue
-        ca, sa = math.cos(yaw), math.sin(yaw)
-        rot = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])   # world -> box
-        org = sweep.ray_origin(idx) - c
-        if v.any():
-            org = org - sweep.ray_time(idx)[:, None] * v
-        o = org @ rot.T
-        d = sweep.flat[idx] @ rot.T
+        col = ray % sweep.columns
+        org = sweep.origin[col] - c[k] - sweep.time[col][:, None] * boxes.velocity[ks][k]
+        yaw = boxes.yaw[ks][k]
+        o = _to_local(org, yaw)
+        d = _to_local(sweep.flat[ray], yaw)
         d = np.where(np.abs(d) < 1e-12, 1e-12, d)     # no 0/0: rays parallel to a face
         inv = 1.0 / d
-        t1, t2 = (-h - o) * inv, (h - o) * inv
+        hk = h[k]
+        t1, t2 = (-hk - o) * inv, (hk - o) * inv
         near = np.minimum(t1, t2)
         tmin = near.max(1)
-        tmax = np.maximum(t1, t2).min(1)
-        hit = (tmin <= tmax) & (tmin > 0) & (tmin < sweep.best[idx])
+        hit = (tmin <= np.maximum(t1, t2).min(1)) & (tmin > 0) & (tmin < sweep.best[ray])
         if not hit.any():
             continue
-        idx, tmin, d, o, near = idx[hit], tmin[hit], d[hit], o[hit], near[hit]
+        ray, k, tmin, d, o, near, hk = ray[hit], k[hit], tmin[hit], d[hit], o[hit], \
+            near[hit], hk[hit]
         axis = near.argmax(1)
-        cos = np.abs(d[np.arange(len(idx)), axis])
-        refl = np.full(len(idx), boxes.refl[k])
-        fac = boxes.facade[k]
-        if fac[0] > 0:
-            tmin, cos, refl = _windows(rng, fac, o, d, tmin, cos, refl, axis, h)
-        sweep.offer(idx, tmin, cos, refl)
+        cos = np.abs(d[np.arange(len(ray)), axis])
+        refl = boxes.refl[ks][k]
+        fac = boxes.facade[ks][k]
+        tmin, refl = _windows(rng, fac, o, d, tmin, cos, refl, axis, hk)
+        sweep.offer_nearest(ray, tmin, cos, refl)
 
 
 def _windows(rng, fac, o, d, t, cos, refl, axis, h):
-    """Rays that hit a facade's side inside a window: some see into the room (a return a
-    few metres deeper), some are lost (glass reflecting away), the rest return from the
-    glass or frame set back in its reveal."""
-    floor_h, ww, wh, pitch, sill, mix = fac
+    """Hits (P,) on facades (``fac[:, 0] > 0``) whose side face is hit inside a window:
+    some rays see into the room (a return a few metres deeper), some are lost (glass
+    reflecting away), the rest return from the glass or frame set back in its reveal.
+    Returns the new ``(t, refl)``."""
+    floor_h, ww, wh, pitch, sill, mix = (fac[:, j] for j in range(6))
+    fac_hit = (floor_h > 0) & (axis < 2)
+    if not fac_hit.any():
+        return t, refl
+    floor_h = np.where(fac_hit, floor_h, 1.0)
+    pitch = np.where(fac_hit, pitch, 1.0)
     p = o + t[:, None] * d
-    side = axis < 2
     u = np.where(axis == 0, p[:, 1], p[:, 0])        # along the face
-    zf = p[:, 2] + h[2]                               # height above the box's bottom
+    zf = p[:, 2] + h[:, 2]                            # height above the box's bottom
     in_floor = np.mod(zf, floor_h)
     cell = np.mod(u + 0.5 * pitch, pitch) - 0.5 * pitch
-    win = side & (zf > floor_h * 0.6) & (in_floor > sill) & (in_floor < sill + wh) & \
+    win = fac_hit & (zf > floor_h * 0.6) & (in_floor > sill) & (in_floor < sill + wh) & \
         (np.abs(cell) < ww / 2)
     if not win.any():
-        return t, cos, refl
-    draw = rng.random(len(t))
+        return t, refl
+    draw = np.full(len(t), 2.0)
+    draw[win] = rng.random(int(win.sum()))
     into = win & (draw < 0.45 * mix)
     lost = win & (draw >= 0.45 * mix) & (draw < 0.8 * mix)
     glass = win & ~into & ~lost
@@ -168,18 +199,19 @@ def _windows(rng, fac, o, d, t, cos, refl, axis, h):
     t[into] += rng.uniform(0.5, 6.0, int(into.sum()))
     t[glass] += 0.15 / np.maximum(cos[glass], 0.2)
     t[lost] = np.inf
-    refl = np.where(into, 0.25, np.where(glass, 0.08, refl))
-    return t, cos, refl
+    return t, np.where(into, 0.25, np.where(glass, 0.08, refl))
 
 
 def cast_cylinders(sweep: Sweep, cyl: np.ndarray):
     """Vertical cylinders: rows of ``x y z0 z1 radius reflectance``."""
-    for x, y, z0, z1, rad, r in cyl:
-        idx = sweep.rays_towards((x, y), rad, z0, z1)
-        if idx is None:
+    for ks in sweep.near_first(cyl):
+        cy = cyl[ks]
+        ray, k = sweep.pairs(cy[:, :2], cy[:, 4], cy[:, 2], cy[:, 3])
+        if not len(ray):
             continue
-        d = sweep.flat[idx]
-        org = sweep.ray_origin(idx)
+        x, y, z0, z1, rad, r = (cy[k, j] for j in range(6))
+        d = sweep.flat[ray]
+        org = sweep.origin[ray % sweep.columns]
         ox, oy = org[:, 0] - x, org[:, 1] - y
         a = d[:, 0] ** 2 + d[:, 1] ** 2
         b = 2 * (d[:, 0] * ox + d[:, 1] * oy)
@@ -188,37 +220,40 @@ def cast_cylinders(sweep: Sweep, cyl: np.ndarray):
         with np.errstate(invalid="ignore", divide="ignore"):
             tc = (-b - np.sqrt(disc)) / (2 * a)
         z = org[:, 2] + tc * d[:, 2]
-        ok = (disc > 0) & (tc > 0) & (z >= z0) & (z <= z1)
+        ok = (disc > 0) & (tc > 0) & (z >= z0) & (z <= z1) & (tc < sweep.best[ray])
         if not ok.any():
             continue
-        idx, tc, d, ox, oy = idx[ok], tc[ok], d[ok], ox[ok], oy[ok]
+        ray, tc, d, ox, oy, rad, r = ray[ok], tc[ok], d[ok], ox[ok], oy[ok], rad[ok], r[ok]
         nx, ny = (ox + tc * d[:, 0]) / rad, (oy + tc * d[:, 1]) / rad
-        sweep.offer(idx, tc, np.abs(nx * d[:, 0] + ny * d[:, 1]), r)
+        sweep.offer_nearest(ray, tc, np.abs(nx * d[:, 0] + ny * d[:, 1]), r)
 
 
 def cast_volumes(sweep: Sweep, vol: np.ndarray, rng: np.random.Generator):
     """Foliage: rows of ``cx cy cz rx ry rz yaw reflectance free_path``."""
-    for cx, cy, cz, rx, ry, rz, yaw, r, mfp in vol:
-        idx = sweep.rays_towards((cx, cy), max(rx, ry), cz - rz, cz + rz)
-        if idx is None:
+    for ks in sweep.near_first(vol):
+        v = vol[ks]
+        ray, k = sweep.pairs(v[:, :2], np.maximum(v[:, 3], v[:, 4]), v[:, 2] - v[:, 5],
+                             v[:, 2] + v[:, 5])
+        if not len(ray):
             continue
-        ca, sa = math.cos(yaw), math.sin(yaw)
-        scale = np.array([rx, ry, rz])
-        org = sweep.ray_origin(idx) - np.array([cx, cy, cz])
-        rot = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
-        o = (org @ rot.T) / scale
-        d = (sweep.flat[idx] @ rot.T) / scale
+        v = v[k]
+        scale = v[:, 3:6]
+        org = sweep.origin[ray % sweep.columns] - v[:, :3]
+        o = _to_local(org, v[:, 6]) / scale
+        d = _to_local(sweep.flat[ray], v[:, 6]) / scale
         a = np.sum(d * d, 1)
         b = np.sum(o * d, 1)
         disc = b * b - a * (np.sum(o * o, 1) - 1.0)
         ok = disc > 0
         if not ok.any():
             continue
-        sq = np.sqrt(np.where(ok, disc, 0.0))
+        ray, v, a, b, disc = ray[ok], v[ok], a[ok], b[ok], disc[ok]
+        sq = np.sqrt(disc)
         t_in = np.maximum((-b - sq) / a, 0.0)
         t_out = (-b + sq) / a
-        t = t_in + rng.exponential(mfp, len(idx))
-        ok &= (t < t_out) & (t_out > 0)
+        t = t_in + rng.exponential(1.0, len(ray)) * v[:, 8]
+        ok = (t < t_out) & (t_out > 0) & (t < sweep.best[ray])
         if ok.any():
-            sweep.offer(idx[ok], t[ok], rng.uniform(0.2, 1.0, int(ok.sum())),
-                        r * rng.uniform(0.7, 1.2, int(ok.sum())))
+            n = int(ok.sum())
+            sweep.offer_nearest(ray[ok], t[ok], rng.uniform(0.2, 1.0, n),
+                                v[ok, 7] * rng.uniform(0.7, 1.2, n))

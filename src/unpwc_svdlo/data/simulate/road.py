@@ -176,6 +176,10 @@ class Ground:
         for lam, amp in ((200.0, 1.0), (90.0, 0.5), (40.0, 0.25)):
             terr += amp * _value_noise(nodes / lam, rng.integers(1 << 30))
         self.base = (elev + terrain_amp * far * terr).reshape(self.shape)
+        # Flat float32 tables (centimetre-exact here; gathers from them are several times
+        # faster than from float64 rows).
+        self._tables = {"base": self.base.ravel().astype(np.float32),
+                        "l": lat.astype(np.float32), "s": s.astype(np.float32)}
         self._seeds = [int(v) for v in rng.integers(1 << 30, size=len(_WAVELENGTHS))]
         self.refl = np.array([MATERIALS[m][0] for m in MATERIAL_NAMES]) * \
             (1.0 + refl_jitter * rng.uniform(-1.0, 1.0, len(MATERIAL_NAMES)))
@@ -189,26 +193,30 @@ class Ground:
         ix, iy = fx.astype(np.int64), fy.astype(np.int64)
         return iy * self.shape[1] + ix, fx - ix, fy - iy
 
-    def _bilinear(self, grid, i, wx, wy):
-        f = grid.reshape(-1)
+    def _lookup(self, x, y, names):
+        """Bilinear values of the named tables at world points, each with its x and y
+        gradients: ``[(value, d/dx, d/dy), ...]``."""
+        i, wx, wy = self._cell(x, y)
         w = self.shape[1]
-        a, b, c, d = f[i], f[i + 1], f[i + w], f[i + w + 1]
-        top, bot = a + wx * (b - a), c + wx * (d - c)
-        val = top + wy * (bot - top)
-        gx = ((b - a) * (1 - wy) + (d - c) * wy) / CELL
-        gy = (bot - top) / CELL
-        return val, gx, gy
+        i1, i2 = i + 1, i + w
+        i3 = i2 + 1
+        out = []
+        for name in names:
+            t = self._tables[name]
+            a, b, c, d = (np.take(t, j).astype(np.float64) for j in (i, i1, i2, i3))
+            top, bot = a + wx * (b - a), c + wx * (d - c)
+            out.append((top + wy * (bot - top), ((b - a) * (1 - wy) + (d - c) * wy) / CELL,
+                        (bot - top) / CELL))
+        return out
 
     def coords(self, x, y):
         """Road coordinates ``(s, l)`` of world points."""
-        i, wx, wy = self._cell(x, y)
-        return self._bilinear(self.s, i, wx, wy)[0], self._bilinear(self.l, i, wx, wy)[0]
+        (s, _, _), (lat, _, _) = self._lookup(x, y, ("s", "l"))
+        return s, lat
 
     def smooth(self, x, y):
         """Height of the smooth surface and its gradient ``(h, dh/dx, dh/dy)``."""
-        i, wx, wy = self._cell(x, y)
-        b, bx, by = self._bilinear(self.base, i, wx, wy)
-        lat, lx, ly = self._bilinear(self.l, i, wx, wy)
+        (b, bx, by), (lat, lx, ly) = self._lookup(x, y, ("base", "l"))
         p, dp = self.lateral.h_and_slope(lat)
         return b + p, bx + dp * lx, by + dp * ly
 
@@ -270,15 +278,17 @@ class Ground:
         active = np.flatnonzero(np.isfinite(start) & (start < max_range * 1.2))
         tt = np.minimum(start[active], max_range * 1.2)
         o, d = origin[active], dirs[active]
-        ok = np.zeros(len(active), dtype=bool)
-        for _ in range(8):
-            p = o + tt[:, None] * d
+        todo = np.arange(len(active))
+        for _ in range(8):                       # Newton, on the rays not yet converged
+            p = o[todo] + tt[todo, None] * d[todo]
             h, gx, gy = self.smooth(p[:, 0], p[:, 1])
             f = p[:, 2] - h
-            fp = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
-            ok = np.abs(f) < 2e-3
+            fp = d[todo, 2] - gx * d[todo, 0] - gy * d[todo, 1]
             step = np.where(fp < -1e-4, -f / np.minimum(fp, -1e-4), 0.0)
-            tt = np.clip(tt + np.clip(step, -20.0, 20.0), 0.3, max_range * 1.2)
+            tt[todo] = np.clip(tt[todo] + np.clip(step, -20.0, 20.0), 0.3, max_range * 1.2)
+            todo = todo[np.abs(f) >= 1e-3]
+            if not len(todo):
+                break
         p = o + tt[:, None] * d
         h, gx, gy = self.smooth(p[:, 0], p[:, 1])
         fp = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
@@ -297,23 +307,24 @@ class Ground:
         return t, cos, refl
 
 
+_LATTICE_BITS = 10
+_LATTICE = (np.random.default_rng(0x5EED).random((1 << 2 * _LATTICE_BITS), dtype=np.float32)
+            * 2.0 - 1.0)
+
+
 def _value_noise(pts: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth value noise in [-1, 1] on a unit lattice at 2-D points (M, 2): hashed lattice
-    values (integer arithmetic, identical on every machine), smoothstep-interpolated."""
+    """Smooth value noise in [-1, 1] on a unit lattice at 2-D points (M, 2): lattice values
+    from one fixed random table (1024 x 1024, periodic; PCG64, identical on every machine),
+    entered at an offset drawn from ``seed``, smoothstep-interpolated."""
     f = np.floor(pts)
     w = pts - f
     w = w * w * (3.0 - 2.0 * w)
-    i = f.astype(np.int64)
-
-    def lattice(ix, iy):
-        h = (ix * 374761393 + iy * 668265263 + seed * 2147483647) & 0xFFFFFFFF
-        h = ((h ^ (h >> 13)) * 1274126177) & 0xFFFFFFFF
-        h ^= h >> 16
-        return (h & 0xFFFF) / 32767.5 - 1.0
-
-    a = lattice(i[:, 0], i[:, 1])
-    b = lattice(i[:, 0] + 1, i[:, 1])
-    c = lattice(i[:, 0], i[:, 1] + 1)
-    d = lattice(i[:, 0] + 1, i[:, 1] + 1)
+    mask = (1 << _LATTICE_BITS) - 1
+    ix = (f[:, 0].astype(np.int64) + seed) & mask
+    iy = (f[:, 1].astype(np.int64) + (seed >> _LATTICE_BITS)) & mask
+    jx, jy = (ix + 1) & mask, (iy + 1) & mask
+    row, row1 = iy << _LATTICE_BITS, jy << _LATTICE_BITS
+    a, b = np.take(_LATTICE, row + ix), np.take(_LATTICE, row + jx)
+    c, d = np.take(_LATTICE, row1 + ix), np.take(_LATTICE, row1 + jx)
     top = a + w[:, 0] * (b - a)
     return top + w[:, 1] * (c + w[:, 0] * (d - c) - top)
