@@ -7,8 +7,10 @@ line a frame), ``DIR/NAME_tum.txt`` (TUM format, the lidar frame of frame 0, the
 timestamps), ``DIR/NAME.png`` (top view), ``DIR/NAME_config.json`` (what the run was made
 with) and, when ground truth exists, ``DIR/NAME_metrics.json`` (t_rel, r_rel, ATE, frames,
 frames per second). ``--device`` is ``auto`` (CUDA when usable), ``cpu`` or ``cuda``. Bad
-input ends in one ``error:`` line and exit code 1. Heavy imports stay inside the commands
-so that ``--help`` and ``--version`` are quick; the work is in :mod:`unpwc_svdlo.cli_run`.
+input ends in one ``error:`` line and exit code 1; ``run`` also exits with 3 when it
+finished but skipped frames, and 130 when interrupted (:data:`RUN_EXIT_CODES`). Heavy
+imports stay inside the commands so that ``--help`` and ``--version`` are quick; the work
+is in :mod:`unpwc_svdlo.cli_run`.
 """
 
 from __future__ import annotations
@@ -21,8 +23,9 @@ from typing import Optional
 
 import typer
 
-from unpwc_svdlo.cli_run import (CliError, check_device, check_refine, open_kitti, reported,
-                                 summary, tracked, write_outputs)
+from unpwc_svdlo.cli_run import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_SKIPPED, CliError,
+                                 check_bad_frames, check_device, check_refine, open_kitti,
+                                 reported, summary, tracked, write_outputs)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Deep unsupervised lidar odometry (UnPWC-SVDLO) and its tools.")
@@ -34,6 +37,12 @@ PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
 BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
                      "1 on the CPU).")
 BENCHES = ("kernels", "model", "odometry")
+RUN_EXIT_CODES = (f"Exit codes: 0 every frame estimated; {EXIT_SKIPPED} finished, but frames "
+                  f"were skipped (each got the constant-velocity guess; NAME_config.json and "
+                  f"NAME_metrics.json list them with their reasons); {EXIT_ERROR} an error "
+                  f"(bad input, or one that stopped the run); {EXIT_INTERRUPTED} interrupted "
+                  f"(Ctrl-C). A run stopped by an error or Ctrl-C still writes the poses of "
+                  f"the frames done, marked \"partial\": true in NAME_config.json.")
 
 
 def _version(value: bool):
@@ -146,15 +155,17 @@ def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, met
                    "7x faster (docs/benchmarks.md)")
 
 
-def _frame_stats(traj, wall: float) -> dict:
+def _frame_stats(traj, wall: float, total: int | None = None) -> dict:
     import numpy as np
+
+    from unpwc_svdlo.cli_run import frames_record
 
     return {"fps_wall": len(traj) / wall if wall > 0 else float("inf"),
             "degenerate_frames": [int(i) for i in np.flatnonzero(traj.degenerate)],
-            "skipped_frames": traj.skipped_frames}
+            **frames_record(traj, len(traj) if total is None else total)}
 
 
-@app.command()
+@app.command(epilog=RUN_EXIT_CODES)
 def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         data: Optional[Path] = typer.Option(None, help="Root of a KITTI layout."),
         seq: Optional[str] = typer.Option(None, help="Sequence name under --data."),
@@ -167,24 +178,58 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         config: Optional[Path] = typer.Option(None, help="Training config JSON whose model "
                                               "and preprocess sections to use."),
         refine: Optional[str] = REFINE, device: str = DEVICE,
-        batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
+        batch_size: Optional[int] = BATCH,
+        bad_frames: str = typer.Option(
+            "skip", callback=check_bad_frames,
+            help=f"skip: a scan that cannot be read or used gets the constant-velocity guess, "
+            f"a warning and a line in NAME_config.json, and the run goes on (exit code "
+            f"{EXIT_SKIPPED}); raise: stop at it (exit code {EXIT_ERROR})."),
+        progress: bool = PROGRESS):
     """Lidar odometry on a KITTI sequence or a folder of scans."""
-    from unpwc_svdlo.cli_run import make_odometry, odometry_config, open_input, run_odometry
+    from unpwc_svdlo.cli_run import (make_odometry, odometry_config, open_input, run_odometry,
+                                     write_partial)
 
-    with reported("run"):
-        sequence = open_input(data, seq, scans, poses)
-        odo, used = make_odometry(weights, lite, config, device, refine, "run", batch_size)
-        traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
-        name = sequence.name
-        cfg = odometry_config(odo, command="run", weights=used,
-                              input=str(getattr(sequence, "path", scans or data)))
-        stats = _frame_stats(traj, wall)
-        m = write_outputs(out, name, traj.poses, traj.timestamps, traj.runtime,
-                          sequence.poses, sequence.Tr, cfg, stats)
+    try:
+        with reported("run"):
+            sequence = open_input(data, seq, scans, poses)
+            odo, used = make_odometry(weights, lite, config, device, refine, "run",
+                                      batch_size, bad_frames)
+            name = sequence.name
+            cfg = odometry_config(odo, command="run", weights=used,
+                                  input=str(getattr(sequence, "path", scans or data)))
+            try:
+                traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
+            except KeyboardInterrupt:
+                typer.echo(f"interrupted: {write_partial(out, sequence, odo, cfg, 'Ctrl-C')}",
+                           err=True)
+                raise
+            except BaseException as err:
+                why = " ".join(str(err).split()) or type(err).__name__
+                said = write_partial(out, sequence, odo, cfg, f"{type(err).__name__}: {why}")
+                typer.echo(f"note: the run stopped; {said}", err=True)
+                raise
+            stats = _frame_stats(traj, wall, len(sequence))
+            m = write_outputs(out, name, traj.poses, traj.timestamps, traj.runtime,
+                              sequence.poses, sequence.Tr, {**cfg, **_frames_only(stats)},
+                              stats)
+    except KeyboardInterrupt:
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     fps = (len(traj) - 1) / max(float(traj.runtime[1:].sum()), 1e-12) if len(traj) > 1 else 0
     msg = f"{len(traj)} frames -> {out / (name + '.txt')}; {fps:.1f} frames/s on {odo.device}" \
           f" ({stats['fps_wall']:.1f} with reading)"
     typer.echo(msg + (f"; {summary(m)}" if m else " (no ground truth: no metrics)"))
+    skipped = [s["frame"] for s in stats["skipped_frames"]]
+    if skipped:
+        shown = ", ".join(map(str, skipped[:10])) + (", ..." if len(skipped) > 10 else "")
+        typer.echo(f"warning: {len(skipped)} of {len(traj)} frames skipped ({shown}): they "
+                   f"got the constant-velocity guess; {name}_config.json lists them with "
+                   f"their reasons", err=True)
+        raise typer.Exit(EXIT_SKIPPED)
+
+
+def _frames_only(stats: dict) -> dict:
+    """The part of :func:`_frame_stats` that ``NAME_config.json`` records too."""
+    return {k: stats[k] for k in ("partial", "frames_done", "frames_total", "skipped_frames")}
 
 
 @app.command("eval")

@@ -5,7 +5,9 @@ Outputs of a sequence ``NAME`` in ``--out DIR`` (see ``cli.py``'s docstring):
 ``NAME.txt`` (KITTI format, cam0 frame of frame 0 via ``Tr``; the identity ``Tr`` where the
 data has no camera), ``NAME_tum.txt`` (TUM format, lidar frame of frame 0, the sequence's
 timestamps), ``NAME.png`` (top view, lidar frame), ``NAME_metrics.json`` (with ground
-truth) and ``NAME_config.json`` (everything the run was made with).
+truth) and ``NAME_config.json`` (everything the run was made with, and which frames it did
+and skipped: :func:`frames_record`). A run stopped by an error or Ctrl-C writes the same
+files for the frames done before it stopped (:func:`write_partial`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,11 @@ from pathlib import Path
 import typer
 
 DEVICES = ("auto", "cpu", "cuda")
+BAD_FRAMES = ("skip", "raise")
+# Exit codes of `run` (its help and docs/odometry.md): finished with every frame estimated;
+# an error (bad input, or one that stopped the run); finished, but frames were skipped;
+# interrupted by Ctrl-C (128 + SIGINT, as shells report it).
+EXIT_OK, EXIT_ERROR, EXIT_SKIPPED, EXIT_INTERRUPTED = 0, 1, 3, 130
 ERRORS = (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError,
           RuntimeError, ImportError)
 
@@ -47,6 +54,12 @@ def check_device(value: str) -> str:
     base, _, index = value.partition(":")
     if base not in DEVICES or (index and (base != "cuda" or not index.isdigit())):
         raise typer.BadParameter(f"device must be auto, cpu, cuda or cuda:N, got {value!r}")
+    return value
+
+
+def check_bad_frames(value: str) -> str:
+    if value not in BAD_FRAMES:
+        raise typer.BadParameter(f"bad-frames must be skip or raise, got {value!r}")
     return value
 
 
@@ -126,7 +139,8 @@ def load_train_config(path: Path | None):
 
 
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
-                  refine: str | None, command: str, batch_size: int | None = None):
+                  refine: str | None, command: str, batch_size: int | None = None,
+                  bad_frames: str = "skip"):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
     shipped weights: ``lite`` with ``--lite``, otherwise what
     :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``)."""
@@ -135,7 +149,7 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
     from unpwc_svdlo import odometry
 
     cfg = load_train_config(config)
-    kw = dict(device=device, refine=refine)
+    kw = dict(device=device, refine=refine, bad_frames=bad_frames)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if cfg is not None:
@@ -180,21 +194,60 @@ def odometry_config(odo, **extra) -> dict:
 
 def run_odometry(odo, frames, timestamps, progress: bool):
     """``(Trajectory, wall seconds)`` over ``frames`` under a progress bar; the wall time
-    includes reading the scans."""
+    includes reading the scans. A sequence's unreadable scan files are bad frames
+    (``Sequence.scans(unreadable="mark")``). The warnings (skipped frames) are shown, also
+    when the run stops early (``odo.partial_trajectory`` then holds the frames done)."""
     import warnings
 
+    from unpwc_svdlo.data import Sequence
+
     total = len(frames) if hasattr(frames, "__len__") else None
+    scans = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        traj = odo.run(tracked(frames, total, "odometry", progress), progress=False,
-                       timestamps=timestamps)
-    wall = time.perf_counter() - t0
-    for w in caught[:5]:
-        typer.echo(f"warning: {w.message}", err=True)
-    if len(caught) > 5:
-        typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
-    return traj, wall
+        try:
+            traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
+                           timestamps=timestamps)
+        finally:
+            for w in caught[:5]:
+                typer.echo(f"warning: {w.message}", err=True)
+            if len(caught) > 5:
+                typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
+    return traj, time.perf_counter() - t0
+
+
+def frames_record(traj, total: int | None) -> dict:
+    """What ``NAME_config.json`` and ``NAME_metrics.json`` say about a run's frames:
+    ``partial`` (it stopped early), ``frames_done`` of ``frames_total`` (None: unknown),
+    and ``skipped_frames``: ``[{"frame": index, "reason": why}]``."""
+    return {"partial": bool(traj.partial), "frames_done": len(traj), "frames_total": total,
+            "skipped_frames": [{"frame": i, "reason": traj.reasons.get(i, "")}
+                               for i in traj.skipped_frames]}
+
+
+def write_partial(out: Path, seq, odo, config: dict, stopped_by: str) -> str:
+    """After a run stopped early: write the files of the frames it did
+    (``odo.partial_trajectory``) as a finished run's, with ``"partial": true`` and
+    ``stopped_by`` in ``NAME_config.json`` and ``NAME_metrics.json`` (metrics against the
+    ground truth of those frames, from 2 frames on). Returns what to tell the user; never
+    raises, so that the error that stopped the run is the one reported."""
+    traj = odo.partial_trajectory
+    total = len(seq) if hasattr(seq, "__len__") else None
+    if traj is None:
+        return "no frame was done, no poses written"
+    n = len(traj)
+    record = {**frames_record(traj, total), "stopped_by": stopped_by}
+    gt = getattr(seq, "poses", None)
+    try:
+        write_outputs(out, seq.name, traj.poses, traj.timestamps, traj.runtime,
+                      gt[:n] if gt is not None and n >= 2 else None, getattr(seq, "Tr", None),
+                      {**config, **record}, record)
+    except Exception as err:   # noqa: BLE001 - reported as a note, the run's error goes on
+        return f"could not write all the files of the {n} frames done ({err})"
+    of = f" of {total}" if total is not None else ""
+    return (f"wrote the poses of the {n}{of} frames done to {out / (seq.name + '.txt')}, "
+            f"marked partial in {seq.name}_config.json")
 
 
 # ---- output ------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import torch
 
 from unpwc_svdlo import ops
 from unpwc_svdlo._prefetch import Prefetcher
+from unpwc_svdlo.data.base import Sequence, UnreadableScan
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
 from unpwc_svdlo.geometry import compose, nearest_rigid, to_matrix
 from unpwc_svdlo.loading import load_state, load_weights, resolve_device
@@ -121,7 +122,9 @@ class Odometry:
             ``num_points`` = ``config.num_points[0]``).
         bad_frames: ``"skip"`` (warn, constant-velocity guess, flagged ``skipped``) or
             ``"raise"`` (ValueError) for empty, non-finite or too sparse scans and
-            non-finite network outputs. Wrong types and shapes always raise.
+            non-finite network outputs; for a scan file its reader refused
+            (:class:`~unpwc_svdlo.data.base.UnreadableScan`) ``"raise"`` raises the
+            reader's own error. Wrong types and shapes always raise.
         degeneracy_threshold: frames scoring above it are flagged ``degenerate``.
         min_points: fewest finite points a usable scan holds (default ``num_points[0] // 4``).
         refine_config: the hybrid mode's :class:`RefineConfig`.
@@ -225,6 +228,7 @@ class Odometry:
         self._prev_pose = np.eye(4)       # pose of the last good frame
         self._velocity = np.eye(4)        # the sensor's last one-frame motion
         self.info: FrameInfo | None = None
+        self.partial_trajectory: Trajectory | None = None   # see run()
         if self.local_map is not None:
             self.local_map.clear()
 
@@ -238,6 +242,11 @@ class Odometry:
         # ``kind`` given: ``scan`` went through _as_tensor already (or is None, when
         # ``prepared`` holds its preprocessing).
         t0 = time.perf_counter()
+        if kind is None and isinstance(scan, UnreadableScan):
+            frame = self._unreadable(scan)
+            if frame.error is not None:
+                raise frame.error
+            scan, prepared, kind = None, frame.prep, frame.kind
         tensor, kind = _as_tensor(scan) if kind is None else (scan, kind)
         with torch.inference_mode():
             info = self._step(tensor, prepared, ahead)
@@ -368,6 +377,13 @@ class Odometry:
         except _BadFrame as bad:
             return bad
 
+    def _unreadable(self, scan: UnreadableScan) -> _Frame:
+        """A scan file its reader refused: a bad frame with the reader's reason, or with
+        ``bad_frames="raise"`` the reader's own error, raised at its frame."""
+        if self.bad_frames == "raise":
+            return _Frame(error=scan.error)
+        return _Frame("numpy", prep=_BadFrame(scan.reason))
+
     # -- run: chunks, and the pipeline that prepares them ahead -------------------------------
     # True: scans are also prepared in the pipeline's stage thread (on CUDA: pinned, copied
     # and preprocessed on a second stream while the network works). None (the default): on
@@ -397,6 +413,8 @@ class Odometry:
         keep_raw = self.local_map is not None     # the refinement's map takes the raw points
 
         def load(scan) -> _Frame:
+            if isinstance(scan, UnreadableScan):
+                return self._unreadable(scan)
             try:
                 tensor, kind = _as_tensor(scan)
             except (TypeError, ValueError) as err:
@@ -457,7 +475,9 @@ class Odometry:
             except Exception as err:   # noqa: BLE001  (run raises it after the frames before)
                 error = err
                 break
-            if not isinstance(item, _Frame):
+            if isinstance(item, UnreadableScan):
+                item = self._unreadable(item)
+            elif not isinstance(item, _Frame):
                 try:
                     tensor, kind = _as_tensor(item)
                     item = _Frame(kind, tensor=tensor)
@@ -479,11 +499,12 @@ class Odometry:
         t0 = time.perf_counter()
         preps, ahead = [f.prep for f in frames], None
         with torch.inference_mode():
-            if preps[0] is not None:              # prepared ahead by the stage thread
-                self._adopt(frames)
-            elif len(frames) > 1:
-                preps = [self._try_prepare(f.tensor) for f in frames]
+            self._adopt(frames)                   # what the stage thread prepared ahead
             if len(frames) > 1:
+                # Frames not prepared ahead are prepared here (an unreadable file's frame
+                # comes with its bad-frame reason).
+                preps = [self._try_prepare(f.tensor) if p is None else p
+                         for f, p in zip(frames, preps)]
                 ahead = self._lookahead(preps)
         shared = (time.perf_counter() - t0) / len(frames)
         for f, prep in zip(frames, preps):
@@ -505,18 +526,31 @@ class Odometry:
         and processed on the calling thread. The results are the same either way; what the
         iterable raises is raised here, at its frame, after the frames before it. Pass 0
         when the iterable must not run ahead (it depends on the poses, say).
+
+        A :class:`~unpwc_svdlo.data.Sequence` is read with ``scans(unreadable="mark")``: a
+        scan file its reader refuses is a bad frame (``bad_frames="skip"``: skipped, its
+        reason ``could not read NAME: ...``; ``"raise"``: the reader's error, at its frame),
+        and the frames after it go on. An iterable may also yield such
+        :class:`~unpwc_svdlo.data.base.UnreadableScan` s itself.
+
+        When an exception stops the run (Ctrl-C, an error of the iterable or the network,
+        ``bad_frames="raise"``), ``self.partial_trajectory`` holds the :class:`Trajectory`
+        of the frames done before it (``partial=True``; None when none was) as it leaves.
         """
         depth = self._prefetch_depth(prefetch)
         self.reset()
+        if timestamps is None:
+            timestamps = getattr(frames, "timestamps", None)
         total = len(frames) if progress and hasattr(frames, "__len__") else None
+        source = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
         if depth == 0:
-            feed = iter(frames)
+            feed = iter(source)
         else:
             ahead = self.device.type == "cuda" if self._prepare_ahead is None \
                 else bool(self._prepare_ahead)
             stream = torch.cuda.Stream(self.device, priority=_PREP_STREAM_PRIORITY) \
                 if ahead and self.device.type == "cuda" else None
-            feed = Prefetcher(frames, depth, stage=self._stage(stream) if ahead else None,
+            feed = Prefetcher(source, depth, stage=self._stage(stream) if ahead else None,
                               name="odometry-prefetch")
         poses, infos, kind, bar = [], [], None, None
         try:
@@ -534,6 +568,10 @@ class Odometry:
                         bar.update(len(chunk))
                 if error is not None:
                     raise error
+        except BaseException:
+            if infos:
+                self.partial_trajectory = _trajectory(poses, infos, kind, timestamps, True)
+            raise
         finally:
             if depth:
                 feed.close()
@@ -541,17 +579,25 @@ class Odometry:
                 bar.close()
         if not poses:
             raise ValueError("Odometry.run: no frames")
-        if timestamps is None:
-            timestamps = getattr(frames, "timestamps", None)
-        stamps = np.arange(len(poses), dtype=np.float64) if timestamps is None else \
-            np.asarray(timestamps, dtype=np.float64).reshape(-1)
-        if len(stamps) != len(poses):
-            raise ValueError(f"Odometry.run: {len(stamps)} timestamps for {len(poses)} frames")
-        out = np.stack(poses)
-        return Trajectory(
-            poses=out if kind == "numpy" else torch.from_numpy(out).to(kind), timestamps=stamps,
-            runtime=np.array([i.runtime for i in infos]),
-            score=np.array([i.score for i in infos]),
-            degenerate=np.array([i.degenerate for i in infos]),
-            skipped=np.array([i.skipped for i in infos]),
-            reasons={i.index: i.reason for i in infos if i.skipped})
+        return _trajectory(poses, infos, kind, timestamps, False)
+
+
+def _trajectory(poses: list, infos: list, kind, timestamps, partial: bool) -> Trajectory:
+    """``run``'s result from its per-frame poses and infos; a ``partial`` one (the frames
+    done before an exception) takes the first of the timestamps, or the frame indices where
+    too few were given."""
+    n = len(infos)                  # a pose is appended before its info
+    stamps = np.arange(n, dtype=np.float64) if timestamps is None else \
+        np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    if partial:
+        stamps = stamps[:n] if len(stamps) >= n else np.arange(n, dtype=np.float64)
+    elif len(stamps) != n:
+        raise ValueError(f"Odometry.run: {len(stamps)} timestamps for {n} frames")
+    out = np.stack(poses[:n])
+    return Trajectory(
+        poses=out if kind == "numpy" else torch.from_numpy(out).to(kind), timestamps=stamps,
+        runtime=np.array([i.runtime for i in infos]),
+        score=np.array([i.score for i in infos]),
+        degenerate=np.array([i.degenerate for i in infos]),
+        skipped=np.array([i.skipped for i in infos]),
+        reasons={i.index: i.reason for i in infos if i.skipped}, partial=partial)

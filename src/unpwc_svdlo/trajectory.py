@@ -30,7 +30,8 @@ class FrameInfo:
 class Trajectory:
     """Poses (K, 4, 4) float64 of every frame in the first frame's lidar frame (numpy or
     torch, as the scans were), with per-frame numpy arrays (K,): ``timestamps`` (s),
-    ``runtime`` (s), degeneracy ``score``, ``degenerate`` and ``skipped`` flags."""
+    ``runtime`` (s), degeneracy ``score``, ``degenerate`` and ``skipped`` flags.
+    ``partial``: the run stopped early and these are the frames done before it stopped."""
 
     poses: np.ndarray | torch.Tensor
     timestamps: np.ndarray
@@ -39,6 +40,7 @@ class Trajectory:
     degenerate: np.ndarray
     skipped: np.ndarray
     reasons: dict = field(default_factory=dict)   # frame index -> why it was skipped
+    partial: bool = False
 
     def __len__(self) -> int:
         return len(self.poses)

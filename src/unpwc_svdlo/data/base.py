@@ -17,8 +17,10 @@ from unpwc_svdlo.data.poses import parse_numbers as _numbers
 from unpwc_svdlo.data.poses import read_kitti_poses
 from unpwc_svdlo.data.scans import read_scan
 
-__all__ = ["Sequence", "ScanList", "open_sequence", "read_kitti_poses", "read_times",
-           "DATASETS", "dataset"]
+__all__ = ["Sequence", "ScanList", "UnreadableScan", "open_sequence", "read_kitti_poses",
+           "read_times", "DATASETS", "dataset"]
+
+UNREADABLE = ("raise", "mark")
 
 
 @runtime_checkable
@@ -31,6 +33,8 @@ class Sequence(Protocol):
     camera frame); ``poses`` (K, 4, 4) float64 lidar-frame poses of each scan in the
     frame of the world, or ``None`` without ground truth; ``poses_cam`` the poses as
     the dataset ships them (KITTI: cam0), or ``None``.
+    ``scans(unreadable="mark")`` iterates as ``iter(seq)`` does, but yields an
+    :class:`UnreadableScan` for a file its reader refuses and goes on.
     """
 
     name: str
@@ -44,6 +48,8 @@ class Sequence(Protocol):
     def __getitem__(self, i: int) -> np.ndarray: ...
 
     def __iter__(self) -> Iterator[np.ndarray]: ...
+
+    def scans(self, unreadable: str = "raise") -> Iterator[np.ndarray | UnreadableScan]: ...
 
     def pairs(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]: ...
 
@@ -65,8 +71,29 @@ class ScanList:
         return self._read(self.files[int(i) % k])
 
     def __iter__(self) -> Iterator[np.ndarray]:
+        return self.scans()
+
+    def scans(self, unreadable: str = "raise") -> Iterator[np.ndarray | UnreadableScan]:
+        """Yield every frame's scan in order. ``unreadable="raise"`` (as iterating the
+        sequence does): a file the reader refuses raises its error, which ends the
+        iteration. ``"mark"``: such a file (the reader's ``ValueError`` or ``OSError``)
+        yields an :class:`UnreadableScan` in its place and the iteration goes on, for a
+        consumer that handles bad frames one by one (``Odometry.run``)."""
+        if unreadable not in UNREADABLE:
+            raise ValueError(f"scans: unreadable must be one of {UNREADABLE}, got "
+                             f"{unreadable!r}")
+        return self._scans(unreadable == "mark")
+
+    def _scans(self, mark: bool) -> Iterator[np.ndarray | UnreadableScan]:
         for f in self.files:
-            yield self._read(f)
+            if not mark:
+                yield self._read(f)
+                continue
+            try:
+                scan = self._read(f)
+            except (OSError, ValueError) as err:
+                scan = UnreadableScan(f, err)
+            yield scan
 
     def _read(self, path: Path) -> np.ndarray:
         """One frame's (N, 4) float32 scan; a dataset with its own format overrides this."""
@@ -90,6 +117,26 @@ class ScanList:
             raise ValueError(f"{where}: {len(self.timestamps)} timestamps for {k} scans")
         if self.poses is not None and len(self.poses) != k:
             raise ValueError(f"{where}: {len(self.poses)} poses for {k} scans")
+
+
+class UnreadableScan:
+    """What :meth:`ScanList.scans` yields with ``unreadable="mark"`` for a scan file its
+    reader refused: the file's ``path``, the reader's ``error`` and a one-line ``reason``."""
+
+    __slots__ = ("path", "error")
+
+    def __init__(self, path: str | os.PathLike, error: BaseException):
+        self.path, self.error = Path(path), error
+
+    @property
+    def reason(self) -> str:
+        """``could not read NAME: what the reader said`` (without its leading path)."""
+        msg = " ".join(str(self.error).split()) or type(self.error).__name__
+        msg = msg.removeprefix(f"{self.path}: ")
+        return f"could not read {self.path.name}: {msg}"
+
+    def __repr__(self) -> str:
+        return f"UnreadableScan({str(self.path)!r}, {self.reason!r})"
 
 
 def read_times(path: str | os.PathLike) -> np.ndarray:
