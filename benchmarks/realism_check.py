@@ -35,7 +35,7 @@ import numpy as np
 
 # Typical mean speed of each family (m/s), to pick the frame count for the distance.
 MEAN_SPEED = {"urban": 7.0, "suburban": 8.0, "highway": 19.0, "rural": 13.0,
-              "parking": 2.8, "tunnel": 15.0}
+              "parking": 4.0, "tunnel": 15.0}
 OTHER_SENSORS = {"vlp16": ("urban", "rural"), "hdl32": ("suburban", "parking"),
                  "os64": ("highway", "urban"), "os128": ("rural", "tunnel")}
 METHODS = ("kiss", "kiss_deskew", "po2pl")

@@ -160,7 +160,7 @@ def test_weather_and_traffic_change_the_scan():
 
 
 def test_drives_vary_speed_and_stay_within_the_family_limits():
-    for scene, hi in (("highway", 25.5), ("parking", 7.5), ("urban", 15.0)):
+    for scene, hi in (("highway", 25.5), ("parking", 9.0), ("urban", 15.0)):
         r = simulate_sequence(SimConfig(frames=30, seed=3, scene=scene, sensor="vlp16",
                                         azimuth_steps=32))
         speed = np.linalg.norm(np.diff(r[1][:, :3, 3], axis=0), axis=1) * 10

@@ -71,7 +71,7 @@ def _legacy() -> dict:
 
 # Frames of each test drive: 200 m or more at the family's speeds (checked when written:
 # scripts/make_sim_data.py prints each sequence's metres and the manifest keeps them).
-_TEST_FRAMES = {"urban": 420, "suburban": 330, "highway": 140, "rural": 220, "parking": 800,
+_TEST_FRAMES = {"urban": 420, "suburban": 330, "highway": 140, "rural": 220, "parking": 600,
                 "tunnel": 160}
 # Mean distance of one drive of each family at its frame count (for the training mix).
 _TRAIN_FRAMES = {"urban": 120, "highway": 80, "rural": 100, "parking": 150, "tunnel": 80}

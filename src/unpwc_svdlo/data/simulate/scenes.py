@@ -384,7 +384,7 @@ def parking(rng) -> Layout:
                   "lamps, buildings at the edges, slow driving with tight turns",
                   _segments((25, 70), (6, 9), (6, 9), 0.85, (1.4, 1.6)),
                   0.01, 0.3, 0.3, lat,
-                  DriveStyle((2.5, 6.5), a_lat=2.0, accel=1.2, brake=2.0, stop_every=70.0,
+                  DriveStyle((3.0, 8.0), a_lat=2.0, accel=1.2, brake=2.0, stop_every=120.0,
                              stop_wait=(1.0, 4.0), start_at_rest=0.5, bumps=0.5),
                   0.0, aisle / 2, furnish)
 
@@ -416,9 +416,16 @@ def tunnel(rng) -> Layout:
         start = max(b.s_lo, portal)
         for sg in (-1, 1):
             b.slab(start, b.s_hi, mid + sg * half, mid + sg * (half + walk), 0.25)
-            b.wall(start, b.s_hi, mid + sg * wall, height, 0.6, 0.3, bottom=-0.3, seg=5.0)
-            for s in np.arange(start + r.uniform(50, 150), b.s_hi, r.uniform(120, 250)):
-                b.wall(s, s + 3.0, mid + sg * (wall + 2.2), height, 0.6, 0.3)   # niche
+            # The wall, broken by emergency niches: 3 m gaps with a back wall 2 m deeper.
+            niches = np.arange(start + r.uniform(50, 150), b.s_hi, r.uniform(120, 250))
+            s0 = start
+            for s in niches:
+                b.wall(s0, s, mid + sg * wall, height, 0.6, 0.3, bottom=-0.3, seg=5.0)
+                b.wall(s, s + 3.0, mid + sg * (wall + 2.2), height, 0.6, 0.3, bottom=-0.3)
+                for e in (s, s + 3.0):
+                    b.wall(e - 0.3, e, mid + sg * (wall + 1.1), height, 2.2, 0.3, bottom=-0.3)
+                s0 = s + 3.0
+            b.wall(s0, b.s_hi, mid + sg * wall, height, 0.6, 0.3, bottom=-0.3, seg=5.0)
             b.wall(start, b.s_hi, mid + sg * (wall - 0.4), 0.08, 0.15, 0.5,
                    bottom=height - 1.2, seg=6.0)     # cable tray
         s = start
