@@ -49,7 +49,7 @@ def weights(tmp_path_factory):
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, seq="00", frames=6, seed=3)
+    simulate(out, seq="00", frames=6, seed=3, scene="legacy-street")
     return out
 
 

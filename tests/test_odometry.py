@@ -705,7 +705,7 @@ def test_from_pretrained(tmp_path, monkeypatch, street):
 # -- files and sequences ---------------------------------------------------------------------
 
 def test_trajectory_files_and_sequences(tmp_path):
-    folder = simulate(tmp_path / "sim", seq="00", frames=3, seed=1)
+    folder = simulate(tmp_path / "sim", seq="00", frames=3, seed=1, scene="legacy-street")
     seq = open_sequence(tmp_path / "sim", "00")
     traj = make_odo(model=GroundTruthStandIn(list(seq), seq.poses)).run(seq, progress=False)
     np.testing.assert_array_equal(traj.timestamps, seq.timestamps)
