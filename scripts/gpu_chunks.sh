@@ -33,7 +33,13 @@ set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-300}; PHASE=${PHASE:-1}; DEV=${DEV:-cuda}
-TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11,13,14}; TEST=${TEST:-07,08,09,10}
+# SPLIT=cross-domain: train and validate on that split of unpwc_svdlo.data.splits (its
+# train and val roles unless TRAIN / VAL are given); the default is the legacy streets.
+SPLIT=${SPLIT:-legacy}
+role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('$SPLIT', '$1')))"; }
+if [ "$SPLIT" = legacy ]; then
+  TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11,13,14}; TEST=${TEST:-07,08,09,10}
+fi
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 touch runs/.call_start   # epoch_NNN.pt files newer than this are this call's
 H='model.head='
@@ -50,6 +56,9 @@ if [ "$DEV" = cuda ]; then
   nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv,noheader
 fi
 stamp built
+if [ "$SPLIT" != legacy ]; then
+  TRAIN=${TRAIN:-$(role train)}; VAL=${VAL:-$(role val)}; TEST=${TEST:-$(role test)}
+fi
 
 export_weights() {
   python - "$OUT" "${KEEP:-3}" <<'EOF'
@@ -86,7 +95,7 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
 fi
 # The test streets only for phase 3, which scores them (streets already there are kept).
 SEQS="$TRAIN,$VAL"; [ "$PHASE" = 3 ] && SEQS="$SEQS,$TEST"
-[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --split legacy --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
+[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --split "$SPLIT" --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
   > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
 stamp simulated
 if [ -n "${DEADLINE:-}" ]; then
