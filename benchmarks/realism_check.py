@@ -1,7 +1,7 @@
 """Realism check of the simulator: classical odometry on raw simulated scans.
 
     python benchmarks/realism_check.py OUT [--plan default|full] [--metres 200]
-                                           [--methods kiss,kiss_deskew,po2pl] [--only urban:hdl64]
+                                           [--methods kiss,po2pl] [--only urban:hdl64]
 
 On real drives KISS-ICP is accurate out of the box (about 0.5 % t_rel on KITTI's raw
 scans); on a simulator whose ground is a perfect plane and whose ring pattern moves with
@@ -10,9 +10,10 @@ about 1 % or better on every scene family but the tunnel (whose walls leave the 
 the tube unobserved). Each (scene family, sensor) pair of the plan is simulated raw (sweep
 distortion in, as a sensor reports it) for at least ``--metres`` of driving, and each method
 runs on its scans: ``kiss`` (KISS-ICP as it runs on KITTI: no per-point time, no
-deskewing), ``kiss_deskew`` (KISS-ICP deskewing with per-point times from the azimuth),
-``po2pl`` (our frame-to-frame ICP-po2pl). The KITTI metric needs 100 m segments, hence the
-length.
+deskewing; the target), ``po2pl`` (our frame-to-frame ICP-po2pl) and, on request,
+``kiss_deskew`` (KISS-ICP deskewing with per-point times from the azimuth; it refers each
+scan to the end of its sweep, our ground truth to its middle, so its figures are for
+information). The KITTI metric needs 100 m segments, hence the length.
 
 Plans: ``default`` is every family with the HDL-64E-like sensor (KITTI's) plus each other
 sensor on two families (14 sequences); ``full`` is every family with every sensor (30).
@@ -38,7 +39,8 @@ MEAN_SPEED = {"urban": 7.0, "suburban": 8.0, "highway": 19.0, "rural": 13.0,
               "parking": 4.0, "tunnel": 15.0}
 OTHER_SENSORS = {"vlp16": ("urban", "rural"), "hdl32": ("suburban", "parking"),
                  "os64": ("highway", "urban"), "os128": ("rural", "tunnel")}
-METHODS = ("kiss", "kiss_deskew", "po2pl")
+METHODS = ("kiss", "po2pl", "kiss_deskew")
+DEFAULT_METHODS = ("kiss", "po2pl")
 
 
 def plan(name: str) -> list[tuple[str, str]]:
@@ -81,13 +83,14 @@ def run_method(method, scans):
 
 
 def table(results: dict) -> str:
+    shown = [m for m in METHODS if any(m in r for r in results.values())]
     rows = ["| scene | sensor | frames | metres | " +
-            " | ".join(f"{m} t_rel % / r_rel" for m in METHODS) + " |",
-            "| --- | --- | --- | --- | " + " | ".join("---" for _ in METHODS) + " |"]
+            " | ".join(f"{m} t_rel % / r_rel" for m in shown) + " |",
+            "| --- | --- | --- | --- | " + " | ".join("---" for _ in shown) + " |"]
     for key, r in results.items():
         scene, sensor = key.split(":")
         cells = []
-        for m in METHODS:
+        for m in shown:
             v = r.get(m)
             cells.append(f"{v['t_rel']:.2f} / {v['r_rel']:.2f}" if v else "–")
         rows.append(f"| {scene} | {sensor} | {r['frames']} | {r['metres']:.0f} | " +
@@ -102,7 +105,7 @@ def main(argv=None):
     p.add_argument("out", type=Path)
     p.add_argument("--plan", choices=("default", "full"), default="default")
     p.add_argument("--metres", type=float, default=200.0)
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
     p.add_argument("--only", default="", help="scene:sensor pairs, comma-separated")
     a = p.parse_args(argv)
     methods = a.methods.split(",")

@@ -95,8 +95,16 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
 fi
 # The test streets only for phase 3, which scores them (streets already there are kept).
 SEQS="$TRAIN,$VAL"; [ "$PHASE" = 3 ] && SEQS="$SEQS,$TEST"
-[ "${SIM:-1}" = 0 ] || python scripts/make_sim_data.py "$DATA" --split "$SPLIT" --workers "${SIM_WORKERS:-12}" --only "$SEQS" \
-  > runs/sim.log 2>&1 || { tail runs/sim.log; exit 1; }
+# SIM_TIMEOUT=S stops the simulation after S seconds (what is written stays; a later call
+# with SIM=1 writes the rest) and then skips the training: every sequence must be there.
+if [ "${SIM:-1}" = 1 ]; then
+  timeout "${SIM_TIMEOUT:-0}" python scripts/make_sim_data.py "$DATA" --split "$SPLIT" \
+    --workers "${SIM_WORKERS:-12}" --only "$SEQS" >> runs/sim.log 2>&1
+  rc=$?; tail -n 3 runs/sim.log
+  if [ "$rc" = 124 ]; then stamp "simulation stopped by SIM_TIMEOUT"; BUDGET=0; DEADLINE=
+  elif [ "$rc" != 0 ]; then tail runs/sim.log; exit 1; fi
+  cp "$DATA/manifest.json" "$OUT/manifest.json" 2>/dev/null
+fi
 stamp simulated
 if [ -n "${DEADLINE:-}" ]; then
   BUDGET=$(( DEADLINE - ($(date +%s) - t0) )); [ "$BUDGET" -lt 30 ] && BUDGET=30
