@@ -358,11 +358,12 @@ def test_unchecked_kernels_scope_the_step_and_change_nothing_on_cpu(root, straig
     checks off, and only they (validation and everything after are checked again); on the
     CPU, whose kernels check regardless, the run is bit-identical to a checked one."""
     import unpwc_svdlo._ext as ext
+    import unpwc_svdlo.train.step as step_module
     import unpwc_svdlo.train.trainer as trainer_module
     trainer = build_trainer(None, root, ["00"], ["07"], tmp_path / "run", device="cpu",
                             epochs=2, overrides={**TINY, "unchecked_kernels": flag})
     seen = {"forward": [], "loss": [], "validation": []}
-    forward, loss, validate_fn = (trainer.model.forward, trainer_module.unsupervised_loss,
+    forward, loss, validate_fn = (trainer.model.forward, step_module.unsupervised_loss,
                                   trainer_module.validate)
 
     def spy(name, fn, when=lambda: True):
@@ -374,7 +375,7 @@ def test_unchecked_kernels_scope_the_step_and_change_nothing_on_cpu(root, straig
 
     # the training forwards (validation's run in eval mode)
     trainer.model.forward = spy("forward", forward, lambda: trainer.model.training)
-    monkeypatch.setattr(trainer_module, "unsupervised_loss", spy("loss", loss))
+    monkeypatch.setattr(step_module, "unsupervised_loss", spy("loss", loss))
     monkeypatch.setattr(trainer_module, "validate", spy("validation", validate_fn))
     assert trainer.fit() == "done"
     assert seen["forward"] == seen["loss"] == [not flag] * 4

@@ -32,8 +32,8 @@ from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.train.checkpoint import atomic_save
 from unpwc_svdlo.train.loss import loss_normals, pad_clouds
 
-__all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "open_sequences",
-           "preprocessed_sequence"]
+__all__ = ["FramePairs", "PreprocessedSequence", "collate_pairs", "loss_cloud",
+           "open_sequences", "preprocessed_sequence"]
 
 
 def open_sequences(root: str | Path, names: list[str], what: str = "training",
@@ -55,6 +55,18 @@ def open_sequences(root: str | Path, names: list[str], what: str = "training",
                              f"poses; validation needs them")
         out.append((str(name), seq))
     return out
+
+
+def loss_cloud(scan, cfg: PreprocessConfig, loss_normal_k: int = 16
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss's cloud of one raw scan and its normals, (M, 3) each, on the scan's device
+    (:func:`unpwc_svdlo.data.prepare_for_loss`, then :func:`~unpwc_svdlo.train.loss.
+    loss_normals` on min(``loss_normal_k``, M) neighbours); ValueError when fewer than 3
+    points are left."""
+    q = prepare_for_loss(scan, cfg)
+    if q.shape[0] < 3:
+        raise ValueError(f"only {q.shape[0]} loss points after ground removal")
+    return q, loss_normals(q, loss_normal_k)
 
 
 class PreprocessedSequence:
@@ -84,11 +96,9 @@ class PreprocessedSequence:
                 pts.append(p.to(cache_device))
                 nrm.append(n.to(cache_device))
                 if with_loss:
-                    q = prepare_for_loss(scan, cfg)
-                    if q.shape[0] < 3:
-                        raise ValueError(f"only {q.shape[0]} loss points after ground removal")
+                    q, qn = loss_cloud(scan, cfg, loss_normal_k)
                     self.loss_points.append(q.to(cache_device))
-                    self.loss_normals.append(loss_normals(q, loss_normal_k).to(cache_device))
+                    self.loss_normals.append(qn.to(cache_device))
             except ValueError as err:
                 raise ValueError(f"sequence {name!r}, frame {i}: {err}") from None
             if progress is not None:

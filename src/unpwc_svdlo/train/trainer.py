@@ -8,7 +8,6 @@ logs, validates and writes files.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import random
@@ -21,12 +20,11 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import BatchSampler, DataLoader, DistributedSampler
 
-from unpwc_svdlo.ops import unchecked
 from unpwc_svdlo.train.checkpoint import FORMAT, atomic_save, rng_state, set_rng_state
 from unpwc_svdlo.train.config import TrainConfig
 from unpwc_svdlo.train.distributed import DistInfo
-from unpwc_svdlo.train.loss import unsupervised_loss
 from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs
+from unpwc_svdlo.train.step import make_ema, make_optimizer, optimisation_step, to_device
 from unpwc_svdlo.train.validate import validate
 
 __all__ = ["Trainer", "default_model_factory", "seed_everything"]
@@ -93,19 +91,14 @@ class Trainer:
             self.model = DDP(self.raw_model,
                              device_ids=[device.index] if device.type == "cuda" else None,
                              find_unused_parameters=cfg.find_unused_parameters)
-        self.optimizer = torch.optim.Adam(self.raw_model.parameters(), lr=cfg.lr,
-                                          betas=cfg.betas, weight_decay=cfg.weight_decay)
+        self.optimizer = make_optimizer(self.raw_model, cfg)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step,
                                                          gamma=cfg.lr_gamma)
         self.sampler = DistributedSampler(train_pairs, num_replicas=self.dist.world,
                                           rank=self.dist.rank, shuffle=True, seed=cfg.seed,
                                           drop_last=True)
-        self.ema = None      # the moving average of the weights (cfg.ema_decay > 0)
-        if cfg.ema_decay > 0:
-            from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-            self.ema = AveragedModel(self.raw_model,
-                                     multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay),
-                                     use_buffers=True)
+        # the moving average of the weights (cfg.ema_decay > 0), else None
+        self.ema = make_ema(self.raw_model, cfg.ema_decay)
         self.epoch, self.epoch_step, self.step = 0, 0, 0
         self.best_t_rel, self.metrics = math.inf, {}
         self.amp = cfg.amp and device.type == "cuda"
@@ -251,28 +244,14 @@ class Trainer:
                           pin_memory=self.device.type == "cuda" and not on_device)
 
     def train_step(self, batch: dict):
-        """One optimiser step on a collated batch; returns the detached LossResult."""
-        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        autocast = torch.autocast("cuda", dtype=torch.bfloat16) if self.amp \
-            else contextlib.nullcontext()
-        # unchecked_kernels: the forward's and the loss's CUDA kernels skip their
-        # synchronising data checks (the clouds come from the checked preprocessing, and
-        # the loss is checked for finiteness every log_interval steps). The backward, after
-        # the block, stays checked.
-        checks = unchecked() if self.cfg.unchecked_kernels else contextlib.nullcontext()
-        with checks:
-            with autocast:
-                out = self.model(batch["src_points"], batch["src_normals"],
-                                 batch["tgt_points"], batch["tgt_normals"])
-            loss = unsupervised_loss(out.rotations, out.translations, out.levels,
-                                     batch["src_loss"], batch["tgt_loss"],
-                                     batch["tgt_loss_normals"], batch["src_mask"])
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.total.backward()
-        self.optimizer.step()
-        if self.ema is not None:
-            self.ema.update_parameters(self.raw_model)
-        return loss
+        """One optimiser step on a collated batch; returns the LossResult
+        (:func:`unpwc_svdlo.train.step.optimisation_step`). With ``unchecked_kernels`` the
+        forward's and the loss's CUDA kernels skip their synchronising data checks (the
+        clouds come from the checked preprocessing, and the loss is checked for finiteness
+        every log_interval steps); the backward stays checked."""
+        return optimisation_step(self.model, self.optimizer, to_device(batch, self.device),
+                                 self.amp, self.cfg.unchecked_kernels, self.ema,
+                                 self.raw_model)
 
     def fit(self) -> str:
         """Train until ``cfg.epochs`` are done ("done") or the time budget runs out
