@@ -5,7 +5,7 @@ flat.
     python benchmarks/bench_odometry.py [--device cpu|cuda] [--frames 30] [--models default,lite]
                                         [--refine p2pl] [--no-kiss] [--threads N] [--quick]
                                         [--prefetch N] [--repeat R] [--json out.json]
-                                        [--breakdown]
+                                        [--breakdown] [--passes 1,2,3] [--deskew]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
                                         [--via step|run]
 
@@ -30,6 +30,10 @@ host syncs included), the per-frame steps, the waits for the stage's CUDA events
 frames from the pipeline; in the background the reading (the reader thread) and the
 preprocessing (the stage thread; the calling thread where there is none, as on the CPU).
 A diagnosis of where the frames per second go, not a speed claim.
+
+``--passes 1,2,3``: each model runs once per number of network passes a pair
+(``Odometry(passes=N)``), so the rows give the cost of each further pass; ``--deskew`` runs
+every row with ``Odometry(deskew=True)``.
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
@@ -82,10 +86,11 @@ def memory_mib() -> tuple[float, float]:
 
 
 def make_odometry(name: str, device: str, refine: str | None, batch_size: int | None = None,
-                  cuda_graphs: bool | None = None):
+                  cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False):
     """``(Odometry, weights note)``: the shipped weights when there, else random ones."""
     path = Path(odo_mod.WEIGHTS_DIR) / f"{name}.pt"
-    kw = dict(device=device, refine=refine, cuda_graphs=cuda_graphs)
+    kw = dict(device=device, refine=refine, cuda_graphs=cuda_graphs, passes=passes,
+              deskew=deskew)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if path.is_file():
@@ -177,10 +182,11 @@ def throughput(args, device: str) -> list[dict]:
             pass
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
-        for name in args.models:
+        for name, passes in [(m, n) for m in args.models for n in args.passes]:
             odo, note = make_odometry(name, device, args.refine, args.batch_size,
-                                      args.cuda_graphs)
-            label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "")
+                                      args.cuda_graphs, passes, args.deskew)
+            label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
+                (f", {passes} passes" if passes != 1 else "") + (", deskew" if args.deskew else "")
             depth = odo._prefetch_depth(args.prefetch)
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
             # the side stream, the allocator's blocks) on CUDA; three frames on the CPU.
@@ -205,6 +211,7 @@ def throughput(args, device: str) -> list[dict]:
             diff = float(np.abs(traj.poses - traj0.poses).max())
             for pf, w, t in ((depth, wall, traj), (0, wall0, traj0)):
                 rows.append(dict(method=label, model=name, device=device, weights=note,
+                                 passes=passes, deskew=args.deskew,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo._forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
@@ -336,8 +343,18 @@ def main(argv=None):
     p.add_argument("--sim-dir", type=Path, default=None,
                    help="throughput: simulate the drive into this folder once and reuse it "
                         "in later runs with the same --frames (default: a temporary folder)")
+    p.add_argument("--passes", default="1",
+                   help="throughput: network passes a pair, comma-separated (a row each)")
+    p.add_argument("--deskew", action="store_true",
+                   help="throughput: deskew every scan (Odometry(deskew=True))")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
+    try:
+        args.passes = [int(n) for n in args.passes.split(",") if n.strip()]
+    except ValueError:
+        sys.exit(f"bench_odometry: --passes takes positive integers, got {args.passes!r}")
+    if not args.passes or min(args.passes) < 1:
+        sys.exit(f"bench_odometry: --passes takes positive integers, got {args.passes}")
     if args.switch_interval is not None:
         if not args.switch_interval > 0:
             sys.exit("bench_odometry: --switch-interval must be positive")

@@ -80,3 +80,66 @@ def test_bad_passes_and_non_finite_rows():
     T = torch.tensor([[1.0, 2.0, 3.0], [float("nan"), 0.0, 0.0]], dtype=torch.float64)
     Rs, Ts = finite_or_identity(R, T)
     assert torch.equal(Rs, R) and Ts[0].tolist() == [1.0, 2.0, 3.0] and Ts[1].tolist() == [0, 0, 0]
+
+
+# -- Odometry(passes=N) ---------------------------------------------------------------------
+
+def _odometry(passes=None, **kw):
+    import warnings
+
+    from unpwc_svdlo import Odometry
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        extra = {} if passes is None else {"passes": passes}
+        return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PreprocessConfig(num_points=256),
+                        device="cpu", **extra, **kw)
+
+
+def _by_hand(model, scans, passes):
+    """Poses chained from network_passes on each pair of preprocessed scans: the motion
+    inverted and projected onto SE(3), as docs/odometry.md states."""
+    from unpwc_svdlo.data.preprocess import preprocess
+    from unpwc_svdlo.geometry import compose, nearest_rigid
+    clouds = [preprocess(torch.from_numpy(s[:, :3]).contiguous(),
+                         PreprocessConfig(num_points=256)) for s in scans]
+    poses = [np.eye(4)]
+    with torch.no_grad():
+        for (sp, sn), (tp, tn) in zip(clouds, clouds[1:]):
+            R, T, _ = network_passes(model, sp[None], sn[None], tp[None], tn[None], passes)
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = R[0].numpy(), T[0].numpy()
+            poses.append(compose(poses[-1], nearest_rigid(np.linalg.inv(m))))
+    return np.stack(poses)
+
+
+@pytest.fixture(scope="module")
+def drive():
+    scans, poses, _ = simulate_sequence(SimConfig(frames=5, seed=1, scene="legacy-street"))
+    return scans
+
+
+def test_odometry_one_pass_is_the_plain_network_bit_for_bit(drive):
+    default, one = _odometry(), _odometry(passes=1)
+    assert default.passes == 1
+    a = default.run(drive, progress=False).poses
+    b = one.run(drive, progress=False).poses
+    assert np.array_equal(a, b)
+    np.testing.assert_allclose(a, _by_hand(one.model, drive, 1), atol=1e-9)
+
+
+@pytest.mark.parametrize("passes", [2, 3])
+def test_odometry_passes_compose_the_network_again(drive, passes):
+    odo = _odometry(passes=passes)
+    got = np.stack([odo.step(s) for s in drive])
+    np.testing.assert_allclose(got, _by_hand(odo.model, drive, passes), atol=1e-6)
+    assert not np.allclose(got, _by_hand(odo.model, drive, 1), atol=1e-5)
+    batched = _odometry(passes=passes, batch_size=3).run(drive, progress=False)
+    np.testing.assert_allclose(batched.poses, got, atol=1e-9)
+    assert np.isfinite(batched.score[1:]).all()
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
+def test_odometry_passes_checked(bad):
+    with pytest.raises(ValueError, match="Odometry: passes must be a positive int"):
+        _odometry(passes=bad)

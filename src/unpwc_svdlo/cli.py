@@ -36,6 +36,10 @@ REFINE = typer.Option(None, callback=check_refine,
 PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
 BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
                      "1 on the CPU).")
+PASSES = typer.Option(1, min=1, help="Network passes a frame pair: pass n runs on frame k "
+                      "moved by the motion of the passes before (1: the paper's single pass).")
+DESKEW = typer.Option(False, help="Deskew each raw scan (points fired across the sweep) with "
+                      "the last frame-to-frame motion before preprocessing.")
 BENCHES = ("kernels", "model", "odometry")
 RUN_EXIT_CODES = (f"Exit codes: 0 every frame estimated; {EXIT_SKIPPED} finished, but frames "
                   f"were skipped (each got the constant-velocity guess; NAME_config.json and "
@@ -178,7 +182,7 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         config: Optional[Path] = typer.Option(None, help="Training config JSON whose model "
                                               "and preprocess sections to use."),
         refine: Optional[str] = REFINE, device: str = DEVICE,
-        batch_size: Optional[int] = BATCH,
+        batch_size: Optional[int] = BATCH, passes: int = PASSES, deskew: bool = DESKEW,
         bad_frames: str = typer.Option(
             "skip", callback=check_bad_frames,
             help=f"skip: a scan that cannot be read or used gets the constant-velocity guess, "
@@ -193,7 +197,7 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         with reported("run"):
             sequence = open_input(data, seq, scans, poses)
             odo, used = make_odometry(weights, lite, config, device, refine, "run",
-                                      batch_size, bad_frames)
+                                      batch_size, bad_frames, passes, deskew)
             name = sequence.name
             cfg = odometry_config(odo, command="run", weights=used,
                                   input=str(getattr(sequence, "path", scans or data)))

@@ -140,7 +140,7 @@ def load_train_config(path: Path | None):
 
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
                   refine: str | None, command: str, batch_size: int | None = None,
-                  bad_frames: str = "skip"):
+                  bad_frames: str = "skip", passes: int = 1, deskew: bool = False):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
     shipped weights: ``lite`` with ``--lite``, otherwise what
     :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``)."""
@@ -149,7 +149,8 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
     from unpwc_svdlo import odometry
 
     cfg = load_train_config(config)
-    kw = dict(device=device, refine=refine, bad_frames=bad_frames)
+    kw = dict(device=device, refine=refine, bad_frames=bad_frames, passes=passes,
+              deskew=deskew)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if cfg is not None:
@@ -185,7 +186,8 @@ def odometry_config(odo, **extra) -> dict:
          "model": odo.config.to_dict(),
          "preprocess": dataclasses.asdict(odo.preprocess_config), "refine": odo.refine,
          "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold,
-         "batch_size": getattr(odo, "batch_size", 1)}
+         "batch_size": getattr(odo, "batch_size", 1), "passes": getattr(odo, "passes", 1),
+         "deskew": getattr(odo, "deskew", False)}
     if odo.local_map is not None:
         d["refine_config"] = dataclasses.asdict(odo.local_map.cfg)
     d.update({k: str(v) if isinstance(v, Path) else v for k, v in extra.items()})

@@ -20,13 +20,14 @@ import torch
 from unpwc_svdlo import ops
 from unpwc_svdlo._prefetch import Prefetcher
 from unpwc_svdlo.data.base import Sequence, UnreadableScan
+from unpwc_svdlo.data.deskew import deskew as deskew_points
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
 from unpwc_svdlo.geometry import compose, nearest_rigid, to_matrix
 from unpwc_svdlo.loading import load_state, load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
 from unpwc_svdlo.model.graphed import graphed_or_eager
-from unpwc_svdlo.model.passes import finite_or_identity
+from unpwc_svdlo.model.passes import check_passes, finite_or_identity, network_passes
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
@@ -140,6 +141,15 @@ class Odometry:
             model's 8.9 ms against 21.8 on an H100), not for ``run``'s batches, where graphs
             made the pipeline slower (180 against 219-227 frames/s; docs/decisions.md 70);
             True: for every batch size; False: never.
+        passes: network passes a pair (default 1, the paper's single pass). Pass n runs the
+            network on frame k moved by the motion of passes 1..n-1 and composes its answer
+            onto it (:mod:`unpwc_svdlo.model.passes`): each pass costs one more forward.
+        deskew: move each scan's points into the sensor frame at mid-sweep before
+            preprocessing, assuming the sensor kept the last frame-to-frame motion over the
+            sweep (:func:`unpwc_svdlo.data.deskew.deskew`; the network and the hybrid
+            mode's map both get the deskewed points). For raw scans, whose columns fire
+            across the sweep; off by default. Frames then go through the network one pair
+            at a time, since each scan waits for the motion before it.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
@@ -147,7 +157,7 @@ class Odometry:
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
                  model: torch.nn.Module | None = None, batch_size: int | None = None,
-                 cuda_graphs: bool | None = None):
+                 cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -155,6 +165,10 @@ class Odometry:
                              f"{bad_frames!r}")
         if config is not None and not isinstance(config, ModelConfig):
             raise TypeError(f"Odometry: config must be a ModelConfig, got {type(config).__name__}")
+        self.passes = check_passes(passes, "Odometry")
+        if not isinstance(deskew, bool):
+            raise ValueError(f"Odometry: deskew must be True or False, got {deskew!r}")
+        self.deskew = deskew
         state = None
         if weights is not None:
             cfg_w, state = load_weights(weights)
@@ -297,8 +311,20 @@ class Odometry:
         return info
 
     def _prepare(self, scan: torch.Tensor):
-        """Checks and preprocessing of one scan -> (its finite points (N, 3), (points,
-        normals) (C0, 3) each), on the model's device."""
+        """Checks, deskewing (when on) and preprocessing of one scan -> (its finite points
+        (N, 3), (points, normals) (C0, 3) each), on the model's device."""
+        pts = self._checked_points(scan)
+        if self.deskew and not np.array_equal(self._velocity, np.eye(4)):
+            pts = deskew_points(pts, self._velocity)
+        try:
+            cur = preprocess(pts.contiguous(), self.preprocess_config)
+        except ValueError as err:
+            raise _BadFrame(str(err)) from None
+        return pts, cur
+
+    def _checked_points(self, scan: torch.Tensor) -> torch.Tensor:
+        """The finite points (N, 3) float32 of a scan on the model's device, or a
+        :class:`_BadFrame` saying why it is not usable."""
         if scan.shape[0] == 0:
             raise _BadFrame("empty scan (0 points)")
         pts = scan[:, :3].to(self.device, torch.float32)
@@ -308,11 +334,7 @@ class Odometry:
         if pts.shape[0] < self.min_points:
             raise _BadFrame(f"{pts.shape[0]} finite points, fewer than min_points="
                             f"{self.min_points} for the network")
-        try:
-            cur = preprocess(pts.contiguous(), self.preprocess_config)
-        except ValueError as err:
-            raise _BadFrame(str(err)) from None
-        return pts, cur
+        return pts
 
     def _motion(self, prev, cur) -> tuple[np.ndarray, float]:
         """The sensor's motion from the last good frame to this one (4, 4) float64, and the
@@ -328,8 +350,7 @@ class Odometry:
         network's output is not finite."""
         sp, sn = torch.stack([p[0] for p in prevs]), torch.stack([p[1] for p in prevs])
         tp, tn = torch.stack([c[0] for c in curs]), torch.stack([c[1] for c in curs])
-        out = self._forward(sp, sn, tp, tn)
-        R, T = out.R.double(), out.T.double()
+        R, T, out = network_passes(self._forward, sp, sn, tp, tn, self.passes)
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)
         if eig is None:   # heads without a point-to-plane system: the same geometry's
@@ -395,7 +416,8 @@ class Odometry:
     _prepare_ahead: bool | None = None
 
     def _chunk_size(self) -> int:
-        return 1 if self.local_map is not None else self.batch_size
+        # The hybrid mode's map and deskewing both need the frame before to be done.
+        return 1 if self.local_map is not None or self.deskew else self.batch_size
 
     def _prefetch_depth(self, prefetch) -> int:
         if prefetch is None:
@@ -548,6 +570,7 @@ class Odometry:
         else:
             ahead = self.device.type == "cuda" if self._prepare_ahead is None \
                 else bool(self._prepare_ahead)
+            ahead = ahead and not self.deskew     # a scan is deskewed by the motion before it
             stream = torch.cuda.Stream(self.device, priority=_PREP_STREAM_PRIORITY) \
                 if ahead and self.device.type == "cuda" else None
             feed = Prefetcher(source, depth, stage=self._stage(stream) if ahead else None,

@@ -6,7 +6,6 @@ reference, not one of the paper's rows) through kiss-icp: both optional extras."
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -14,6 +13,7 @@ import numpy as np
 import torch
 
 from unpwc_svdlo import ops
+from unpwc_svdlo.data.deskew import sweep_times
 from unpwc_svdlo.geometry import kabsch, pose_from_x
 
 METHODS = ("po2po", "po2pl", "gicp")
@@ -110,14 +110,6 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
             times.append(time.perf_counter() - t0)
         prev = cur
     return np.stack(poses), np.asarray(times)
-
-
-def sweep_times(points: np.ndarray) -> np.ndarray:
-    """(N,) firing time of each point as a fraction of the sweep, from its azimuth, for a
-    lidar that spins clockwise seen from above and faces forward (+x) at mid-sweep (0.5),
-    as Velodyne and Ouster units do and the simulator's sensors do."""
-    az = np.arctan2(points[:, 1], points[:, 0])
-    return (math.pi - az) / (2.0 * math.pi)
 
 
 def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,

@@ -110,3 +110,30 @@ def compose(pose: np.ndarray, motion: np.ndarray) -> np.ndarray:
     (:func:`nearest_rigid`): how poses accumulate without drifting from rigid."""
     return nearest_rigid(np.asarray(pose, dtype=np.float64) @
                          np.asarray(motion, dtype=np.float64))
+
+
+def se3_log(m) -> torch.Tensor:
+    """The twist ``[w, v]`` (6,) float64 of a rigid transform (4, 4) (numpy or torch): the
+    matrix logarithm, so that ``Exp(xi) = expm([[skew(w), v], [0, 0]])`` gives ``m`` back;
+    ``w`` is the rotation vector (angle below pi), ``v = V(w)^-1 t``."""
+    m = torch.as_tensor(np.asarray(m, dtype=np.float64) if not isinstance(m, torch.Tensor)
+                        else m.detach().to("cpu", torch.float64))
+    if m.shape != (4, 4):
+        raise ValueError(f"se3_log: m must have shape (4, 4), got {tuple(m.shape)}")
+    w = rotation_vector(m[:3, :3])
+    th = float(w.norm())
+    k = _skew(w)
+    if th < 0.05:      # the series of (1 - th sin th / (2 (1 - cos th))) / th^2
+        t2 = th * th
+        gamma = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 ** 3 / 1209600.0
+    else:
+        gamma = (1.0 - th * np.sin(th) / (2.0 * (1.0 - np.cos(th)))) / (th * th)
+    v_inv = torch.eye(3, dtype=torch.float64) - 0.5 * k + gamma * (k @ k)
+    return torch.cat([w, v_inv @ m[:3, 3]])
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    """The (3, 3) cross-product matrix of a vector (3,)."""
+    z = torch.zeros((), dtype=w.dtype)
+    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]),
+                        torch.stack([-w[1], w[0], z])])

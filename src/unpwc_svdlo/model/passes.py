@@ -1,12 +1,12 @@
 """Several network passes over one pair: each pass on the source moved by the pose so far.
 
 The paper runs the network once a pair (``passes=1``, the default of
-:func:`unpwc_svdlo.train.validate.estimate_trajectory` and ``scripts/eval_sim.py``). A
-research tool, not an :class:`~unpwc_svdlo.Odometry` option: a network that measured
-whatever motion is left could be run again on the source moved by its first answer, like an
-ICP iteration, and its answers composed; with the weights we have it makes the trajectory
-worse (docs/decisions.md 42, results.md), and ``scripts/diagnose_pose.py --iterate`` shows
-why per pass.
+:class:`~unpwc_svdlo.Odometry`, :func:`unpwc_svdlo.train.validate.estimate_trajectory` and
+``scripts/eval_sim.py``). A network that measures whatever motion is left can be run again
+on the source moved by its first answer, like an ICP iteration, and its answers composed:
+``Odometry(passes=N)`` and ``unpwc-svdlo run --passes N``. Whether that helps depends on
+the weights and the data (docs/odometry.md); ``scripts/diagnose_pose.py --iterate`` shows
+what each pass does.
 """
 
 from __future__ import annotations
@@ -15,7 +15,14 @@ from typing import Iterator
 
 import torch
 
-__all__ = ["finite_or_identity", "iterate_passes", "network_passes"]
+__all__ = ["check_passes", "finite_or_identity", "iterate_passes", "network_passes"]
+
+
+def check_passes(passes, what: str = "passes") -> int:
+    """``passes`` if it is a positive int, else ValueError naming ``what``."""
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+        raise ValueError(f"{what}: passes must be a positive int, got {passes!r}")
+    return passes
 
 
 def finite_or_identity(R: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -36,11 +43,12 @@ def iterate_passes(model: torch.nn.Module, src_points: torch.Tensor, src_normals
     finite stays so (it is composed as it is) but the next pass sees that row's source
     unmoved, so the network never gets a non-finite cloud from a bad pass.
     """
-    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
-        raise ValueError(f"passes must be a positive int, got {passes!r}")
+    check_passes(passes, "iterate_passes")
     out = model(src_points, src_normals, tgt_points, tgt_normals)
     R, T = out.R.double(), out.T.double()
     yield R, T, out
+    if passes == 1:
+        return
     sp, sn = src_points.double(), src_normals.double()
     for _ in range(1, passes):
         Rm, Tm = finite_or_identity(R, T)
