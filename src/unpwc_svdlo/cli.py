@@ -236,6 +236,33 @@ def _frames_only(stats: dict) -> dict:
     return {k: stats[k] for k in ("partial", "frames_done", "frames_total", "skipped_frames")}
 
 
+@app.command()
+def adapt(out: Path = typer.Option(..., help="Where adapted.pt and adapt_log.json go."),
+          data: Optional[Path] = typer.Option(None, help="Root of a KITTI layout."),
+          seq: Optional[str] = typer.Option(None, help="Sequence name under --data."),
+          scans: Optional[Path] = typer.Option(None, help="A folder of scans instead."),
+          weights: Optional[Path] = typer.Option(None, help="The checkpoint to adapt "
+                                                 "(default: the shipped weights)."),
+          lite: bool = typer.Option(False, help="Adapt the shipped 'lite' weights."),
+          steps: Optional[int] = typer.Option(None, min=1, help="Optimiser steps (default: "
+                                              "5 epochs over the pairs trained on)."),
+          time_budget: Optional[float] = typer.Option(
+              None, min=0, help="Seconds for the whole command, preprocessing included; "
+              "then training stops."),
+          lr: Optional[float] = typer.Option(None, min=0, help="Learning rate (default: the "
+                                             "recipe's the weights were trained with)."),
+          device: str = DEVICE, progress: bool = PROGRESS):
+    """Fine-tune the network on your own unlabeled scans with the paper's unsupervised loss
+    (no ground truth), then run with --weights OUT/adapted.pt."""
+    from unpwc_svdlo.cli_run import adapt_command
+
+    with reported("adapt"):
+        summary, path = adapt_command(out, data, seq, scans, weights, lite, steps,
+                                      time_budget, lr, device, progress)
+    typer.echo(f"{summary.message}; wrote {path} and {out / 'adapt_log.json'} "
+               f"(run it with: unpwc-svdlo run --weights {path} ...)")
+
+
 @app.command("eval")
 def eval_(gt: Path = typer.Option(..., help="Ground-truth pose file."),
           est: Path = typer.Option(..., help="Estimated pose file."),

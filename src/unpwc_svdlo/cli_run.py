@@ -219,6 +219,39 @@ def run_odometry(odo, frames, timestamps, progress: bool):
     return traj, time.perf_counter() - t0
 
 
+def adapt_command(out: Path, data: Path | None, seq: str | None, scans: Path | None,
+                  weights: Path | None, lite: bool, steps: int | None,
+                  time_budget: float | None, lr: float | None, device: str, progress: bool):
+    """``unpwc-svdlo adapt``: fine-tune the chosen weights on the sequence without ground
+    truth (:meth:`Odometry.adapt`), then write ``OUT/adapted.pt`` (:meth:`Odometry.save`)
+    and ``OUT/adapt_log.json`` (the summary, the input, the weights adapted, the settings).
+    Returns ``(AdaptSummary, path of adapted.pt)``."""
+    import warnings
+
+    from unpwc_svdlo.adapt import refuse_shipped
+
+    target = out / "adapted.pt"
+    refuse_shipped(target, "--out")              # before any work
+    sequence = open_input(data, seq, scans, None)
+    odo, used = make_odometry(weights, lite, None, device, None, "adapt")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            summary = odo.adapt(sequence, steps=steps, time_budget=time_budget, lr=lr,
+                                progress=progress)
+        finally:
+            for w in caught[:5]:
+                typer.echo(f"warning: {w.message}", err=True)
+            if len(caught) > 5:
+                typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
+    odo.save(target)
+    log = {"command": "adapt", "input": str(getattr(sequence, "path", scans or data)),
+           "weights": used, "adapted": str(target), "summary": summary.to_dict(),
+           "odometry": odometry_config(odo)}
+    (out / "adapt_log.json").write_text(json.dumps(log, indent=1) + "\n")
+    return summary, target
+
+
 def frames_record(traj, total: int | None) -> dict:
     """What ``NAME_config.json`` and ``NAME_metrics.json`` say about a run's frames:
     ``partial`` (it stopped early), ``frames_done`` of ``frames_total`` (None: unknown),

@@ -170,6 +170,8 @@ class Odometry:
             raise ValueError(f"Odometry: deskew must be True or False, got {deskew!r}")
         self.deskew = deskew
         state = None
+        # Where the weights came from: adapt() reads the training recipe beside them.
+        self.weights_source = Path(weights) if isinstance(weights, (str, Path)) else None
         if weights is not None:
             cfg_w, state = load_weights(weights)
             if config is not None and config != cfg_w:
@@ -210,6 +212,7 @@ class Odometry:
         # The network's forward: its kernels unchecked (the clouds come from our
         # preprocessing, and every pose is checked below), from CUDA graphs when asked.
         self._forward = graphed_or_eager(self.model, self.device, cuda_graphs)
+        self.adapted = None        # the AdaptSummary of the last adapt()
         self.reset()
 
     @classmethod
@@ -375,6 +378,34 @@ class Odometry:
                 res.append((nearest_rigid(np.linalg.inv(mats[j])),
                             degeneracy_score(eig[j], sp.shape[1]), None))
         return res
+
+    # -- adaptation and checkpoints -------------------------------------------------------------
+    def adapt(self, frames, *, steps: int | None = None, time_budget: float | None = None,
+              lr: float | None = None, progress: bool = True):
+        """Fine-tune the network in place on consecutive pairs of ``frames`` with the
+        paper's unsupervised loss: no ground truth needed, so on the very sequence (or
+        sensor) it is to run on. Returns an :class:`~unpwc_svdlo.adapt.AdaptSummary`.
+
+        ``frames``: an iterable of scans as :meth:`run` takes (a ``Sequence`` too), at
+        least :data:`unpwc_svdlo.adapt.MIN_FRAMES`; every 10th pair is held back and its
+        loss, before and after each epoch, picks the weights kept (an earlier state, or the
+        weights as they were, when the loss rose). ``steps``: optimiser steps (default: 5
+        epochs over the pairs trained on); ``time_budget``: seconds of the whole call after
+        which training stops; ``lr``: default the training recipe's. The optimiser
+        settings, augmentation, weight average and loss clouds come from the recipe the
+        weights were trained with (docs/odometry.md). The shipped weight files are never
+        written; :meth:`save` writes the adapted network."""
+        from unpwc_svdlo.adapt import adapt
+        return adapt(self, frames, steps=steps, time_budget=time_budget, lr=lr,
+                     progress=progress)
+
+    def save(self, path) -> Path:
+        """Write the network as a checkpoint (``config`` with the training recipe, ``model``,
+        and what :meth:`adapt` did) that ``Odometry(weights=path)``, ``unpwc-svdlo run
+        --weights`` and ``train --init`` load; atomically. A path inside the shipped
+        weights folder is refused."""
+        from unpwc_svdlo.adapt import save_checkpoint
+        return save_checkpoint(self, path)
 
     def _lookahead(self, preps) -> dict:
         """Network motions for a chunk of prepared frames in one batch, each against the

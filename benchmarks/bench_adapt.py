@@ -1,0 +1,138 @@
+"""How long ``Odometry.adapt`` takes, and what it does to the held-back loss (and, with the
+sequence's ground truth, to t_rel): unsupervised fine-tuning on a simulated or given drive.
+
+    python benchmarks/bench_adapt.py [--device cpu|cuda] [--model lite|default] [--frames 200]
+                                     [--data ROOT --seq NAME] [--scene urban] [--sensor hdl64]
+                                     [--seed 0] [--sim-dir DIR] [--steps N] [--time-budget S]
+                                     [--azimuth-steps N]
+                                     [--threads N] [--score] [--json out.json]
+
+Targets (docs/benchmarks.md): the default model adapts on 1000 frames in at most 2 minutes on
+one H100; lite on 200 frames in at most 10 minutes on 2 CPU cores, each with adapt's default
+number of steps (5 epochs over the pairs trained on) and everything included: preprocessing
+the frames, the held-back evaluations and the steps. The drive is simulated (``--scene``,
+``--sensor``, raw scans as a real sensor gives them) into a temporary KITTI layout, or into
+``--sim-dir`` once and reused, or read from ``--data ROOT --seq NAME``. A run on fewer frames
+than a target names prints, beside what it measured, the time the target's frame count would
+take by scaling its preprocessing and its steps linearly with the frames (adapt's default
+steps grow with the pairs), marked as extrapolated. ``--score`` runs the odometry over the
+drive before and after and prints t_rel against the ground truth (not counted in the time).
+The shipped weights are adapted in memory only; nothing is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_kernels import cpu_model  # noqa: E402
+
+from unpwc_svdlo import build_info  # noqa: E402
+from unpwc_svdlo import odometry as odo_mod  # noqa: E402
+from unpwc_svdlo.data import open_sequence, simulate  # noqa: E402
+
+TARGETS = {("cuda", "default"): (1000, 120.0, "one H100, default model, 1000 frames"),
+           ("cpu", "lite"): (200, 600.0, "2 CPU cores, lite model, 200 frames")}
+
+
+def t_rel(odo, seq) -> float | None:
+    from unpwc_svdlo.eval import kitti_metrics
+
+    if seq.poses is None:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traj = odo.run(seq, progress=False)
+    return float(kitti_metrics(seq.poses, traj.poses)["t_rel"])
+
+
+def sequence(args, tmp: str):
+    if args.data is not None:
+        return open_sequence(args.data, args.seq)
+    root = Path(args.sim_dir or tmp)
+    mark = root / (f"{args.scene}-{args.sensor}-{args.seed}-{args.frames}-"
+                   f"{args.azimuth_steps}.done")
+    if not mark.is_file():
+        t0 = time.perf_counter()
+        simulate(root, seq="00", frames=args.frames, seed=args.seed, scene=args.scene,
+                 sensor=args.sensor, azimuth_steps=args.azimuth_steps)
+        mark.write_text("simulated\n")
+        print(f"simulated {args.frames} frames ({args.scene}, {args.sensor}) in "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return open_sequence(root, "00")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--model", default="lite", choices=["default", "lite"])
+    p.add_argument("--frames", type=int, default=60, help="frames to simulate")
+    p.add_argument("--data", type=Path, default=None, help="a KITTI layout instead")
+    p.add_argument("--seq", default=None, help="the sequence under --data")
+    p.add_argument("--scene", default="urban")
+    p.add_argument("--sensor", default="hdl64")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--azimuth-steps", type=int, default=None,
+                   help="columns a sweep (default: the sensor's; fewer: a quick look)")
+    p.add_argument("--sim-dir", type=Path, default=None,
+                   help="simulate into this folder once and reuse it")
+    p.add_argument("--steps", type=int, default=None, help="adapt's steps (default: its own)")
+    p.add_argument("--time-budget", type=float, default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--score", action="store_true", help="t_rel before and after")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    if (args.data is None) != (args.seq is None):
+        sys.exit("bench_adapt: --data and --seq go together")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not (torch.cuda.is_available() and build_info()["cuda"]):
+        sys.exit("bench_adapt: --device cuda needs a GPU and a build with CUDA kernels")
+    machine = torch.cuda.get_device_name() if args.device == "cuda" else cpu_model()
+    print(f"{machine}, {torch.get_num_threads()} threads, torch {torch.__version__}",
+          flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_adapt_") as tmp:
+        seq = sequence(args, tmp)
+        odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+        before = t_rel(odo, seq) if args.score else None
+        if args.device == "cuda":
+            torch.cuda.synchronize()
+        s = odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False)
+        after = t_rel(odo, seq) if args.score else None
+    train_s = s.seconds - s.preprocess_seconds
+    row = dict(machine=machine, threads=torch.get_num_threads(), device=args.device,
+               model=args.model, frames=s.frames, steps=s.steps, batch=s.batch_size,
+               seconds=s.seconds, preprocess_s=s.preprocess_seconds,
+               preprocess_ms_per_frame=round(1e3 * s.preprocess_seconds / s.frames, 1),
+               train_s=round(train_s, 2),
+               s_per_step=round(train_s / s.steps, 3) if s.steps else None,
+               pairs_per_s=round(s.steps * s.batch_size / train_s, 2) if s.steps else None,
+               loss_before=s.loss_before, loss_after=s.loss_after, kept=s.kept,
+               stopped=s.stopped, t_rel_before=before, t_rel_after=after)
+    target = TARGETS.get((args.device, args.model))
+    if target is not None and args.steps is None and args.time_budget is None:
+        frames, limit, what = target
+        scale = frames / s.frames
+        est = s.seconds * scale
+        row["target"] = f"<= {limit:g} s on {what}"
+        row["target_estimate_s" if scale != 1 else "target_measured_s"] = round(est, 1)
+        note = "measured" if scale == 1 else f"extrapolated linearly from {s.frames} frames"
+        row["target_note"] = f"{est:.0f} s ({note}): " + ("met" if est <= limit else "missed")
+    print(json.dumps(row), flush=True)
+    print(f"\n{s.message}")
+    if "target_note" in row:
+        print(f"target {row['target']}: {row['target_note']}")
+    if args.json:
+        args.json.write_text(json.dumps(row, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""``unpwc-svdlo adapt`` and run's --passes and --deskew, through typer's CliRunner on a tiny
+network and short simulated sequences."""
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import unpwc_svdlo.odometry as odometry
+from unpwc_svdlo.cli import app
+from unpwc_svdlo.data import simulate
+from unpwc_svdlo.loading import load_weights
+from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+
+runner = CliRunner()
+TINY = dict(num_points=[256, 64, 32, 16], width=0.125, conv_k=8, cost_k=8, predictor_k=8,
+            context_points=8)
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def failed(r, *words):
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1, r.output
+    assert len(lines) == 1 and all(w in lines[0] for w in words), r.output
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    path = tmp_path_factory.mktemp("w") / "tiny.pt"
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY)
+    torch.save({"config": {"model": cfg.to_dict()}, "model": UnPWCSVDLO(cfg).state_dict()},
+               path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, seq="00", frames=7, seed=1, scene="urban", azimuth_steps=96)
+    simulate(out, seq="01", frames=3, seed=2, scene="urban", azimuth_steps=96)
+    return out
+
+
+def test_adapt_writes_a_checkpoint_and_a_log_that_run_takes(tiny, root, tmp_path):
+    out = tmp_path / "adapted"
+    r = invoke("adapt", "--data", root, "--seq", "00", "--out", out, "--weights", tiny,
+               "--steps", 2, "--device", "cpu", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert "2 steps in" in r.output and "held-back loss" in r.output
+    log = json.loads((out / "adapt_log.json").read_text())
+    assert log["command"] == "adapt" and log["weights"] == str(tiny)
+    assert log["summary"]["steps"] == 2 and log["summary"]["frames"] == 7
+    assert log["summary"]["train_pairs"] + log["summary"]["held_pairs"] == 6
+    cfg, _ = load_weights(out / "adapted.pt")
+    assert cfg == ModelConfig(**TINY)
+    r = invoke("run", "--scans", root / "sequences" / "00" / "velodyne", "--out",
+               tmp_path / "res", "--weights", out / "adapted.pt", "--device", "cpu",
+               "--passes", 2, "--deskew", "--no-progress")
+    assert r.exit_code == 0, r.output
+    run_cfg = json.loads((tmp_path / "res" / "velodyne_config.json").read_text())
+    assert run_cfg["passes"] == 2 and run_cfg["deskew"] is True
+    assert run_cfg["weights"] == str(out / "adapted.pt")
+
+
+def test_adapt_time_budget_and_scans_folder(tiny, root, tmp_path):
+    r = invoke("adapt", "--scans", root / "sequences" / "00" / "velodyne", "--out", tmp_path,
+               "--weights", tiny, "--time-budget", 0, "--device", "cpu", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert "0 steps" in r.output and "no step taken" in r.output
+    assert (tmp_path / "adapted.pt").is_file()
+
+
+def test_adapt_reports_bad_input_in_one_line(tiny, root, tmp_path):
+    failed(invoke("adapt", "--out", tmp_path, "--weights", tiny), "error: adapt:",
+           "--data ROOT --seq NAME", "--scans FOLDER")
+    failed(invoke("adapt", "--data", root, "--seq", "01", "--out", tmp_path / "a",
+                  "--weights", tiny, "--device", "cpu", "--no-progress"),
+           "3 frames given", "at least 6")
+    failed(invoke("adapt", "--data", root, "--seq", "00", "--out", tmp_path / "b",
+                  "--weights", tmp_path / "missing.pt"), "--weights", "no such checkpoint")
+    failed(invoke("adapt", "--data", root, "--seq", "00", "--out", tmp_path / "c",
+                  "--weights", tiny, "--lite"), "--lite")
+    assert not (tmp_path / "a").exists() or not (tmp_path / "a" / "adapted.pt").exists()
+
+
+def test_adapt_never_writes_into_the_shipped_weights_folder(tiny, root):
+    folder = odometry.WEIGHTS_DIR
+    before = sorted(p.name for p in folder.iterdir())
+    line = failed(invoke("adapt", "--data", root, "--seq", "00", "--out", folder,
+                         "--weights", tiny, "--device", "cpu", "--no-progress"),
+                  "shipped weights folder", "never written")
+    assert "--out" in line
+    assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_run_refuses_bad_passes(tiny, root, tmp_path):
+    r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights", tiny,
+               "--passes", 0)
+    assert r.exit_code == 2 and "passes" in r.output.lower()
