@@ -2,7 +2,9 @@
 
 A sequence is a lazily read list of scans with per-frame timestamps and, when ground
 truth exists, per-frame poses in the lidar frame. Every dataset class (one per file:
-:mod:`.kitti`, :mod:`.folder`, :mod:`.ford`, :mod:`.apollo`) satisfies :class:`Sequence`.
+:mod:`.kitti`, :mod:`.folder`, :mod:`.ford`, :mod:`.apollo`, and the recordings of
+:mod:`.recording`: :mod:`.rosbag`, :mod:`.mcap_file`, :mod:`.ouster_pcap`) satisfies
+:class:`Sequence`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from unpwc_svdlo.data.poses import read_kitti_poses
 from unpwc_svdlo.data.scans import read_scan
 
 __all__ = ["Sequence", "ScanList", "UnreadableScan", "open_sequence", "read_kitti_poses",
-           "read_times", "DATASETS", "dataset"]
+           "read_times", "DATASETS", "RECORDINGS", "dataset", "frame_index", "recording_kind"]
 
 UNREADABLE = ("raise", "mark")
 
@@ -63,12 +65,7 @@ class ScanList:
         return len(self.files)
 
     def __getitem__(self, i: int) -> np.ndarray:
-        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
-            raise TypeError(f"frame index must be an int, got {type(i).__name__}")
-        k = len(self.files)
-        if not -k <= i < k:
-            raise IndexError(f"frame {i} out of range for a sequence of {k} frames")
-        return self._read(self.files[int(i) % k])
+        return self._read(self.files[frame_index(i, len(self.files))])
 
     def __iter__(self) -> Iterator[np.ndarray]:
         return self.scans()
@@ -119,6 +116,16 @@ class ScanList:
             raise ValueError(f"{where}: {len(self.poses)} poses for {k} scans")
 
 
+def frame_index(i, k: int) -> int:
+    """Frame ``i`` of a sequence of ``k`` frames as an index in ``0 .. k-1`` (negative
+    indices count from the end); ``TypeError`` for a non-integer, ``IndexError`` outside."""
+    if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+        raise TypeError(f"frame index must be an int, got {type(i).__name__}")
+    if not -k <= i < k:
+        raise IndexError(f"frame {i} out of range for a sequence of {k} frames")
+    return int(i) % k
+
+
 class UnreadableScan:
     """What :meth:`ScanList.scans` yields with ``unreadable="mark"`` for a scan file its
     reader refused: the file's ``path``, the reader's ``error`` and a one-line ``reason``."""
@@ -146,16 +153,28 @@ def read_times(path: str | os.PathLike) -> np.ndarray:
     return np.array([_numbers(path, ln, n, 1)[0] for n, ln in rows], dtype=np.float64)
 
 
-def open_sequence(root: str | os.PathLike, seq: str | int | None = None, **kwargs) -> Sequence:
-    """Open ``root`` as KITTI (``root/sequences/<seq>`` exists) or as a folder of scans.
+# What a recording's path opens as: its suffix (or, for a folder, its metadata.yaml).
+RECORDINGS = {".bag": "rosbag", ".db3": "rosbag", ".mcap": "mcap", ".pcap": "ouster"}
 
-    ``seq`` may be an int (formatted ``%02d``) or a name. Without a KITTI layout the
-    folder ``root`` (or ``root/<seq>`` when given) is read by :class:`FolderSequence`.
+
+def open_sequence(root: str | os.PathLike, seq: str | int | None = None, **kwargs) -> Sequence:
+    """Open ``root`` as KITTI (``root/sequences/<seq>`` exists), a recording or a folder of
+    scans.
+
+    ``seq`` may be an int (formatted ``%02d``) or a name. A recording is a ROS 1 ``.bag``,
+    a ROS 2 bag folder (``metadata.yaml``) or a storage file inside one
+    (:class:`RosbagSequence`), a plain ``.mcap`` file (:class:`McapSequence`) or an Ouster
+    ``.pcap`` (:class:`OusterPcapSequence`); ``kwargs`` go to the reader (``topic=``,
+    ``meta=``). Otherwise the folder ``root`` (or ``root/<seq>`` when given) is read by
+    :class:`FolderSequence`.
     """
     from unpwc_svdlo.data.folder import FolderSequence
     from unpwc_svdlo.data.kitti import KittiSequence, seq_name
 
     root = Path(root)
+    kind = recording_kind(root) if seq is None else None
+    if kind is not None:
+        return dataset(kind, root, **kwargs)
     if seq is not None and (root / "sequences" / seq_name(seq)).is_dir():
         return KittiSequence(root, seq, **kwargs)
     folder = root if seq is None else root / str(seq)
@@ -165,21 +184,37 @@ def open_sequence(root: str | os.PathLike, seq: str | int | None = None, **kwarg
     return FolderSequence(folder, **kwargs)
 
 
+def recording_kind(path: Path) -> str | None:
+    """The dataset name of the recording at ``path`` (:data:`RECORDINGS`; a folder with a
+    ``metadata.yaml`` is a ROS 2 bag, a ``.mcap`` beside one too), None if it is none."""
+    if path.is_dir():
+        return "rosbag" if (path / "metadata.yaml").is_file() else None
+    kind = RECORDINGS.get(path.suffix.lower())
+    if kind == "mcap" and (path.parent / "metadata.yaml").is_file():
+        return "rosbag"
+    return kind
+
+
 def _registry():
     from unpwc_svdlo.data.apollo import ApolloSouthBaySequence
     from unpwc_svdlo.data.folder import FolderSequence
     from unpwc_svdlo.data.ford import FordCampusSequence
     from unpwc_svdlo.data.kitti import KittiSequence
+    from unpwc_svdlo.data.mcap_file import McapSequence
+    from unpwc_svdlo.data.ouster_pcap import OusterPcapSequence
+    from unpwc_svdlo.data.rosbag import RosbagSequence
 
     return {"kitti": KittiSequence, "folder": FolderSequence, "ford": FordCampusSequence,
-            "apollo": ApolloSouthBaySequence}
+            "apollo": ApolloSouthBaySequence, "rosbag": RosbagSequence, "mcap": McapSequence,
+            "ouster": OusterPcapSequence}
 
 
-DATASETS = ("kitti", "folder", "ford", "apollo")
+DATASETS = ("kitti", "folder", "ford", "apollo", "rosbag", "mcap", "ouster")
 
 
 def dataset(name: str, *args, **kwargs) -> Sequence:
-    """Factory by name: ``dataset("kitti", root, "00")``, ``dataset("apollo", path)``."""
+    """Factory by name: ``dataset("kitti", root, "00")``, ``dataset("apollo", path)``,
+    ``dataset("rosbag", "run.bag", topic="/points")``."""
     reg = _registry()
     if name not in reg:
         raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
