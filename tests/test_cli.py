@@ -184,9 +184,10 @@ def test_run_reports_bad_input(weights, root, tmp_path):
            "--data", "nowhere", "no such folder")
     failed(invoke("run", "--data", root, "--seq", "42", "--out", tmp_path, "--weights", ckpt),
            "unknown sequence '42'", "found: 00")
-    failed(invoke("run", "--out", tmp_path), "either --data ROOT --seq NAME", "--scans")
+    failed(invoke("run", "--out", tmp_path), "exactly one input: --data ROOT --seq NAME",
+           "--scans", "--bag", "--pcap")
     failed(invoke("run", "--data", root, "--seq", "00", "--scans", root, "--out", tmp_path),
-           "either")
+           "exactly one input", "(got --data and --scans)")
     failed(invoke("run", "--scans", tmp_path / "none", "--out", tmp_path), "--scans",
            "no such folder")
     failed(invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights",

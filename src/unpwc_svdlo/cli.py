@@ -1,7 +1,9 @@
 """The ``unpwc-svdlo`` command.
 
 Conventions shared by every command: ``--data ROOT --seq NAME`` names a sequence in the
-KITTI layout (``--scans FOLDER`` a folder of scans); ``--out DIR`` receives ``DIR/NAME.txt``
+KITTI layout (``--scans FOLDER`` a folder of scans; ``run`` also takes ``--bag
+FILE_OR_FOLDER [--topic T]``, a ROS bag or MCAP file, and ``--pcap FILE --meta JSON``, an
+Ouster recording); ``--out DIR`` receives ``DIR/NAME.txt``
 (estimated poses, KITTI format, in the cam0 frame of frame 0 via the sequence's ``Tr``, one
 line a frame), ``DIR/NAME_tum.txt`` (TUM format, the lidar frame of frame 0, the sequence's
 timestamps), ``DIR/NAME.png`` (top view), ``DIR/NAME_config.json`` (what the run was made
@@ -176,6 +178,15 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         scans: Optional[Path] = typer.Option(None, help="A folder of scans instead."),
         poses: Optional[Path] = typer.Option(None, help="Ground truth for --scans (KITTI "
                                              "format, lidar frame)."),
+        bag: Optional[Path] = typer.Option(None, help="A ROS 1 .bag, a ROS 2 bag folder or "
+                                           "an .mcap file instead (its PointCloud2 messages; "
+                                           "extras ros, mcap)."),
+        topic: Optional[str] = typer.Option(None, help="The point-cloud topic of --bag "
+                                            "(default: its only one)."),
+        pcap: Optional[Path] = typer.Option(None, help="An Ouster .pcap instead (extra "
+                                            "ouster)."),
+        meta: Optional[Path] = typer.Option(None, help="The sensor metadata JSON of --pcap "
+                                            "(default: FILE.json beside it)."),
         weights: Optional[Path] = typer.Option(None, help="Your checkpoint (default: the "
                                                "shipped weights)."),
         lite: bool = typer.Option(False, help="The shipped 'lite' weights."),
@@ -188,21 +199,29 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
             help=f"skip: a scan that cannot be read or used gets the constant-velocity guess, "
             f"a warning and a line in NAME_config.json, and the run goes on (exit code "
             f"{EXIT_SKIPPED}); raise: stop at it (exit code {EXIT_ERROR})."),
+        viz: bool = typer.Option(False, help="Show each scan and the trajectory live in "
+                                 "the rerun viewer (extra viz: rerun-sdk)."),
+        viz_save: Optional[Path] = typer.Option(None, help="Write that live view to this "
+                                                ".rrd file (`rerun FILE.rrd` shows it)."),
         progress: bool = PROGRESS):
-    """Lidar odometry on a KITTI sequence or a folder of scans."""
-    from unpwc_svdlo.cli_run import (make_odometry, odometry_config, open_input, run_odometry,
-                                     write_partial)
+    """Lidar odometry on a KITTI sequence, a folder of scans, a ROS bag or MCAP file, or an
+    Ouster pcap."""
+    from unpwc_svdlo.cli_run import (make_odometry, odometry_config, open_input, open_viewer,
+                                     run_odometry, write_partial)
 
     try:
         with reported("run"):
-            sequence = open_input(data, seq, scans, poses)
+            sequence = open_input(data, seq, scans, poses, bag, topic, pcap, meta)
             odo, used = make_odometry(weights, lite, config, device, refine, "run",
                                       batch_size, bad_frames, passes, deskew)
             name = sequence.name
             cfg = odometry_config(odo, command="run", weights=used,
-                                  input=str(getattr(sequence, "path", scans or data)))
+                                  input=str(getattr(sequence, "path", scans or data)),
+                                  **({"topic": sequence.topic} if hasattr(sequence, "topic")
+                                     else {}))
+            viewer = open_viewer(viz, viz_save, name, sequence.timestamps)
             try:
-                traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress)
+                traj, wall = run_odometry(odo, sequence, sequence.timestamps, progress, viewer)
             except KeyboardInterrupt:
                 typer.echo(f"interrupted: {write_partial(out, sequence, odo, cfg, 'Ctrl-C')}",
                            err=True)
@@ -212,6 +231,9 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
                 said = write_partial(out, sequence, odo, cfg, f"{type(err).__name__}: {why}")
                 typer.echo(f"note: the run stopped; {said}", err=True)
                 raise
+            finally:
+                if viewer is not None:
+                    viewer.close()
             stats = _frame_stats(traj, wall, len(sequence))
             m = write_outputs(out, name, traj.poses, traj.timestamps, traj.runtime,
                               sequence.poses, sequence.Tr, {**cfg, **_frames_only(stats)},

@@ -90,13 +90,34 @@ def tracked(frames, total: int | None, what: str, enabled: bool = True):
 
 
 # ---- input -------------------------------------------------------------------------------
-def open_input(data: Path | None, seq: str | None, scans: Path | None, poses: Path | None):
-    """The sequence named by ``--data ROOT --seq NAME`` or ``--scans FOLDER`` (with an
-    optional ``--poses FILE`` of lidar-frame ground truth)."""
+INPUTS = ("--data ROOT --seq NAME (KITTI layout)", "--scans FOLDER",
+          "--bag FILE_OR_FOLDER (ROS 1 .bag, ROS 2 bag folder, .mcap)",
+          "--pcap FILE --meta JSON (Ouster)")
+
+
+def open_input(data: Path | None, seq: str | None, scans: Path | None, poses: Path | None,
+               bag: Path | None = None, topic: str | None = None, pcap: Path | None = None,
+               meta: Path | None = None):
+    """The sequence named by exactly one of ``--data ROOT --seq NAME``, ``--scans FOLDER``
+    (with an optional ``--poses FILE`` of lidar-frame ground truth), ``--bag
+    FILE_OR_FOLDER`` (with an optional ``--topic``) and ``--pcap FILE`` (with ``--meta
+    JSON``, default ``FILE.json`` beside it)."""
     from unpwc_svdlo.data import open_sequence
 
-    if (scans is None) == (data is None):
-        raise CliError("give either --data ROOT --seq NAME (KITTI layout) or --scans FOLDER")
+    given = [flag for flag, value in (("--data", data), ("--scans", scans), ("--bag", bag),
+                                      ("--pcap", pcap)) if value is not None]
+    if len(given) != 1:
+        got = f" (got {' and '.join(given)})" if given else ""
+        raise CliError(f"give exactly one input: {', '.join(INPUTS[:-1])} or {INPUTS[-1]}"
+                       f"{got}")
+    for flag, value, owner in (("--topic", topic, "--bag"), ("--meta", meta, "--pcap")):
+        if value is not None and owner not in given:
+            raise CliError(f"{flag} goes with {owner}, not with {given[0]}")
+    if bag is not None or pcap is not None:
+        if seq is not None or poses is not None:
+            raise CliError(f"{'--seq' if seq is not None else '--poses'} goes with "
+                           f"{'--data' if seq is not None else '--scans'}, not with {given[0]}")
+        return open_bag(bag, topic) if bag is not None else open_pcap(pcap, meta)
     if scans is not None:
         if seq is not None:
             raise CliError("--seq goes with --data, not with --scans")
@@ -108,6 +129,44 @@ def open_input(data: Path | None, seq: str | None, scans: Path | None, poses: Pa
     if poses is not None:
         raise CliError("--poses goes with --scans; a KITTI layout has ROOT/poses/NAME.txt")
     return open_kitti(data, seq)
+
+
+def open_bag(bag: Path, topic: str | None):
+    """``--bag``: a ROS 1 ``.bag``, a ROS 2 bag folder (or a storage file in one), a plain
+    ``.mcap`` file, or a folder holding exactly one ``.mcap`` file."""
+    from unpwc_svdlo.data import dataset
+    from unpwc_svdlo.data.base import recording_kind
+
+    if not bag.exists():
+        raise CliError(f"--bag {bag}: no such file or folder")
+    kind = recording_kind(bag)
+    if kind is None and bag.is_dir():
+        found = sorted(bag.glob("*.mcap"))
+        if len(found) != 1:
+            raise CliError(f"--bag {bag}: a folder without metadata.yaml (not a ROS 2 bag) "
+                           f"holding {len(found)} .mcap files; name the bag folder or one "
+                           f"file")
+        bag, kind = found[0], "mcap"
+    if kind == "ouster":
+        raise CliError(f"--bag {bag}: an Ouster pcap; pass it as --pcap FILE --meta JSON")
+    if kind is None:
+        raise CliError(f"--bag {bag}: not a ROS bag (.bag, a ROS 2 bag folder with "
+                       f"metadata.yaml) nor an .mcap file")
+    return dataset(kind, bag, topic=topic)
+
+
+def open_pcap(pcap: Path, meta: Path | None):
+    """``--pcap FILE [--meta JSON]``: an Ouster recording."""
+    from unpwc_svdlo.data import dataset
+
+    if not pcap.is_file():
+        raise CliError(f"--pcap {pcap}: no such file")
+    if meta is not None and not meta.is_file():
+        raise CliError(f"--meta {meta}: no such file")
+    if meta is None and not pcap.with_suffix(".json").is_file():
+        raise CliError(f"--pcap {pcap} needs its sensor metadata: --meta JSON (no "
+                       f"{pcap.with_suffix('.json').name} beside it)")
+    return dataset("ouster", pcap, meta=meta)
 
 
 def open_kitti(data: Path, seq: str | None):
@@ -127,6 +186,33 @@ def open_kitti(data: Path, seq: str | None):
         raise CliError(f"unknown sequence {seq!r} under {seqs} (found: "
                        f"{', '.join(found) or 'none'})")
     return open_sequence(data, seq)
+
+
+def open_viewer(viz: bool, viz_save: Path | None, name: str, timestamps):
+    """The live view of ``--viz`` (a rerun viewer) or ``--viz-save FILE.rrd`` (a recording
+    file), or None: without either, or without rerun-sdk, where it says how to get it."""
+    from unpwc_svdlo import viz as rerun_view
+
+    if not viz and viz_save is None:
+        return None
+    if not rerun_view.available():
+        typer.echo(f"note: the live view (--viz, --viz-save) needs rerun-sdk: "
+                   f"{rerun_view.INSTALL}; running without it", err=True)
+        return None
+    if viz and rerun_view.no_display():
+        typer.echo("note: --viz needs a display for the viewer's window (DISPLAY is not set); "
+                   "--viz-save FILE.rrd writes the view for `rerun FILE.rrd` elsewhere",
+                   err=True)
+        viz = False
+        if viz_save is None:
+            return None
+    try:
+        return rerun_view.RunViewer(name, spawn=viz, save=viz_save, timestamps=timestamps)
+    except Exception as err:  # noqa: BLE001 - the view is optional; the run goes on
+        why = " ".join(str(err).split())
+        typer.echo(f"note: could not start the live view ({type(err).__name__}: {why}); "
+                   f"running without it", err=True)
+        return None
 
 
 def load_train_config(path: Path | None):
@@ -194,23 +280,30 @@ def odometry_config(odo, **extra) -> dict:
     return d
 
 
-def run_odometry(odo, frames, timestamps, progress: bool):
+def run_odometry(odo, frames, timestamps, progress: bool, viewer=None):
     """``(Trajectory, wall seconds)`` over ``frames`` under a progress bar; the wall time
     includes reading the scans. A sequence's unreadable scan files are bad frames
     (``Sequence.scans(unreadable="mark")``). The warnings (skipped frames) are shown, also
-    when the run stops early (``odo.partial_trajectory`` then holds the frames done)."""
+    when the run stops early (``odo.partial_trajectory`` then holds the frames done).
+    ``viewer``: a :class:`unpwc_svdlo.viz.RunViewer` that gets each frame as it is done."""
     import warnings
 
     from unpwc_svdlo.data import Sequence
 
     total = len(frames) if hasattr(frames, "__len__") else None
     scans = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
+    watch = contextlib.nullcontext()
+    if viewer is not None:
+        from unpwc_svdlo.viz import watching
+
+        scans, watch = viewer.frames(scans), watching(odo, viewer)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
-                           timestamps=timestamps)
+            with watch:
+                traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
+                               timestamps=timestamps)
         finally:
             for w in caught[:5]:
                 typer.echo(f"warning: {w.message}", err=True)
