@@ -26,6 +26,17 @@ def rows(path):
     return out
 
 
+def logged_points(path, entity="/world/scan", column="Points3D:positions"):
+    """{frame: (N, 3) points} that ``entity`` logged in ``column`` of a recording file."""
+    out = {}
+    for c in RrdReader(path).stream():
+        if str(c.entity_path) == entity:
+            rb = c.to_record_batch()
+            for f, p in zip(rb.column("frame").to_pylist(), rb.column(column).to_pylist()):
+                out[f] = np.array(p, dtype=np.float64).reshape(-1, 3)
+    return out
+
+
 def test_each_frame_logs_its_scan_pose_and_the_path_in_bounded_strips(tmp_path, monkeypatch):
     monkeypatch.setattr(viz, "STRIP", 3)
     path = tmp_path / "v.rrd"
@@ -43,6 +54,13 @@ def test_each_frame_logs_its_scan_pose_and_the_path_in_bounded_strips(tmp_path, 
     # frames 0-2, 3-5 and 6, each strip re-logged as it grows
     assert [got[f"/world/trajectory/{b:04d}"] for b in range(3)] == [3, 3, 1]
     assert "/world/trajectory/0003" not in got
+    points = logged_points(path)                 # in frame 0's lidar frame: moved by the pose
+    for k in range(7):
+        np.testing.assert_allclose(points[k], scans[k][:, :3] + [k, 0, 0], atol=1e-5)
+    strips = logged_points(path, "/world/trajectory/0001", "LineStrips3D:strips")
+    # the second strip starts where the first ends (frame 2) and grows to frame 5
+    assert sorted(strips) == [3, 4, 5]
+    np.testing.assert_allclose(strips[5][:, 0], [2, 3, 4, 5])
 
 
 def test_colours_follow_intensity_or_else_height():
