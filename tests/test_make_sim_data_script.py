@@ -46,6 +46,14 @@ def test_cross_domain_test_sequences_are_unseen_in_training_and_validation():
     assert len(trained) == len(splits.TRAIN_SCENES) * len(splits.TRAIN_SENSORS)
 
 
+def test_every_cross_domain_test_drive_is_long_enough_for_the_kitti_metric():
+    from unpwc_svdlo.data.simulate import drive_metres
+
+    xd = splits.split("cross-domain")
+    for name in splits.names("cross-domain", "test") + splits.names("cross-domain", "other"):
+        assert drive_metres(xd[name].config()) >= 200.0, name
+
+
 def test_unknown_names_are_clear_errors(sim, tmp_path):
     with pytest.raises(ValueError, match="unknown split 'nope'"):
         splits.split("nope")

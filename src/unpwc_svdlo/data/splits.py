@@ -69,10 +69,12 @@ def _legacy() -> dict:
     return dict(sorted(out.items()))
 
 
-# Frames of each test drive: 200 m or more at the family's speeds (checked when written:
-# scripts/make_sim_data.py prints each sequence's metres and the manifest keeps them).
+# Frames of each test drive: 200 m or more at the family's speeds, with more for the drives
+# whose stops keep them short (tests/test_make_sim_data_script.py checks every test drive's
+# distance with simulate.drive_metres).
 _TEST_FRAMES = {"urban": 420, "suburban": 330, "highway": 140, "rural": 220, "parking": 600,
                 "tunnel": 160}
+_LONGER = {"test-suburban-hdl64-00": 364, "test-urban-hdl32-00": 463}
 # Mean distance of one drive of each family at its frame count (for the training mix).
 _TRAIN_FRAMES = {"urban": 120, "highway": 80, "rural": 100, "parking": 150, "tunnel": 80}
 
@@ -85,7 +87,7 @@ def _cross_domain() -> dict:
         name = f"{role}-{scene}-{sensor}-{k:02d}"
         seed = int(rng.integers(1 << 31))
         comp = bool(rng.random() < 0.5)
-        out[name] = SeqSpec(name, role, scene, frames, seed, sensor, comp)
+        out[name] = SeqSpec(name, role, scene, _LONGER.get(name, frames), seed, sensor, comp)
 
     # Train: every seen family with every seen sensor, four drives each (80 sequences;
     # fewer tunnels: two each).

@@ -40,8 +40,9 @@ from unpwc_svdlo.data.simulate.scenes import FAMILIES
 from unpwc_svdlo.data.simulate.sensors import SENSORS, measure, mount
 from unpwc_svdlo.data.simulate.trajectory import drive
 
-__all__ = ["FAMILY_NAMES", "LEGACY_SCENES", "SCENES", "SENSORS", "SimConfig", "SimResult", "TR_VELO_TO_CAM",
-           "choices", "simulate", "simulate_sequence", "write_kitti_layout"]
+__all__ = ["FAMILY_NAMES", "LEGACY_SCENES", "SCENES", "SENSORS", "SimConfig", "SimResult",
+           "TR_VELO_TO_CAM", "choices", "drive_metres", "simulate", "simulate_sequence",
+           "write_kitti_layout"]
 
 LEGACY_SCENES = ("legacy-street", "legacy-tunnel")
 FAMILY_NAMES = tuple(FAMILIES)
@@ -141,11 +142,13 @@ def simulate_sequence(cfg: SimConfig) -> SimResult:
     return _simulate(cfg)
 
 
-def _simulate(cfg: SimConfig) -> SimResult:
+def _drive(cfg: SimConfig):
+    """What a sequence draws before any ray is cast: ``(rng, sensor, traffic, weather,
+    layout, road, ground, path)``, in the order the seed's stream is consumed."""
     rng = np.random.default_rng(cfg.seed)
-    model = SENSORS[cfg.sensor]
-    sensor = mount(model, rng, columns=cfg.azimuth_steps, height=cfg.mount_height,
-                   pitch_deg=cfg.mount_pitch_deg, calibrated=cfg.calibrated)
+    sensor = mount(SENSORS[cfg.sensor], rng, columns=cfg.azimuth_steps,
+                   height=cfg.mount_height, pitch_deg=cfg.mount_pitch_deg,
+                   calibrated=cfg.calibrated)
     traffic = float(rng.uniform(0.3, 1.5)) if cfg.traffic is None else float(cfg.traffic)
     draw_w = float(rng.uniform(0.02, 0.25)) if rng.random() < 0.3 else 0.0
     weather = draw_w if cfg.weather is None else float(cfg.weather)
@@ -157,6 +160,24 @@ def _simulate(cfg: SimConfig) -> SimResult:
     ground = Ground(road, elev, layout.lateral, rng, (MARGIN, MARGIN + reach), layout.terrain,
                     0.25)
     path = drive(rng, road, ground, layout.style, duration, layout.lane0)
+    return rng, sensor, traffic, weather, layout, road, ground, path
+
+
+def drive_metres(cfg: SimConfig) -> float:
+    """The metres the sensor of ``cfg``'s sequence travels over its frames, without casting a
+    ray (about a second): to choose a frame count for a distance. The legacy scenes are
+    simulated in full."""
+    cfg.check()
+    if cfg.scene in LEGACY_SCENES:
+        return simulate_sequence(cfg).info["metres"]
+    _, sensor, *_, path = _drive(cfg)
+    pos = path.poses(np.arange(cfg.frames) / cfg.hz, sensor.height, sensor.pitch)[:, :3, 3]
+    return float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+
+
+def _simulate(cfg: SimConfig) -> SimResult:
+    rng, sensor, traffic, weather, layout, road, ground, path = _drive(cfg)
+    model = sensor.model
     builder = SceneBuilder(rng, road, ground, MARGIN - 125.0,
                            float(path.s.max()) + 125.0, layout.clearance, path, traffic)
     layout.furnish(builder, traffic)
