@@ -77,6 +77,22 @@ def test_pointcloud2_big_endian_float64_and_no_intensity():
     assert times is None
 
 
+def test_pointcloud2_rows_padded_to_row_step_and_float64_beyond_float32():
+    rec = np.zeros(8, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    rec["x"] = np.arange(8) + 1
+    data = rec.reshape(2, 4)
+    padded = b"".join(r.tobytes() + b"\xff" * 16 for r in data)      # 16 bytes after a row
+    fields = [field(c, 8 * j, 8) for j, c in enumerate("xyz")]
+    msg = message(rec, fields, height=2)
+    msg.row_step, msg.data = 4 * 24 + 16, padded
+    scan, _ = decode_cloud(msg, "m")
+    np.testing.assert_array_equal(scan[:, 0], np.arange(8) + 1)
+    rec["y"][3] = 1e39
+    with pytest.raises(ValueError, match="m: intensities or coordinates beyond float32 .* "
+                                         "at 1 point"):
+        decode_cloud(message(rec, fields), "m")
+
+
 def test_pointcloud2_absolute_times_are_made_relative_to_the_stamp():
     rec = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("timestamp", "<f8")])
     rec["x"] = 1

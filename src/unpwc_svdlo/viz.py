@@ -116,7 +116,8 @@ class RunViewer:
         self._guard(lambda: self.rec.log("world", rr.ViewCoordinates.FLU, static=True))
 
     def frames(self, frames):
-        """Yield ``frames`` as they are, keeping each scan until its pose arrives."""
+        """Yield ``frames`` as they are, keeping each numpy scan until its pose arrives
+        (anything else, an unreadable file's marker or a torch scan, is not drawn)."""
         for scan in frames:
             with self._lock:
                 self._pending[self._read] = scan if isinstance(scan, np.ndarray) else None

@@ -78,33 +78,43 @@ def decode_cloud(msg, where: str) -> tuple[np.ndarray, np.ndarray | None]:
     if data.size < need:
         raise ValueError(f"{where}: {data.size} bytes of point data, {need} needed for "
                          f"{msg.height} x {msg.width} points")
-    rows = [np.frombuffer(data, dtype=dt, count=int(msg.width), offset=r * row)
-            for r in range(int(msg.height))] if n else []
-    pts = np.concatenate(rows) if rows else np.zeros(0, dtype=dt)
-    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float64)
-    keep = np.isfinite(xyz).all(axis=1) & (xyz != 0).any(axis=1)
-    scan = np.zeros((int(keep.sum()), 4), dtype=np.float32)
+    # One strided view of every point, rows padded to row_step or not.
+    pts = np.ndarray((int(msg.height), int(msg.width)), dtype=dt, buffer=data,
+                     strides=(row, msg.point_step)).reshape(-1) if n else np.zeros(0, dt)
+    x, y, z = pts["x"], pts["y"], pts["z"]
+    with np.errstate(invalid="ignore"):
+        keep = (np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+                & ((x != 0) | (y != 0) | (z != 0)))
+    every = bool(keep.all())
+    scan = np.zeros((n if every else int(keep.sum()), 4), dtype=np.float32)
+    name = next((c for c in INTENSITY_FIELDS if c in dt.names), None)
     with np.errstate(over="ignore", invalid="ignore"):
-        scan[:, :3] = xyz[keep]
-        name = next((c for c in INTENSITY_FIELDS if c in dt.names), None)
-        if name is not None:
-            scan[:, 3] = pts[name][keep]
-    if not np.isfinite(scan).all():
+        for j, col in enumerate((x, y, z) if name is None else (x, y, z, pts[name])):
+            scan[:, j] = col if every else col[keep]
+    # The kept coordinates are finite, but wider types may exceed float32; an intensity
+    # may be anything.
+    check = ([0, 1, 2] if any(c.dtype.itemsize > 4 for c in (x, y, z)) else []) + \
+        ([3] if name is not None else [])
+    if check and not np.isfinite(scan[:, check]).all():
+        count = int((~np.isfinite(scan)).any(axis=1).sum())
         raise ValueError(f"{where}: intensities or coordinates beyond float32 (NaN or inf) "
-                         f"at {int((~np.isfinite(scan).all(axis=1)).sum())} point(s)")
-    return scan, _times(pts, keep, msg, where)
+                         f"at {count} point(s)")
+    return scan, _times(pts, None if every else keep, msg, where)
 
 
-def _times(pts: np.ndarray, keep: np.ndarray, msg, where: str) -> np.ndarray | None:
+def _times(pts: np.ndarray, keep: np.ndarray | None, msg, where: str) -> np.ndarray | None:
+    """The points' times (``keep``: the points kept, None for all) as the module docstring
+    says, or None without a time field."""
     name = next((c for c in TIME_FIELDS if c in pts.dtype.names), None)
     if name is None:
         return None
-    raw = pts[name][keep]
+    raw = pts[name] if keep is None else pts[name][keep]
     t = raw.astype(np.float64)
-    if not np.isfinite(t).all():
+    if raw.dtype.kind == "f" and not np.isfinite(t).all():
         raise ValueError(f"{where}: per-point time field {name!r} holds NaN or inf")
-    if raw.dtype.kind in "iu" or (t.size and np.abs(t).max() > 1e15):
-        t = t * 1e-9
-    if t.size and np.abs(np.median(t)) > 1e6:
-        t = t - stamp_seconds(msg.header.stamp)
+    if raw.dtype.kind in "iu" or (t.size and max(abs(t.min()), abs(t.max())) > 1e15):
+        t *= 1e-9
+    # The middle point's time tells absolute from relative (both ends could be outliers).
+    if t.size and abs(t[t.size // 2]) > 1e6:
+        t -= stamp_seconds(msg.header.stamp)
     return t

@@ -23,6 +23,7 @@ A plain ``.mcap`` file without ``metadata.yaml`` is read by
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from pathlib import Path
 
@@ -71,7 +72,10 @@ def header_stamp(decode) -> float | None:
         return None
 
 
+@functools.lru_cache(maxsize=1)
 def _rosbags():
+    """rosbags' reader, its error, and the message types of bags that carry none (old
+    ROS 2 bags), built once."""
     try:
         from rosbags.highlevel import AnyReader, AnyReaderError
         from rosbags.typesys import Stores, get_typestore
