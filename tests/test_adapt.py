@@ -72,7 +72,7 @@ def test_adapt_trains_on_the_pairs_and_keeps_the_best_held_back_state(frames):
     s = odo.adapt(frames, steps=3, progress=False)
     # 11 pairs: pair 5 held back, 10 trained on, one batch of 10 an epoch
     assert (s.train_pairs, s.held_pairs, s.batch_size, s.steps) == (10, 1, 10, 3)
-    assert s.frames == 12 and s.stopped == "steps" and s.lr == 1e-3 and not s.ema
+    assert s.frames == 12 and s.stopped == "steps" and s.lr == 1e-3
     assert "paper's defaults" in s.recipe
     assert s.loss_before == pytest.approx(want_before, rel=1e-5)
     losses = [h["held_loss"] for h in s.history]
@@ -199,7 +199,8 @@ def test_adapting_shipped_weights_takes_their_recipe_and_never_writes_them(tmp_p
     odo = Odometry.from_pretrained(device="cpu", name="lite")
     s = odo.adapt(scans, steps=1, progress=False)
     recipe = TrainConfig.load(WEIGHTS_DIR / "lite_config.json")
-    assert s.recipe.endswith("lite_config.json") and s.lr == recipe.lr and s.ema
+    assert s.recipe.endswith("lite_config.json") and s.lr == recipe.lr
+    assert recipe.ema_decay > 0                        # the recipe's average is not used
     assert (s.train_pairs, s.held_pairs, s.batch_size) == (4, 1, 4)
     odo.save(tmp_path / "lite_adapted.pt")
     assert Odometry(weights=tmp_path / "lite_adapted.pt", device="cpu").config == odo.config

@@ -8,9 +8,10 @@ sequence (or sensor) it is to run on. :func:`adapt` preprocesses the frames as t
 (:class:`~unpwc_svdlo.train.pairs.FramePairs`, with the recipe's augmentation), holds every
 :data:`HOLD_EVERY`-th pair back and takes optimiser steps
 (:func:`unpwc_svdlo.train.step.optimisation_step`) with the settings of the recipe the
-weights were trained with. The loss on the held-back pairs, before training and after every
-epoch, picks the weights kept: when it rose, the best earlier state (or the weights as they
-were) is put back, and the summary says so.
+weights were trained with, at a constant learning rate and without its weight average. The
+loss on the held-back pairs, before training and after every epoch, picks the weights kept:
+when it rose, the best earlier state (or the weights as they were) is put back, and the
+summary says so.
 
 The recipe: a run's checkpoint carries its whole training configuration; shipped weights
 have it beside them (``weights/<name>_config.json``); otherwise the paper's defaults
@@ -35,8 +36,7 @@ from unpwc_svdlo.data.preprocess import preprocess
 from unpwc_svdlo.train.checkpoint import FORMAT, atomic_save
 from unpwc_svdlo.train.config import TrainConfig
 from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs, loss_cloud
-from unpwc_svdlo.train.step import (batch_loss, make_ema, make_optimizer, optimisation_step,
-                                    to_device)
+from unpwc_svdlo.train.step import batch_loss, make_optimizer, optimisation_step, to_device
 
 __all__ = ["AdaptSummary", "DEFAULT_EPOCHS", "HOLD_EVERY", "MIN_FRAMES", "adapt",
            "refuse_shipped", "save_checkpoint", "training_config"]
@@ -73,7 +73,6 @@ class AdaptSummary:
     stopped: str
     seconds: float
     preprocess_seconds: float
-    ema: bool
     recipe: str
     skipped_frames: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
@@ -250,20 +249,21 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
     rate = cfg.lr if lr is None else float(lr)
     _check_levels(model, held_set, dev)
     initial = _snapshot(model)
+    # No weight average, whatever the recipe's ema_decay: over the few hundred steps of an
+    # adaptation an average with the recipes' decays stays near the weights of the first
+    # step, and the held-back loss already picks the state kept.
     optimizer = make_optimizer(model, cfg, rate)
-    ema = make_ema(model, cfg.ema_decay)
-    scored = model if ema is None else ema.module     # the network the held-back loss picks
 
     def held_loss() -> float:
         """The mean loss of the held-back pairs; NaN for a network whose output is not
         finite (such a state is never kept)."""
-        scored.eval()
+        model.eval()
         total = 0.0
         with torch.no_grad():
             for a in range(0, len(held_idx), batch):
                 items = [held_set[i] for i in held_idx[a:a + batch]]
                 try:
-                    out = batch_loss(scored, to_device(collate_pairs(items), dev), amp,
+                    out = batch_loss(model, to_device(collate_pairs(items), dev), amp,
                                      cfg.unchecked_kernels)
                 except ValueError as err:
                     if not _non_finite(err):
@@ -302,7 +302,7 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
                 try:
                     loss = optimisation_step(model, optimizer,
                                              to_device(collate_pairs(items), dev), amp,
-                                             cfg.unchecked_kernels, ema)
+                                             cfg.unchecked_kernels)
                     value = float(loss.total.detach())
                 except ValueError as err:
                     if not _non_finite(err):
@@ -320,14 +320,14 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
                 if step % per_epoch == 0:            # after every epoch
                     last = evaluate()
                     if last < best[0]:
-                        best = (last, step, _snapshot(scored))
+                        best = (last, step, _snapshot(model))
             epoch += 1
         if stopped == "non-finite loss":
             last = math.nan
         elif step > history[-1]["step"]:
             last = evaluate()
             if last < best[0]:
-                best = (last, step, _snapshot(scored))
+                best = (last, step, _snapshot(model))
         loss_kept, kept_step, state = best
         model.load_state_dict(state)
     except BaseException:
@@ -343,7 +343,7 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
         frames=count, train_pairs=len(train_idx), held_pairs=len(held_idx),
         loss_before=before, loss_after=loss_kept, loss_last=last, kept=kept,
         kept_step=kept_step, stopped=stopped, seconds=round(time.perf_counter() - t0, 3),
-        preprocess_seconds=round(prep_s, 3), ema=ema is not None, recipe=recipe,
+        preprocess_seconds=round(prep_s, 3), recipe=recipe,
         skipped_frames=skipped, history=history)
     odo.adapted = summary
     return summary
