@@ -13,7 +13,8 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
 - ``default``, ``lite``: the shipped networks alone, through ``Odometry`` (what a user gets);
   ``default+p2pl``, ``lite+p2pl``: the hybrid mode (``refine="p2pl"``);
 - ``po2pl``: frame-to-frame ICP-po2pl; ``gicp``: GICP (small_gicp); ``kiss``: KISS-ICP as
-  it runs on KITTI (scan to map, no deskewing); all on the CPU.
+  it runs on KITTI (scan to map, no deskewing; one thread, so that runs repeat exactly);
+  all on the CPU.
 
 ``--real DIR``: a folder of real scans without ground truth (the 22 KITTI scans in
 ``shared/realdata/kitti_unlabeled_22``: ``.bin`` or ``.bin.xz``, checked against its
@@ -76,7 +77,7 @@ def run_method(method: str, seq, device: str) -> tuple[np.ndarray, float]:
         odo = Odometry.from_pretrained(device, name=name, refine=refine or None)
         poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
     elif method == "kiss":
-        poses = run_kiss_icp(iter(seq))[0]
+        poses = run_kiss_icp(iter(seq), threads=1)[0]
     else:
         poses = run_icp_odometry(iter(seq), method)[0]
     return poses, len(seq) / (time.perf_counter() - t0)

@@ -10,10 +10,11 @@ about 1 % or better on every scene family but the tunnel (whose walls leave the 
 the tube unobserved). Each (scene family, sensor) pair of the plan is simulated raw (sweep
 distortion in, as a sensor reports it) for at least ``--metres`` of driving, and each method
 runs on its scans: ``kiss`` (KISS-ICP as it runs on KITTI: no per-point time, no
-deskewing; the target), ``po2pl`` (our frame-to-frame ICP-po2pl) and, on request,
-``kiss_deskew`` (KISS-ICP deskewing with per-point times from the azimuth; it refers each
-scan to the end of its sweep, our ground truth to its middle, so its figures are for
-information). The KITTI metric needs 100 m segments, hence the length.
+deskewing; one thread, so that runs repeat exactly; the target), ``po2pl`` (our
+frame-to-frame ICP-po2pl) and, on request, ``kiss_deskew`` (KISS-ICP deskewing with
+per-point times from the azimuth; it refers each scan to the end of its sweep, our ground
+truth to its middle, so its figures are for information). The KITTI metric needs 100 m
+segments, hence the length.
 
 Plans: ``default`` is every family with the HDL-64E-like sensor (KITTI's) plus each other
 sensor on two families (14 sequences); ``full`` is every family with every sensor (30).
@@ -76,9 +77,9 @@ def run_method(method, scans):
     from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
 
     if method == "kiss":
-        return run_kiss_icp(iter(scans))
+        return run_kiss_icp(iter(scans), threads=1)
     if method == "kiss_deskew":
-        return run_kiss_icp(iter(scans), deskew=True)
+        return run_kiss_icp(iter(scans), deskew=True, threads=1)
     return run_icp_odometry(iter(scans), "po2pl")
 
 

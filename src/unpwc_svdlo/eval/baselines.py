@@ -113,7 +113,7 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
 
 
 def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
-                 drop_lowest: float = 0.0):
+                 drop_lowest: float = 0.0, threads: int = 0):
     """KISS-ICP (Vizzo et al., 2023; ``pip install kiss-icp``, an optional extra) over an
     iterable of (N, >=3) scans, with its default adaptive configuration (the voxel size
     follows ``max_range``). ``deskew`` corrects each scan's sweep distortion with KISS-ICP's
@@ -123,7 +123,10 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
     first (the paper's U-drop; 0.5 is what the network sees). On the legacy simulator's flat
     ground the ring pattern of ground returns moves with the sensor, and point-to-point
     registration locks onto it at zero motion unless the ground is dropped
-    (docs/results.md).
+    (docs/results.md). ``threads``: KISS-ICP's worker threads (0: as many as it likes);
+    its parallel reductions make runs with several threads differ from each other in the
+    last bits, which a marginal registration can turn into a different trajectory, so
+    ``threads=1`` is the reproducible choice for scoring.
 
     Returns ``(poses, seconds)`` as :func:`run_icp_odometry` does.
     """
@@ -135,6 +138,7 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
     cfg = KISSConfig()
     cfg.data.max_range, cfg.data.deskew = max_range, deskew
     cfg.mapping.voxel_size = max_range / 100.0
+    cfg.registration.max_num_threads = int(threads)
     odo = KissICP(cfg)
     poses, times = [], []
     for scan in frames:
