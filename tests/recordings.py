@@ -85,18 +85,29 @@ def stores():
     return get_typestore(Stores.ROS1_NOETIC), get_typestore(Stores.ROS2_HUMBLE)
 
 
+def ros2_writer(path: Path):
+    """rosbags' ROS 2 (SQLite) bag writer, in either API: rosbags 0.9 (which ouster-sdk pins)
+    takes the path alone, 0.10 and later need the bag format version too."""
+    import inspect
+
+    from rosbags.rosbag2 import Writer
+
+    if "version" in inspect.signature(Writer).parameters:
+        return Writer(path, version=8)
+    return Writer(path)
+
+
 def write_bag(path: Path, scans, stamps_ns, version: int, topic="/points", intensity=True,
               times="t", organised=False, others=(), stamp_in_header=True) -> Path:
     """A ROS 1 ``.bag`` (``version=1``) or ROS 2 ``.db3`` bag folder (``version=2``) holding
     one PointCloud2 a scan on ``topic`` (a tuple: on each of them); ``others``: (topic,
     text) std_msgs/String messages beside them (a topic of the wrong type)."""
     from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import Writer as Writer2
 
     s1, s2 = stores()
     store = s1 if version == 1 else s2
     ser = store.serialize_ros1 if version == 1 else store.serialize_cdr
-    writer = Writer1(path) if version == 1 else Writer2(path)
+    writer = Writer1(path) if version == 1 else ros2_writer(path)
     with writer as w:
         conns, topics = {}, (topic,) if isinstance(topic, str) else topic
         if scans is not None:

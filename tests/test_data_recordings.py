@@ -7,8 +7,8 @@ import types
 import numpy as np
 import pytest
 
-from recordings import (POINTCLOUD2, point_times, ros_cloud, stores, write_bag, write_mcap,
-                        write_mcap_bag, write_ouster)
+from recordings import (POINTCLOUD2, point_times, ros2_writer, ros_cloud, stores, write_bag,
+                        write_mcap, write_mcap_bag, write_ouster)
 from unpwc_svdlo.data import DATASETS, Sequence, dataset, open_sequence
 from unpwc_svdlo.data.base import UnreadableScan
 from unpwc_svdlo.data.pointcloud2 import decode_cloud
@@ -254,13 +254,11 @@ def test_bad_bags_give_one_error_naming_the_file(ros, tmp_path):
 
 
 def test_a_message_that_cannot_be_decoded_is_a_bad_frame_of_the_bag(ros, tmp_path):
-    from rosbags.rosbag2 import Writer
-
     _, store = stores()
     path = tmp_path / "bad"
     data = scans(n=4)
     stamps = STAMPS + [STAMPS[-1] + 10**8]
-    with Writer(path) as w:
+    with ros2_writer(path) as w:
         conn = w.add_connection("/points", POINTCLOUD2, typestore=store)
         for k, (scan, ns) in enumerate(zip(data, stamps)):
             msg = ros_cloud(store, scan, ns)
