@@ -3,7 +3,8 @@ simulated sequences with ground truth.
 
     python scripts/pose_error_budget.py ROOT --weights W.pt [--seqs 07,10] [--json out.json]
 
-It runs ``Odometry`` (the public API, CPU) over each sequence, then scores the trajectory
+It runs ``Odometry`` (the public API, CPU, the network alone: ``refine=None``) over each
+sequence, then scores the trajectory
 with the KITTI metric again and again, each time with some components of every
 frame-to-frame pose replaced by the truth: ``r``, ``p``, ``y`` the roll, pitch or yaw part
 of the rotation error (the rotation vector of R_est R_true^T about x, y or z is zeroed),
@@ -129,7 +130,7 @@ def main(argv=None):
     for name in a.seqs.split(","):
         seq = open_sequence(a.root, name)
         gt = np.linalg.inv(seq.poses[0]) @ seq.poses
-        est = Odometry(weights=a.weights, device="cpu").run(seq, progress=False).poses
+        est = Odometry(weights=a.weights, device="cpu", refine=None).run(seq, progress=False).poses
         if a.save_poses:
             a.save_poses.mkdir(parents=True, exist_ok=True)
             np.savetxt(a.save_poses / f"{name}.txt", est[:, :3, :4].reshape(len(est), 12))

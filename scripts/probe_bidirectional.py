@@ -4,7 +4,7 @@ of the motion the network finds for the reversed pair lower the error?
     python scripts/probe_bidirectional.py ROOT --weights W.pt --out probe.json
         [--seqs 11,13] [--modes plain,bidir] [--threads 2]
 
-``plain`` is ``Odometry`` (the public API, CPU) as it ships. ``bidir`` runs the network on
+``plain`` is ``Odometry`` (the public API, CPU), the network alone (``refine=None``). ``bidir`` runs the network on
 (prev, cur) and on (cur, prev) in one batch and takes the midpoint of the two motions: the
 rotation halfway along the geodesic between them, the mean of the translations. It costs
 two network passes a frame. Each mode and sequence is scored as ``eval_odometry.py`` scores (the KITTI metric,
@@ -80,7 +80,7 @@ def main(argv=None):
             if key in results:
                 continue
             s = open_sequence(a.root, seq)
-            odo = Odometry(weights=a.weights, device="cpu")
+            odo = Odometry(weights=a.weights, device="cpu", refine=None)   # the network
             if mode == "bidir":
                 bidirectional(odo)
             results[key] = m = score(odo, s)

@@ -26,9 +26,12 @@ PRE = PreprocessConfig(num_points=256)
 TRUNCATED = "could not read 000003.bin: size 4091 bytes is not a multiple of 16"
 
 
-def make_odo(**kw):
+def make_odo(refine=None, **kw):
+    """The network alone unless ``refine`` says otherwise (the library's default is the
+    hybrid mode)."""
     torch.manual_seed(0)
-    return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PRE, device="cpu", **kw)
+    return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PRE, device="cpu", refine=refine,
+                    **kw)
 
 
 @pytest.fixture(scope="module")

@@ -144,6 +144,16 @@ def test_demo_takes_the_lite_weights_when_only_those_are_shipped(weights, tmp_pa
         "shipped lite"
 
 
+def test_run_takes_the_default_mode_and_the_network_alone_one_flag_away(weights, root,
+                                                                        tmp_path):
+    for flags, want in (((), odometry.DEFAULT_REFINE), (("--refine", "none"), None)):
+        r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--device",
+                   "cpu", "--weights", weights / "default.pt", "--no-progress", *flags)
+        assert r.exit_code == 0, r.output
+        assert json.loads((tmp_path / "00_config.json").read_text())["refine"] == want
+    assert odometry.DEFAULT_REFINE == "p2pl"
+
+
 def test_run_on_a_kitti_layout(weights, root, tmp_path):
     seq = KittiSequence(root, "00")
     r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--device", "cpu",

@@ -28,9 +28,12 @@ def street():
     return scans, poses
 
 
-def odometry(device, **kw):
+def odometry(device, refine=None, **kw):
+    """The network alone unless ``refine`` says otherwise (the library's default is the
+    hybrid mode)."""
     torch.manual_seed(0)
-    return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PRE, device=device, **kw)
+    return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PRE, device=device,
+                    refine=refine, **kw)
 
 
 def test_odometry_on_cuda_matches_cpu(street):

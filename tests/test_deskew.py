@@ -149,7 +149,8 @@ def recording(monkeypatch):
 def test_odometry_deskews_each_scan_with_the_motion_before_it(sweeps, monkeypatch):
     raw, comp, poses = sweeps
     seen = recording(monkeypatch)
-    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True)
+    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True,
+                   refine=None)
     for scan in raw:
         odo.step(scan)
     assert len(seen) == len(raw)
@@ -166,7 +167,7 @@ def test_odometry_deskews_each_scan_with_the_motion_before_it(sweeps, monkeypatc
 def test_deskew_off_is_the_scans_as_they_came(sweeps, monkeypatch):
     raw, _, poses = sweeps
     seen = recording(monkeypatch)
-    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu")
+    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", refine=None)
     for scan in raw:
         odo.step(scan)
     for k in range(len(raw)):
@@ -178,11 +179,12 @@ def test_run_with_deskew_equals_stepping(sweeps, ahead, monkeypatch):
     """run() forms the pairs one at a time when deskewing (each scan waits for the motion
     before it), whatever the batch size and the pipeline: the same poses as step()."""
     raw, _, poses = sweeps
-    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True)
+    odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True,
+                   refine=None)
     want = [odo.step(s) for s in raw]
     monkeypatch.setattr(Odometry, "_prepare_ahead", ahead)
     odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True,
-                   batch_size=4)
+                   batch_size=4, refine=None)
     traj = odo.run(raw, progress=False)
     np.testing.assert_array_equal(traj.poses, np.stack(want))
 

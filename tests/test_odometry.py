@@ -44,9 +44,11 @@ def tiny_model(seed=0, **overrides):
     return UnPWCSVDLO(ModelConfig(**{**TINY.to_dict(), **overrides}))
 
 
-def make_odo(model=None, config=TINY, **kw):
+def make_odo(model=None, config=TINY, refine=None, **kw):
+    """The network alone unless ``refine`` says otherwise (the library's default is the
+    hybrid mode)."""
     return Odometry(config, model=model if model is not None else tiny_model(),
-                    preprocess=PRE, device="cpu", **kw)
+                    preprocess=PRE, device="cpu", refine=refine, **kw)
 
 
 class GroundTruthStandIn(torch.nn.Module):
@@ -536,7 +538,7 @@ def test_pipelined_run_on_cuda_equals_serial(street):
     scans = street[0]
     frames = bad_sequence(scans) + scans[1:] + scans[::-1]      # 23 frames
     cuda = lambda **kw: Odometry(TINY, model=tiny_model(), preprocess=PRE,  # noqa: E731
-                                 device="cuda", **kw)
+                                 device="cuda", **{"refine": None, **kw})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for kw, data in (({"batch_size": 4}, frames), ({"batch_size": 1}, frames),
@@ -633,10 +635,11 @@ def test_weights_round_trip(tmp_path, street):
     model = tiny_model(seed=3)
     save_checkpoint(tmp_path / "tiny.pt", model, TINY)
     expected = make_odo(model=model).run(scans, progress=False).poses
-    loaded = Odometry(weights=tmp_path / "tiny.pt", preprocess=PRE, device="cpu")
+    loaded = Odometry(weights=tmp_path / "tiny.pt", preprocess=PRE, device="cpu", refine=None)
     assert loaded.config == TINY
     np.testing.assert_allclose(loaded.run(scans, progress=False).poses, expected, atol=1e-6)
-    pair = Odometry(weights=(TINY.to_dict(), model.state_dict()), preprocess=PRE, device="cpu")
+    pair = Odometry(weights=(TINY.to_dict(), model.state_dict()), preprocess=PRE, device="cpu",
+                    refine=None)
     np.testing.assert_allclose(pair.run(scans, progress=False).poses, expected, atol=1e-6)
     # float16-stored weights load as float32 and give the float16-rounded model's output.
     save_checkpoint(tmp_path / "half.pt", model, TINY, half=True)
@@ -645,12 +648,12 @@ def test_weights_round_trip(tmp_path, street):
     rounded = tiny_model()
     rounded.load_state_dict({k: v.half().float() if v.is_floating_point() else v
                              for k, v in model.state_dict().items()})
-    half = Odometry(weights=tmp_path / "half.pt", preprocess=PRE, device="cpu")
+    half = Odometry(weights=tmp_path / "half.pt", preprocess=PRE, device="cpu", refine=None)
     np.testing.assert_allclose(half.run(scans, progress=False).poses,
                                make_odo(model=rounded).run(scans, progress=False).poses,
                                atol=1e-6)
     prefixed = {"module." + k: v for k, v in model.state_dict().items()}     # saved from DDP
-    ddp = Odometry(weights=(TINY, prefixed), preprocess=PRE, device="cpu")
+    ddp = Odometry(weights=(TINY, prefixed), preprocess=PRE, device="cpu", refine=None)
     np.testing.assert_allclose(ddp.run(scans, progress=False).poses, expected, atol=1e-6)
     with pytest.raises(ValueError, match="differs"):
         Odometry(ModelConfig.lite(), weights=tmp_path / "tiny.pt", device="cpu")
@@ -691,8 +694,8 @@ def test_from_pretrained(tmp_path, monkeypatch, street):
     # Both shipped: PREFERRED decides (default first now), whatever the device.
     save_checkpoint(tmp_path / "lite.pt", tiny_model(seed=6), TINY)
     assert odometry_module.PREFERRED[0] == odometry_module.pretrained_name() == "default"
-    picked = Odometry.from_pretrained(device="cpu", preprocess=PRE)
-    lite = Odometry.from_pretrained(name="lite", device="cpu", preprocess=PRE)
+    picked = Odometry.from_pretrained(device="cpu", preprocess=PRE, refine=None)
+    lite = Odometry.from_pretrained(name="lite", device="cpu", preprocess=PRE, refine=None)
     poses = make_odo(model=model).run(street[0][:2], progress=False).poses
     np.testing.assert_allclose(picked.run(street[0][:2], progress=False).poses, poses)
     assert not np.allclose(lite.run(street[0][:2], progress=False).poses, poses)
@@ -700,6 +703,27 @@ def test_from_pretrained(tmp_path, monkeypatch, street):
     assert odometry_module.pretrained_name() == "lite"
     with pytest.raises(TypeError, match="from_pretrained"):
         Odometry.from_pretrained(weights="x.pt")
+
+
+def test_default_mode_is_the_hybrid_one_and_the_network_alone_one_argument_away(
+        tmp_path, monkeypatch, street):
+    """Odometry(...) and from_pretrained() refine by default (DEFAULT_REFINE); refine=None
+    is the network alone, and gives the network's own poses."""
+    assert odometry_module.DEFAULT_REFINE == "p2pl"
+    model = tiny_model(seed=5)
+    odo = Odometry(TINY, model=model, preprocess=PRE, device="cpu")
+    assert odo.refine == "p2pl" and odo.local_map is not None
+    monkeypatch.setattr(odometry_module, "WEIGHTS_DIR", tmp_path)
+    save_checkpoint(tmp_path / "default.pt", model, TINY)
+    assert Odometry.from_pretrained(device="cpu", preprocess=PRE).refine == "p2pl"
+    alone = Odometry.from_pretrained(device="cpu", preprocess=PRE, refine=None)
+    assert alone.refine is None and alone.local_map is None
+    scans = street[0][:3]
+    np.testing.assert_allclose(alone.run(scans, progress=False).poses,
+                               make_odo(model=model).run(scans, progress=False).poses)
+    np.testing.assert_allclose(odo.run(scans, progress=False).poses,
+                               make_odo(model=model, refine="p2pl").run(scans,
+                                                                        progress=False).poses)
 
 
 # -- files and sequences ---------------------------------------------------------------------

@@ -92,6 +92,7 @@ def _odometry(passes=None, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         extra = {} if passes is None else {"passes": passes}
+        kw.setdefault("refine", None)        # the network alone unless a test asks
         return Odometry(TINY, model=UnPWCSVDLO(TINY), preprocess=PreprocessConfig(num_points=256),
                         device="cpu", **extra, **kw)
 

@@ -28,13 +28,17 @@ import typer
 from unpwc_svdlo.cli_run import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_SKIPPED, CliError,
                                  check_bad_frames, check_device, check_refine, open_kitti,
                                  reported, summary, tracked, write_outputs)
+from unpwc_svdlo.odometry import DEFAULT_REFINE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Deep unsupervised lidar odometry (UnPWC-SVDLO) and its tools.")
 
 DEVICE = typer.Option("auto", callback=check_device, help="auto, cpu, cuda (or cuda:N).")
-REFINE = typer.Option(None, callback=check_refine,
-                      help="p2pl: refine each pose by point-to-plane ICP against a local map.")
+REFINE = typer.Option("none" if DEFAULT_REFINE is None else DEFAULT_REFINE,
+                      callback=check_refine,
+                      help="p2pl: the hybrid mode, each learned pose refined by point-to-plane "
+                      "ICP against a local map; none: the learned network alone (the paper's "
+                      "method).")
 PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
 BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
                      "1 on the CPU).")

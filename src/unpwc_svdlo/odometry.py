@@ -30,8 +30,8 @@ from unpwc_svdlo.model.graphed import graphed_or_eager
 from unpwc_svdlo.model.passes import check_passes, finite_or_identity, network_passes
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
-__all__ = ["DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory", "WEIGHTS_DIR",
-           "degeneracy_score", "load_weights", "resolve_device"]
+__all__ = ["DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory",
+           "WEIGHTS_DIR", "degeneracy_score", "load_weights", "resolve_device"]
 
 # Frames scoring above this are flagged degenerate: the weakest direction of the level-0
 # point-to-plane system carries under 10^-2.5 (0.3 %) of a unit normal's constraint per
@@ -40,6 +40,12 @@ DEGENERACY_THRESHOLD = 2.5
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 BAD_FRAMES = ("skip", "raise")
 REFINE = (None, "p2pl")
+# The mode of Odometry(...), from_pretrained() and the `run` and `demo` commands when none is
+# asked for: the hybrid mode, because on data unlike the shipped weights' training scans the
+# network alone is far from frame-to-frame ICP-po2pl and the hybrid mode is not
+# (docs/decisions.md). None (the network alone, the paper's method) stays refine=None /
+# --refine none, and becomes the default only where it meets ICP-po2pl across domains.
+DEFAULT_REFINE: str | None = "p2pl"
 _MAX_SCORE = 12.0   # the score of an exactly rank-deficient system (eigenvalue 0)
 # The pipelined run's side stream preprocesses at a higher priority than the network's
 # stream: its host syncs wait for its own small kernels, which then need not queue behind
@@ -117,8 +123,9 @@ class Odometry:
         weights: a checkpoint path or a ``(config, state_dict)`` pair; without weights (and
             without ``model``) the network is randomly initialised, with a warning.
         device: ``"auto"`` (CUDA when there), ``"cpu"``, ``"cuda"`` or a torch.device.
-        refine: None (the network alone) or ``"p2pl"``: the hybrid mode, point-to-plane ICP
-            of each scan against a local map of recent frames, from the learned pose.
+        refine: ``"p2pl"``: the hybrid mode, point-to-plane ICP of each scan against a
+            local map of recent frames, from the learned pose; None: the network alone (the
+            paper's method). Default: :data:`DEFAULT_REFINE` (the hybrid mode).
         preprocess: the network side's :class:`PreprocessConfig` (default: the paper's, with
             ``num_points`` = ``config.num_points[0]``).
         bad_frames: ``"skip"`` (warn, constant-velocity guess, flagged ``skipped``) or
@@ -153,7 +160,8 @@ class Odometry:
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
-                 refine: str | None = None, preprocess: PreprocessConfig | None = None,
+                 refine: str | None = DEFAULT_REFINE,
+                 preprocess: PreprocessConfig | None = None,
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
                  model: torch.nn.Module | None = None, batch_size: int | None = None,
@@ -221,7 +229,8 @@ class Odometry:
         """The shipped weights ``weights/<name>.pt`` on ``device``, with the constructor's
         keyword options. ``name``: "default" (PointPWC sizes) or "lite" (the CPU
         configuration); None takes the first shipped of :data:`PREFERRED` (now default, the
-        more accurate of the two shipped models; docs/decisions.md)."""
+        more accurate of the two shipped models; docs/decisions.md). The mode is the
+        constructor's: ``refine`` defaults to :data:`DEFAULT_REFINE`."""
         if "weights" in kwargs:
             raise TypeError("from_pretrained loads the shipped weights; pass your own "
                             "checkpoint as Odometry(weights=...)")
