@@ -52,6 +52,8 @@ def test_every_cross_domain_test_drive_is_long_enough_for_the_kitti_metric():
     xd = splits.split("cross-domain")
     for name in splits.names("cross-domain", "test") + splits.names("cross-domain", "other"):
         assert drive_metres(xd[name].config()) >= 200.0, name
+    for name in splits.names("cross-domain", "val"):
+        assert drive_metres(xd[name].config()) >= 130.0, name
 
 
 def test_unknown_names_are_clear_errors(sim, tmp_path):

@@ -74,7 +74,11 @@ def _legacy() -> dict:
 # distance with simulate.drive_metres).
 _TEST_FRAMES = {"urban": 420, "suburban": 330, "highway": 140, "rural": 220, "parking": 600,
                 "tunnel": 160}
-_LONGER = {"test-suburban-hdl64-00": 364, "test-urban-hdl32-00": 463}
+_LONGER = {"test-suburban-hdl64-00": 364, "test-urban-hdl32-00": 463,
+           # validation drives of 130 m or more, so that their KITTI figures are segment
+           # ones (a short, slow drive's frame-to-frame t_rel divides by millimetres)
+           "val-urban-vlp16-00": 350, "val-urban-hdl64-01": 264, "val-parking-os128-00": 264,
+           "val-parking-vlp16-01": 403}
 # Mean distance of one drive of each family at its frame count (for the training mix).
 _TRAIN_FRAMES = {"urban": 120, "highway": 80, "rural": 100, "parking": 150, "tunnel": 80}
 
@@ -95,7 +99,7 @@ def _cross_domain() -> dict:
         for sensor in TRAIN_SENSORS:
             for k in range(2 if scene == "tunnel" else 4):
                 add("train", scene, sensor, _TRAIN_FRAMES[scene], k)
-    # Val: one drive of every seen family, the sensors in turn.
+    # Val: two drives of every seen family but the tunnel, the sensors in turn.
     for j, scene in enumerate(TRAIN_SCENES[:4]):
         for k in range(2):
             add("val", scene, TRAIN_SENSORS[(j + k) % 4], 150, k)
