@@ -3,7 +3,7 @@ training sequence comes from, and on real scans.
 
     python benchmarks/cross_domain.py ROOT OUT [--methods default,lite,default+p2pl,po2pl,gicp,kiss]
                                                [--seqs NAME,...] [--real DIR] [--threads N]
-                                               [--device cpu|cuda]
+                                               [--device cpu|cuda] [--weights NAME=CKPT]
 
 ROOT holds (or receives: missing sequences are simulated first) the test sequences of the
 ``cross-domain`` split (``unpwc_svdlo.data.splits``: the held-out family with seen sensors,
@@ -11,7 +11,9 @@ seen families with the held-out sensor, both at once, and a tunnel scored apart)
 least 200 m so that the KITTI metric applies. Every method runs on the same frames:
 
 - ``default``, ``lite``: the shipped networks alone, through ``Odometry`` (what a user gets);
-  ``default+p2pl``, ``lite+p2pl``: the hybrid mode (``refine="p2pl"``);
+  ``default+p2pl``, ``lite+p2pl``: the hybrid mode (``refine="p2pl"``); ``--weights
+  NAME=CKPT`` adds ``NAME`` and ``NAME+p2pl``, a checkpoint of one's own (e.g. a candidate
+  for shipping, once chosen on validation data);
 - ``po2pl``: frame-to-frame ICP-po2pl; ``gicp``: GICP (small_gicp); ``kiss``: KISS-ICP as
   it runs on KITTI (scan to map, no deskewing; one thread, so that runs repeat exactly);
   all on the CPU.
@@ -66,15 +68,18 @@ def ensure_test_data(root: Path, names) -> dict:
     return {n: entries.get(n, {}).get("metres") for n in names}
 
 
-def run_method(method: str, seq, device: str) -> tuple[np.ndarray, float]:
+def run_method(method: str, seq, device: str, weights: dict | None = None
+               ) -> tuple[np.ndarray, float]:
     """Poses (K, 4, 4) in the first frame's lidar frame and frames per second."""
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
 
     t0 = time.perf_counter()
-    if method in LEARNED:
-        name, _, refine = method.partition("+")
-        odo = Odometry.from_pretrained(device, name=name, refine=refine or None)
+    name, _, refine = method.partition("+")
+    if method in LEARNED or name in (weights or {}):
+        odo = (Odometry(weights=weights[name], device=device, refine=refine or None)
+               if name in (weights or {}) else
+               Odometry.from_pretrained(device, name=name, refine=refine or None))
         poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
     elif method == "kiss":
         poses = run_kiss_icp(iter(seq), threads=1)[0]
@@ -150,11 +155,16 @@ def main(argv=None):
     p.add_argument("--real", type=Path, default=None)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--weights", action="append", default=[], metavar="NAME=CKPT")
     a = p.parse_args(argv)
+    weights = dict(w.split("=", 1) for w in a.weights if "=" in w)
+    if len(weights) != len(a.weights) or any(k in METHODS for k in weights):
+        sys.exit("cross_domain: --weights takes NAME=CKPT with a NAME that is not a method")
     methods = a.methods.split(",")
-    bad = [m for m in methods if m not in METHODS]
+    known = METHODS + tuple(k + s for k in weights for s in ("", "+p2pl"))
+    bad = [m for m in methods if m not in known]
     if bad:
-        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(METHODS)}")
+        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(known)}")
     every = split_names("cross-domain", "test") + split_names("cross-domain", "other")
     names = a.seqs.split(",") if a.seqs else every
     bad = [n for n in names if n not in every]
@@ -177,7 +187,7 @@ def main(argv=None):
             key = f"{m}/{n}"
             if key in results:
                 continue
-            poses, fps = run_method(m, seq, a.device)
+            poses, fps = run_method(m, seq, a.device, weights)
             met = kitti_metrics(gt, poses)
             te, re = frame_errors(gt, poses)
             results[key] = {**{k: (round(v, 4) if isinstance(v, float) else v)
@@ -195,7 +205,7 @@ def main(argv=None):
             if key in results and "poses" in results[key]:
                 traj[m] = np.asarray(results[key]["poses"])
                 continue
-            traj[m], fps = run_method(m, seq, a.device)
+            traj[m], fps = run_method(m, seq, a.device, weights)
             results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq)}
         for m, poses in traj.items():
             res = results[f"real/{m}"]
