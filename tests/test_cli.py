@@ -1,6 +1,7 @@
 """The ``unpwc-svdlo`` command through typer's CliRunner, on tiny models and short simulated
 sequences: outputs and their conventions, the wiring of each command, and error messages."""
 
+import importlib.util
 import json
 import shutil
 import sys
@@ -102,11 +103,22 @@ def test_kiss_icp_baseline_without_the_package(root, tmp_path, monkeypatch):
 
 
 def test_demo_writes_poses_plot_metrics_and_config(weights, tmp_path, monkeypatch):
+    """The default mode beside ICP-po2pl (and KISS-ICP when installed) on the same frames:
+    one table row, one pose file and one entry in demo_metrics.json a method."""
     monkeypatch.setattr(odometry, "WEIGHTS_DIR", weights)
     out = tmp_path / "demo"
+    threads = torch.get_num_threads()
     r = invoke("demo", "--out", out, "--frames", 8, "--seed", 1, "--device", "cpu")
     assert r.exit_code == 0, r.output
+    assert torch.get_num_threads() == threads           # the demo's one thread was undone
     assert "t_rel" in r.output and "r_rel" in r.output and "frames/s" in r.output
+    kiss = importlib.util.find_spec("kiss_icp") is not None
+    rows = {"UnPWC-SVDLO default + p2pl", "ICP-po2pl (frame to frame)"} | \
+        ({"KISS-ICP"} if kiss else set())
+    table = [ln for ln in r.output.splitlines() if ln.split("  ")[0].strip() in rows]
+    assert len(table) == len(rows), r.output
+    for line in table:                    # t_rel, r_rel, cm, deg, frames/s
+        assert all(np.isfinite(float(v)) for v in line.split()[-5:]), line
     est_cam, gt_cam = read_kitti_poses(out / "demo.txt"), read_kitti_poses(out / "demo_gt.txt")
     assert est_cam.shape == gt_cam.shape == (8, 4, 4)
     np.testing.assert_allclose(est_cam[0], np.eye(4), atol=1e-9)
@@ -118,8 +130,16 @@ def test_demo_writes_poses_plot_metrics_and_config(weights, tmp_path, monkeypatc
     cfg = json.loads((out / "demo_config.json").read_text())
     assert cfg["model"]["num_points"] == TINY["num_points"] and cfg["device"] == "cpu"
     assert cfg["simulator"]["seed"] == 1 and cfg["weights"] == "shipped default"
+    assert cfg["simulator"]["scene"] == "suburban" and cfg["refine"] == "p2pl"  # the default
+    assert cfg["threads"] == 1
     assert (out / "demo.png").read_bytes()[:4] == b"\x89PNG"
-    assert "--lite" in r.output          # the default network on a CPU: the faster one named
+    assert set(m["methods"]) == {"ours", "po2pl"} | ({"kiss_icp"} if kiss else set())
+    for key, row in m["methods"].items():
+        assert {"t_rel", "r_rel", "frame_error_cm", "frame_error_deg", "fps"} <= set(row)
+        assert row["frame_error_cm"] >= 0 and row["fps"] > 0
+        if key != "ours":
+            assert read_kitti_poses(out / f"demo_{key}.txt").shape == (8, 4, 4)
+    assert m["methods"]["ours"]["t_rel"] == m["t_rel"]
 
 
 def test_demo_without_shipped_weights_says_so_in_one_line(tmp_path, monkeypatch):
@@ -142,6 +162,27 @@ def test_demo_takes_the_lite_weights_when_only_those_are_shipped(weights, tmp_pa
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "d" / "demo_config.json").read_text())["weights"] == \
         "shipped lite"
+    assert "--no-lite" in r.output       # on a CPU: lite picked, the other model named
+
+
+def test_demo_modes_and_models_are_one_flag_away(weights, tmp_path, monkeypatch):
+    """--refine none: the network alone; --no-lite: the default model on a CPU too;
+    without kiss-icp the table leaves KISS-ICP out and says why."""
+    shutil.copy(weights / "default.pt", tmp_path / "default.pt")
+    shutil.copy(weights / "default.pt", tmp_path / "lite.pt")
+    monkeypatch.setattr(odometry, "WEIGHTS_DIR", tmp_path)
+    for name in ("kiss_icp", "kiss_icp.config", "kiss_icp.kiss_icp"):
+        monkeypatch.setitem(sys.modules, name, None)    # import kiss_icp... -> ImportError
+    r = invoke("demo", "--out", tmp_path / "d", "--frames", 3, "--seed", 1, "--device", "cpu",
+               "--refine", "none", "--no-lite", "--threads", 2, "--no-progress")
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tmp_path / "d" / "demo_config.json").read_text())
+    assert cfg["weights"] == "shipped default" and cfg["refine"] is None
+    assert cfg["threads"] == 2
+    assert "UnPWC-SVDLO default (network alone)" in r.output
+    assert "KISS-ICP left out" in r.output and "pip install kiss-icp" in r.output
+    m = json.loads((tmp_path / "d" / "demo_metrics.json").read_text())
+    assert set(m["methods"]) == {"ours", "po2pl"}
 
 
 def test_run_takes_the_default_mode_and_the_network_alone_one_flag_away(weights, root,

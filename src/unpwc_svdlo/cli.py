@@ -28,6 +28,8 @@ import typer
 from unpwc_svdlo.cli_run import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_SKIPPED, CliError,
                                  check_bad_frames, check_device, check_refine, open_kitti,
                                  reported, summary, tracked, write_outputs)
+from unpwc_svdlo.cli_demo import FRAMES as DEMO_FRAMES, SEED as DEMO_SEED, \
+    THREADS as DEMO_THREADS
 from unpwc_svdlo.odometry import DEFAULT_REFINE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -132,37 +134,30 @@ def write_results(out: Path, name: str, poses_lidar, seconds, seq, config=None) 
 
 @app.command()
 def demo(out: Path = typer.Option(Path("demo_out"), help="Where poses, plot, metrics go."),
-         frames: int = typer.Option(60, min=2, help="Frames to simulate."),
-         seed: int = typer.Option(0, help="Simulator seed (the data is deterministic)."),
-         lite: bool = typer.Option(False, help="Use the shipped 'lite' weights (for CPUs)."),
+         frames: int = typer.Option(DEMO_FRAMES, min=2, help="Frames to simulate (the "
+                                    "default drive covers 158 m, with turns; another count "
+                                    "draws another drive)."),
+         seed: int = typer.Option(DEMO_SEED, help="Simulator seed (the data is "
+                                  "deterministic)."),
+         lite: Optional[bool] = typer.Option(
+             None, "--lite/--no-lite", show_default=False,
+             help="The shipped 'lite' network, or the paper-sized default one (default: "
+             "lite on a CPU, where the demo must stay quick; else the default model)."),
          weights: Optional[Path] = typer.Option(None, help="Your own checkpoint instead."),
          refine: Optional[str] = REFINE, device: str = DEVICE,
-         batch_size: Optional[int] = BATCH, progress: bool = PROGRESS):
-    """The main job on the built-in data: simulate a short drive, run the odometry on it,
-    score it against the simulator's ground truth."""
-    import numpy as np
-
-    from unpwc_svdlo.cli_run import make_odometry, odometry_config, run_odometry
-    from unpwc_svdlo.data import SimConfig, lidar_to_cam, simulate_sequence, write_kitti_poses
-    from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM
+         batch_size: Optional[int] = BATCH,
+         threads: int = typer.Option(DEMO_THREADS, min=1, help="CPU threads of every method "
+                                     "(1: the frames/s compare like with like, and the time "
+                                     "does not depend on other work on the machine)."),
+         progress: bool = PROGRESS):
+    """The main job on the built-in data: simulate a drive with turns, run the odometry and
+    ICP-po2pl (and KISS-ICP when installed) on it, score every one against the simulator's
+    ground truth (a table, demo.png, demo_metrics.json)."""
+    from unpwc_svdlo.cli_demo import run_demo
 
     with reported("demo"):
-        odo, used = make_odometry(weights, lite, None, device, refine, "demo", batch_size)
-        sim = SimConfig(frames=frames, seed=seed, scene="legacy-street")
-        scans, gt, stamps = simulate_sequence(sim)
-        typer.echo(f"simulated {frames} frames (seed {seed}, {len(scans[0])} points in frame 0)")
-        traj, wall = run_odometry(odo, scans, stamps, progress)
-        config = odometry_config(odo, command="demo", weights=used, simulator=vars(sim))
-        m = write_outputs(out, "demo", traj.poses, traj.timestamps, traj.runtime, gt,
-                          TR_VELO_TO_CAM, config, _frame_stats(traj, wall))
-        write_kitti_poses(out / "demo_gt.txt", lidar_to_cam(gt, TR_VELO_TO_CAM))
-    typer.echo(f"{summary(m)}; {m['fps']:.1f} frames/s on {odo.device} "
-               f"({int(np.sum(traj.degenerate))} degenerate, {len(traj.skipped_frames)} skipped)")
-    typer.echo(f"wrote {out}/demo.txt (KITTI, cam0), demo_tum.txt, demo.png, "
-               f"demo_metrics.json, demo_config.json; ground truth: demo_gt.txt")
-    if odo.device.type == "cpu" and used == "shipped default":
-        typer.echo("note: on a CPU, --lite (where shipped) runs the smaller network about "
-                   "7x faster (docs/benchmarks.md)")
+        run_demo(out, frames, seed, lite, weights, refine, device, batch_size, progress,
+                 threads)
 
 
 def _frame_stats(traj, wall: float, total: int | None = None) -> dict:

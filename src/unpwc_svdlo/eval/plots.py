@@ -44,6 +44,42 @@ def plot_trajectory(path, gt, est=None, title: str = "", axes: str = "xy") -> Pa
     return path
 
 
+def plot_comparison(path, gt, estimates: dict, errors: dict, title: str = "") -> Path:
+    """Several methods on the same frames: top, the top view (lidar frame: x forward, y
+    left) of the ground truth and of every trajectory in ``estimates`` ``{label: (K, 4, 4)
+    poses}``; under it, each method's per-frame translation error ``errors`` ``{label:
+    (K-1,) metres}`` (:func:`~unpwc_svdlo.eval.frame_errors` against the ground truth),
+    plotted in cm at the frame it ends. Returns the PNG path."""
+    plt = _pyplot()
+    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(8, 8.5), dpi=120,
+                                   gridspec_kw={"height_ratios": [1.8, 1]})
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    p = np.asarray(gt, dtype=np.float64)[:, :3, 3]
+    ax.plot(p[:, 0], p[:, 1], "k-", lw=2.4, alpha=0.35, label="ground truth")
+    for i, (label, poses) in enumerate(estimates.items()):
+        q = np.asarray(poses, dtype=np.float64)[:, :3, 3]
+        ax.plot(q[:, 0], q[:, 1], "-", color=colours[i % len(colours)], lw=1.1, label=label)
+    ax.plot(p[:1, 0], p[:1, 1], "ko", ms=5, label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    for i, (label, err) in enumerate(errors.items()):
+        err = 100.0 * np.asarray(err, dtype=np.float64)
+        ax_e.plot(np.arange(1, len(err) + 1), err, "-", color=colours[i % len(colours)],
+                  lw=1.0, label=f"{label} (mean {err.mean():.1f} cm)")
+    ax_e.set(xlabel="frame", ylabel="per-frame translation error [cm]")
+    ax_e.set_ylim(bottom=0)
+    ax_e.legend(loc="upper left", fontsize=8)
+    ax_e.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_segment_errors(path, gt, est, title: str = "") -> Path:
     """Translational (%) and rotational (deg / 100 m) error against segment length, as the
     devkit plots them. Returns the PNG path."""
