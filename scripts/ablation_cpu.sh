@@ -2,10 +2,10 @@
 # The paper's five-head ablation on the lite backbone, on a CPU: every head trained fresh
 # with the same config, seed and number of epochs, one after the other (each run gets the
 # whole machine), then all five scored on the simulated test sequences with eval_sim.py and
-# summarised in $DIR/summary.json (what docs/results_data/ablation_cpu_s7.json holds).
+# summarised in $DIR/summary.json (what docs/results_data/ablation_cpu.json holds).
 # Resumable: a head whose runs/ablation/<head>/ holds a finished run is skipped; one that
 # was cut off resumes from its last.pt.
-#   DATA=/work/simdata EPOCHS=2 bash scripts/ablation_cpu.sh
+#   DATA=sim EPOCHS=2 bash scripts/ablation_cpu.sh   (sim: make_sim_data.py --split legacy)
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 PY=${PY:-python}; DATA=${DATA:-/work/simdata}; EPOCHS=${EPOCHS:-2}; DIR=${DIR:-runs/ablation}
