@@ -1,36 +1,38 @@
 #!/usr/bin/env bash
-# Training in resumable chunks on one warm GPU machine, one call a chunk (call the next within
-# the machine's idle window, so runs/ and /tmp/sim are still there).
-#   PHASE=1 BUDGET=300 scripts/gpu_chunks.sh   build, CUDA tests beside the simulation, train
-#   PHASE=2 BUDGET=480 scripts/gpu_chunks.sh   resume every run for BUDGET more seconds
-#   PHASE=3 BUDGET=0   scripts/gpu_chunks.sh   (optional training,) score all runs on 07-10,
-#                                              export, benchmark Odometry on CUDA
+# Training in resumable chunks on one GPU machine, one invocation a chunk; later chunks on
+# the same machine resume from runs/ and reuse the simulated streets in DATA.
+# Usage: scripts/gpu_chunks.sh OUT_DIR   (OUT_DIR receives the weights, logs and results)
+#   PHASE=1 BUDGET=300 scripts/gpu_chunks.sh OUT   build, CUDA tests beside the simulation, train
+#   PHASE=2 BUDGET=480 scripts/gpu_chunks.sh OUT   resume every run for BUDGET more seconds
+#   PHASE=3 BUDGET=0   scripts/gpu_chunks.sh OUT   (optional training,) score all runs on the
+#                                                  test streets, export, benchmark Odometry on CUDA
 #   RUNS_ONLY="default lite": only these runs; TESTS=0: no CUDA tests in phase 1;
 #   ODO_BENCH=0: no Odometry benchmark in phase 3
-#   INIT_DIR=DIR: on a fresh machine, runs without a last.pt start from DIR/<run>.pt
+#   INIT_DIR=DIR: runs without a last.pt start from DIR/<run>.pt
 #   (--init: a warm start with a fresh optimiser), e.g. INIT_DIR=src/unpwc_svdlo/weights
 #   (default and lite warm-start; the lite_* ablation heads start fresh, so lite then no
 #   longer shares their schedule: compare heads only among fresh runs)
 #   SETS="lr=0.00025;scale_max=1.25": more config overrides for every run that starts fresh
 #   (a resumed run keeps its saved config)
 #   DEADLINE=540: train until this many seconds after the script started (instead of BUDGET
-#   seconds of training), so a slow simulation shortens the training, not the call
-#   Every run keeps its preprocessed frames in runs/.preprocessed, which a later call on the
-#   machine reads back (session 31's calls spent 75-90 s starting, mostly preprocessing, we
-#   expect; decision 81).
-#   SIM_WORKERS=12: simulation processes; SIM=0: none (the streets are there from an earlier
-#   call); phases 1 and 2 simulate TRAIN and VAL only, phase 3 TEST too (SIM=1 in a phase-3
-#   call after phase-2 ones adds just the test streets)
-#   KEEP=3: with keep_epochs=true in SETS, also export the KEEP latest epoch_NNN.pt this call
-#   wrote, as $OUT/<run>_eNNN.pt (14.5 MB each for default; $OUT brings back 8 files at most)
-# Every phase writes the float16 weights of every run (default, lite, lite_*) to $OUT first.
+#   seconds of training), so a slow simulation shortens the training, not the invocation
+#   Every run keeps its preprocessed frames in runs/.preprocessed, which a later chunk on the
+#   machine reads back instead of preprocessing again.
+#   DATA=/tmp/sim: where the streets are simulated; SIM_WORKERS=12: simulation processes;
+#   SIM=0: none (the streets are there from an earlier chunk); phases 1 and 2 simulate TRAIN
+#   and VAL only, phase 3 TEST too (SIM=1 in a phase-3 chunk after phase-2 ones adds just the
+#   test streets)
+#   KEEP=3: with keep_epochs=true in SETS, also export the KEEP latest epoch_NNN.pt this
+#   invocation wrote, as OUT_DIR/<run>_eNNN.pt
+# Every phase writes the float16 weights of every run (default, lite, lite_*) to OUT_DIR first.
 # The runs: the default model (the paper's sizes, batch 10) and the five heads of the
 # ablation on the lite backbone under one schedule (lite = its multi_svd_refine run), plus
 # the lite model under bf16 autocast (the AMP check). lite_multi_svd_refine is the lite run
 # again under its own name: with INIT_DIR, lite warm-starts from the shipped weights while
 # the five lite_* heads all start fresh, so the ablation compares lite_* runs only.
 set -uo pipefail
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
+OUT_DIR=${1:?usage: scripts/gpu_chunks.sh OUT_DIR (options as environment variables: see its header)}
+mkdir -p "$OUT_DIR" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/sim}; BUDGET=${BUDGET:-300}; PHASE=${PHASE:-1}; DEV=${DEV:-cuda}
 # SPLIT=cross-domain: train and validate on that split of unpwc_svdlo.data.splits (its
@@ -41,7 +43,7 @@ if [ "$SPLIT" = legacy ]; then
   TRAIN=${TRAIN:-00,01,02,03,04,05,06}; VAL=${VAL:-11,13,14}; TEST=${TEST:-07,08,09,10}
 fi
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-touch runs/.call_start   # epoch_NNN.pt files newer than this are this call's
+touch runs/.call_start   # epoch_NNN.pt files newer than this are this invocation's
 H='model.head='
 RUNS="default:configs/default.json lite:configs/lite.json lite_amp:configs/lite.json:amp=true"
 for h in multi_svd_refine multi_svd svd_po2pl svd_po2po mlp; do RUNS="$RUNS lite_$h:configs/lite.json:${H}\"$h\""; done
@@ -52,7 +54,7 @@ if [ -n "${RUNS_ONLY:-}" ]; then
 fi
 
 if [ "$DEV" = cuda ]; then
-  source scripts/gpu_build.sh || exit 1
+  source scripts/gpu_build.sh "$OUT_DIR" || exit 1
   nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv,noheader
 fi
 stamp built
@@ -61,7 +63,7 @@ if [ "$SPLIT" != legacy ]; then
 fi
 
 export_weights() {
-  python - "$OUT" "${KEEP:-3}" <<'EOF'
+  python - "$OUT_DIR" "${KEEP:-3}" <<'EOF'
 import sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
@@ -80,14 +82,14 @@ EOF
 }
 # The weights do not change after training: later steps only pack the logs again.
 pack_logs() {
-  tar czf "$OUT/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
+  tar czf "$OUT_DIR/runs.tgz" runs/*.log runs/*/config.json runs/*/log.jsonl runs/eval 2>/dev/null
 }
 
-# A build made in this call comes back as $OUT/_C.so (keep it as .carry/_C.so and carry it
-# into the next session's first call: that skips the 61-93 s build).
+# A build made by this invocation is copied to OUT_DIR/_C.so (kept as .carry/_C.so on the next
+# fresh machine with the same torch and CUDA, gpu_build.sh uses it instead of building).
 if [ "${BUILT_NOW:-0}" = 1 ]; then
   so=$(python -c "import unpwc_svdlo._C as c; print(c.__file__)")
-  [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT/_C.so"
+  [ "$(stat -c %s "$so")" -lt 16000000 ] && cp "$so" "$OUT_DIR/_C.so"
 fi
 if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
   timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > runs/tests_cuda.log 2>&1 &
@@ -95,7 +97,7 @@ if [ "$PHASE" = 1 ] && [ "$DEV" = cuda ] && [ "${TESTS:-1}" = 1 ]; then
 fi
 # The test streets only for phase 3, which scores them (streets already there are kept).
 SEQS="$TRAIN,$VAL"; [ "$PHASE" = 3 ] && SEQS="$SEQS,$TEST"
-# SIM_TIMEOUT=S stops the simulation after S seconds (what is written stays; a later call
+# SIM_TIMEOUT=S stops the simulation after S seconds (what is written stays; a later chunk
 # with SIM=1 writes the rest) and then skips the training: every sequence must be there.
 if [ "${SIM:-1}" = 1 ]; then
   timeout "${SIM_TIMEOUT:-0}" python scripts/make_sim_data.py "$DATA" --split "$SPLIT" \
@@ -103,7 +105,7 @@ if [ "${SIM:-1}" = 1 ]; then
   rc=$?; tail -n 3 runs/sim.log
   if [ "$rc" = 124 ]; then stamp "simulation stopped by SIM_TIMEOUT"; BUDGET=0; DEADLINE=
   elif [ "$rc" != 0 ]; then tail runs/sim.log; exit 1; fi
-  cp "$DATA/manifest.json" "$OUT/manifest.json" 2>/dev/null
+  cp "$DATA/manifest.json" "$OUT_DIR/manifest.json" 2>/dev/null
 fi
 stamp simulated
 if [ -n "${DEADLINE:-}" ]; then
@@ -132,7 +134,7 @@ if [ "$BUDGET" -gt 0 ]; then
   stamp trained
   for n in default lite lite_amp; do [ -f "runs/$n.log" ] && grep -E "validation|stopped" "runs/$n.log" | tail -n 3; done
 fi
-if [ -n "${tests:-}" ]; then wait $tests; tail -n 12 runs/tests_cuda.log; cp runs/tests_cuda.log "$OUT/"; stamp "cuda tests"; fi
+if [ -n "${tests:-}" ]; then wait $tests; tail -n 12 runs/tests_cuda.log; cp runs/tests_cuda.log "$OUT_DIR/"; stamp "cuda tests"; fi
 export_weights; stamp exported
 
 if [ "$PHASE" = 3 ]; then
@@ -143,4 +145,4 @@ if [ "$PHASE" = 3 ]; then
     --no-kiss --json runs/eval/bench_odometry_cuda.json 2>&1 | tail -n 6
   pack_logs; stamp benchmarked
 fi
-ls -la "$OUT"
+ls -la "$OUT_DIR"
