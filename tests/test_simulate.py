@@ -167,6 +167,21 @@ def test_drives_vary_speed_and_stay_within_the_family_limits():
         assert speed.max() < hi, (scene, speed.max())
 
 
+@pytest.mark.parametrize("scene", FAMILIES)
+def test_drives_are_smooth_and_the_road_never_comes_back_near_itself(scene):
+    from unpwc_svdlo.data.simulate import _drive
+
+    for seed in range(3):
+        cfg = SimConfig(frames=300, seed=seed, scene=scene, sensor="vlp16", azimuth_steps=32)
+        *_, layout, road, _, path = _drive(cfg)
+        # The heading stays within 90 degrees of the start's: no loops, no U-turns.
+        assert np.abs(road.heading).max() <= math.pi / 2 + 1e-6
+        # The body follows a road surface: no jumps of height, pitch or roll.
+        assert np.degrees(np.abs(path.ypr[:, 1:])).max() < 8.0, (scene, seed)
+        speed = np.linalg.norm(np.diff(path.xyz, axis=0), axis=1) * 200.0
+        assert speed.max() < layout.style.cruise[1] * 1.2, (scene, seed, speed.max())
+
+
 def test_written_layout_reads_back_with_its_manifest(tmp_path):
     folder = simulate(tmp_path, "03", frames=3, seed=1, scene="suburban", sensor="vlp16",
                       azimuth_steps=200)

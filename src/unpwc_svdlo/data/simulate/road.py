@@ -59,10 +59,14 @@ class Centreline:
 def centreline(rng: np.random.Generator, length: float, segments) -> Centreline:
     """Integrate a curvature profile over ``length`` m. ``segments(rng)`` yields ``(straight
     m, radius m or inf, turn rad)`` triples; arcs enter and leave through clothoids of
-    ``min(25, radius)`` m."""
+    ``min(25, radius)`` m. The heading stays within 90 degrees of the start's (a turn that
+    would leave that range is taken the other way, or not at all), so that the road never
+    comes back near itself: a point's road coordinates are then those of the one stretch of
+    road beside it."""
     n = int(math.ceil(length / DS)) + 1
     kappa = np.zeros(n)
     i = 0
+    heading = 0.0
     gen = segments(rng)
     while i < n:
         straight, radius, turn = next(gen)
@@ -74,6 +78,12 @@ def centreline(rng: np.random.Generator, length: float, segments) -> Centreline:
         arc = max(0, int((abs(turn) * radius - ramp * DS) / DS))   # clothoids take ramp's share
         prof = np.r_[np.linspace(0, k, ramp, endpoint=False), np.full(arc, k),
                      np.linspace(k, 0, ramp)]
+        change = float(np.sum(prof)) * DS
+        if abs(heading + change) > math.pi / 2 + 1e-9:
+            if abs(heading - change) > math.pi / 2 + 1e-9:
+                continue
+            prof, change = -prof, -change
+        heading += change
         j = min(n, i + len(prof))
         kappa[i:j] = prof[:j - i]
         i = j
