@@ -9,30 +9,16 @@ import sys
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
+from cli_helpers import TINY, failed, invoke
 import unpwc_svdlo.cli as cli
 import unpwc_svdlo.odometry as odometry
-from unpwc_svdlo.cli import app
 from unpwc_svdlo.data import (KittiSequence, lidar_to_cam, read_kitti_poses, read_tum_poses,
                               simulate, write_kitti_poses, write_tum_poses)
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
 
-runner = CliRunner()
-TINY = dict(num_points=[256, 64, 32, 16], width=0.125, conv_k=8, cost_k=8, predictor_k=8,
-            context_points=8)
 
 
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def failed(r, *words):
-    """Exit code 1 with one ``error:`` line holding every word."""
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert r.exit_code == 1, r.output
-    assert len(lines) == 1 and all(w in lines[0] for w in words), r.output
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

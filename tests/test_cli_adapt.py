@@ -4,39 +4,21 @@ network and short simulated sequences."""
 import json
 
 import pytest
-import torch
-from typer.testing import CliRunner
 
+from cli_helpers import TINY, failed, invoke, write_tiny
 import unpwc_svdlo.odometry as odometry
-from unpwc_svdlo.cli import app
 from unpwc_svdlo.data import simulate
 from unpwc_svdlo.loading import load_weights
-from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
-
-runner = CliRunner()
-TINY = dict(num_points=[256, 64, 32, 16], width=0.125, conv_k=8, cost_k=8, predictor_k=8,
-            context_points=8)
+from unpwc_svdlo.model import ModelConfig
 
 
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
 
-
-def failed(r, *words):
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert r.exit_code == 1, r.output
-    assert len(lines) == 1 and all(w in lines[0] for w in words), r.output
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     path = tmp_path_factory.mktemp("w") / "tiny.pt"
-    torch.manual_seed(0)
-    cfg = ModelConfig(**TINY)
-    torch.save({"config": {"model": cfg.to_dict()}, "model": UnPWCSVDLO(cfg).state_dict()},
-               path)
-    return path
+    return write_tiny(path)
 
 
 @pytest.fixture(scope="module")

@@ -7,42 +7,22 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
-from typer.testing import CliRunner
 
+from cli_helpers import failed, invoke, write_tiny
 import unpwc_svdlo.viz as viz
 from recordings import write_bag, write_mcap, write_mcap_bag, write_ouster
-from unpwc_svdlo.cli import app
 from unpwc_svdlo.data import KittiSequence, read_kitti_poses, read_tum_poses, simulate
-from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
 
-runner = CliRunner()
-TINY = dict(num_points=[256, 64, 32, 16], width=0.125, conv_k=8, cost_k=8, predictor_k=8,
-            context_points=8)
 STAMPS = [1_700_000_000_000_000_000 + k * 100_000_000 for k in range(4)]
 
 
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def failed(r, *words):
-    """Exit code 1 with one ``error:`` line holding every word."""
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert r.exit_code == 1, r.output
-    assert len(lines) == 1 and all(w in lines[0] for w in words), r.output
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
     """A randomly initialised tiny network."""
     path = tmp_path_factory.mktemp("weights") / "tiny.pt"
-    torch.manual_seed(0)
-    cfg = ModelConfig(**TINY)
-    torch.save({"config": {"model": cfg.to_dict()}, "model": UnPWCSVDLO(cfg).state_dict()},
-               path)
-    return path
+    return write_tiny(path)
 
 
 @pytest.fixture(scope="module")
