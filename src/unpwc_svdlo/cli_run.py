@@ -49,6 +49,23 @@ def reported(command: str):
         raise typer.Exit(1) from None
 
 
+@contextlib.contextmanager
+def echoed_warnings(shown: int = 5):
+    """Collect the warnings of the block and print the first ``shown`` of them as
+    ``warning:`` lines on stderr (and how many more there were), also when it raises."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            for w in caught[:shown]:
+                typer.echo(f"warning: {w.message}", err=True)
+            if len(caught) > shown:
+                typer.echo(f"warning: ... and {len(caught) - shown} more", err=True)
+
+
 def check_device(value: str) -> str:
     """typer callback: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``."""
     base, _, index = value.partition(":")
@@ -286,8 +303,6 @@ def run_odometry(odo, frames, timestamps, progress: bool, viewer=None):
     (``Sequence.scans(unreadable="mark")``). The warnings (skipped frames) are shown, also
     when the run stops early (``odo.partial_trajectory`` then holds the frames done).
     ``viewer``: a :class:`unpwc_svdlo.viz.RunViewer` that gets each frame as it is done."""
-    import warnings
-
     from unpwc_svdlo.data import Sequence
 
     total = len(frames) if hasattr(frames, "__len__") else None
@@ -298,17 +313,9 @@ def run_odometry(odo, frames, timestamps, progress: bool, viewer=None):
 
         scans, watch = viewer.frames(scans), watching(odo, viewer)
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            with watch:
-                traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
-                               timestamps=timestamps)
-        finally:
-            for w in caught[:5]:
-                typer.echo(f"warning: {w.message}", err=True)
-            if len(caught) > 5:
-                typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
+    with echoed_warnings(), watch:
+        traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
+                       timestamps=timestamps)
     return traj, time.perf_counter() - t0
 
 
@@ -319,24 +326,15 @@ def adapt_command(out: Path, data: Path | None, seq: str | None, scans: Path | N
     truth (:meth:`Odometry.adapt`), then write ``OUT/adapted.pt`` (:meth:`Odometry.save`)
     and ``OUT/adapt_log.json`` (the summary, the input, the weights adapted, the settings).
     Returns ``(AdaptSummary, path of adapted.pt)``."""
-    import warnings
-
     from unpwc_svdlo.adapt import refuse_shipped
 
     target = out / "adapted.pt"
     refuse_shipped(target, "--out")              # before any work
     sequence = open_input(data, seq, scans, None)
     odo, used = make_odometry(weights, lite, None, device, None, "adapt")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            summary = odo.adapt(sequence, steps=steps, time_budget=time_budget, lr=lr,
-                                progress=progress)
-        finally:
-            for w in caught[:5]:
-                typer.echo(f"warning: {w.message}", err=True)
-            if len(caught) > 5:
-                typer.echo(f"warning: ... and {len(caught) - 5} more", err=True)
+    with echoed_warnings():
+        summary = odo.adapt(sequence, steps=steps, time_budget=time_budget, lr=lr,
+                            progress=progress)
     odo.save(target)
     log = {"command": "adapt", "input": str(getattr(sequence, "path", scans or data)),
            "weights": used, "adapted": str(target), "summary": summary.to_dict(),
