@@ -315,9 +315,8 @@ def main() -> None:
     add("p2pl_solve", "fwd+bwd 1000 x 8192", back, "bandwidth floor (fwd+bwd)",
         floor_ms * 3)
     # The same calls' GPU time alone (device_ms), last: after torch.profiler has run, calls
-    # in the same process take longer (session 25, H100: split 0.17-0.18 ms before, 0.25
-    # after), so nothing is timed after it. What the floor compares with (decision 61); the
-    # 1-system row shows the host's fixed share of a call.
+    # in the same process take longer, so nothing is timed after it. The bandwidth floor is
+    # compared with this GPU time; the 1-system row shows the host's fixed share of a call.
     dev = device_ms(lambda: ops.p2pl_solve(src, tgt, nrm))
     add("p2pl_solve", "1000 x 8192, device time", dev, "bandwidth floor", floor_ms,
         "<= 2x floor", floor_ms=floor_ms, over_floor=dev / floor_ms)

@@ -16,7 +16,7 @@ prints, averaged over the pairs:
   0.9 ... 1.1: where the loss is smallest along that line says whether the objective itself
   is biased (a minimum away from 1) or the model falls short of it; and the loss at the
   true pose turned by -0.1 ... 0.1 degrees about x, y and z (roll, pitch, yaw): how sharply
-  the loss sees each rotation (docs/decisions.md 45);
+  the loss sees each rotation;
 - with ``--aligned``, each level's translation (its norm, metres) when the source cloud is
   first moved by the true motion, so that the pair shows no motion at all: a level that
   measures the motion answers about 0, one that has learned a constant answers what it

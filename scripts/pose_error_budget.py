@@ -10,13 +10,13 @@ frame-to-frame pose replaced by the truth: ``r``, ``p``, ``y`` the roll, pitch o
 of the rotation error (the rotation vector of R_est R_true^T about x, y or z is zeroed),
 ``X``, ``Y``, ``Z`` the translation along that axis. ``rp`` replaces roll and pitch, and so
 on; ``rpyXYZ`` is the ground truth itself (t_rel 0). A component whose replacement takes
-most of the error away is where the model falls short (docs/decisions.md 45).
+most of the error away is where the model falls short.
 
 It also fits every frame's estimated yaw (the z part of the rotation vector of the
 frame-to-frame rotation) against the true one, by least squares: ``turn.gain`` is the slope
 (1: turns as much as the truth; 0.92: 8 % too little, a turn-rate prior), ``turn.bias_deg``
 the intercept, ``turn.residual_std_deg`` what the line does not explain, and ``turn.corr``
-the correlation of the yaw error with the true yaw (docs/decisions.md 50).
+the correlation of the yaw error with the true yaw.
 
 ``axes`` is the per-frame error itself, axis by axis: for ``r``, ``p``, ``y`` the mean and
 the spread of the rotation vector of R_est R_true^T (degrees a frame; a mean far from 0

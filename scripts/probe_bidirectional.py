@@ -1,4 +1,4 @@
-"""Research probe (docs/decisions.md 60): does averaging each pair's motion with the inverse
+"""Research probe: does averaging each pair's motion with the inverse
 of the motion the network finds for the reversed pair lower the error?
 
     python scripts/probe_bidirectional.py ROOT --weights W.pt --out probe.json

@@ -472,7 +472,7 @@ def test_p2pl_cuda_bad_input_both_kernels(kernel):
        weighted=st.booleans(), dtype=dtypes)
 @settings(max_examples=15)
 def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weighted, dtype):
-    # The scatter reduction (the default since session 25) sums a warp's 27 entries by a
+    # The scatter reduction (the default) sums a warp's 27 entries by a
     # reduce-scatter that pairs the same lanes in the same order as the 27 shfl_down trees
     # (UNPWC_P2PL_REDUCE=tree): the same bits everywhere, with blocks that are full, partial
     # (n not a multiple of 2048) and nearly empty; and unset means scatter.

@@ -1,5 +1,5 @@
 """The PointPWC layers against naive references that build the concatenated blocks the
-layers avoid (decision 63), in float64, plus gradcheck and the predictor's neighbourhood."""
+layers avoid, in float64, plus gradcheck and the predictor's neighbourhood."""
 
 import pytest
 import torch

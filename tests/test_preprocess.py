@@ -77,7 +77,7 @@ def test_ransac_removes_a_sloped_ground_and_keeps_the_wall():
     assert int(walls.sum()) > 0.9 * 20_000                  # the wall is kept
     cloud = prepare_for_loss(pts)
     assert cloud.shape[1] == 3 and cloud.shape[0] < kept.shape[0]
-    # loss_remove_ground=False (decision 45): the voxel means of the whole scan, ground too
+    # loss_remove_ground=False: the voxel means of the whole scan, ground too
     keep = PreprocessConfig(loss_remove_ground=False)
     whole = prepare_for_loss(pts, keep)
     torch.testing.assert_close(whole, ops.voxel_mean(pts, keep.loss_voxel_size)[0], rtol=0,

@@ -132,8 +132,8 @@ def test_overrides():
 @pytest.mark.parametrize("name", ["default", "lite"])
 def test_shipped_weights_config_matches_its_json(name):
     """Each shipped checkpoint's model config is the one its weights ran with, and the
-    config file shipped beside it says the same (decision 64: the neighbourhoods each was
-    trained with; since decision 72 default.pt has the paper's 9, lite keeps 16)."""
+    config file shipped beside it says the same (the neighbourhood sizes each was trained
+    with: default.pt the paper's 9 predictor neighbours, lite 16)."""
     import torch
 
     from unpwc_svdlo.odometry import WEIGHTS_DIR

@@ -209,7 +209,7 @@ def test_init_warm_starts_a_new_run_from_weights(root, straight, tmp_path):
     with pytest.raises(ValueError, match="different model"):
         run(root, tmp_path / "y", init=half,
             overrides={**TINY, "model": {**TINY["model"], "width": 0.25}})
-    # Neighbourhood sizes may change (decision 68: the same parameters), with a warning.
+    # Neighbourhood sizes may change (every parameter keeps its shape), with a warning.
     with pytest.warns(UserWarning, match="predictor_k 8 -> 3"):
         out = run(root, tmp_path / "k3", epochs=1, time_budget=0.0, init=half,
                   overrides={**TINY, "model": {**TINY["model"], "predictor_k": 3}})
@@ -263,7 +263,7 @@ def test_ema_averages_the_weights_and_resumes_exactly(root, straight, tmp_path):
 
 def test_inference_reads_the_average_of_a_last_checkpoint(root, tmp_path):
     """A run with ema_decay and no validation writes no best.pt; its last.pt offers the
-    average, not the trained weights, to every inference reader (decision 44), while
+    average, not the trained weights, to every inference reader, while
     resuming still continues the trained weights."""
     from unpwc_svdlo.loading import inference_state, load_weights
     out = run(root, tmp_path / "noval", epochs=1, overrides={**TINY, "ema_decay": 0.6},
@@ -315,7 +315,7 @@ def test_keep_epochs_writes_each_epochs_evaluated_network(root, tmp_path):
 
 
 def test_resuming_on_another_validation_set_restarts_best_and_keeps_the_old_best(root, tmp_path):
-    """A best score is only comparable on the set that gave it (decision 47): resumed on
+    """A best score is only comparable on the set that gave it: resumed on
     other validation sequences, the run logs the change, starts best tracking again and
     keeps the old best.pt under another name; resumed on the same set, nothing changes."""
     out = run(root, tmp_path / "run", epochs=1)
@@ -387,7 +387,7 @@ def test_unchecked_kernels_scope_the_step_and_change_nothing_on_cpu(root, straig
 def test_resuming_with_other_optimiser_settings_applies_them(root, tmp_path):
     """Loading the optimiser and scheduler states would silently restore the checkpoint's
     learning rate and StepLR schedule; a resume that asks for others gets them, as if the
-    run had used them from the start (decision 49), and says so in the log."""
+    run had used them from the start, and says so in the log."""
     def lrs(out):
         ck = torch.load(out / "last.pt", weights_only=True)
         return ck, [g["lr"] for g in ck["optimizer"]["param_groups"]]

@@ -744,8 +744,7 @@ enum class FpsKernel { kPruned2, kPruned, kBlock, kCluster };
 
 FpsKernel fps_kernel_choice() {
   const char* env = std::getenv("UNPWC_FPS_KERNEL");
-  // pruned2 by default since session 22's H200 run tested it and timed it at 0.54x (B=1) and
-  // 0.62x (B=10) of the 32-warp pruned kernel's time (docs/cuda.md).
+  // pruned2 by default (the fastest where timed: docs/cuda.md); the others by name.
   if (env == nullptr || *env == 0 || std::strcmp(env, "pruned2") == 0) return FpsKernel::kPruned2;
   if (std::strcmp(env, "pruned") == 0) return FpsKernel::kPruned;
   if (std::strcmp(env, "block") == 0) return FpsKernel::kBlock;

@@ -21,10 +21,9 @@
 // candidate the plain scan would insert reaches the list, in the same order, through the
 // same push: the result is the same bits (tests/test_cuda.py compares the two). Where a
 // warp's queries are spatial neighbours (the network's clouds) they insert at the same steps
-// and the plain scan wastes little; there the buffer's vote and merges made it slower
-// (H100, session 26: 12.2 ms against 9.4 for the default forward's eight k=32 searches; 4.6
-// against 6.5 ms on random-order clouds of the same size), so it is not the default
-// (docs/decisions.md 65). UNPWC_KNN_SCAN selects the scan for knn and estimate_normals.
+// and the plain scan wastes little; there the buffer's vote and merges cost more than they
+// save, so it is not the default (docs/decisions.md, "knn on CUDA has four scans").
+// UNPWC_KNN_SCAN selects the scan for knn and estimate_normals.
 #pragma once
 
 #include <cstdlib>

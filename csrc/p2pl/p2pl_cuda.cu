@@ -306,8 +306,7 @@ __global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
 }
 
 // Which forward: by default the row kernel + the warp-per-4-systems finish kernel (=split,
-// the fastest of the three in session 22's H200 run in four of the five cases timed, every
-// one tested there: docs/cuda.md); UNPWC_P2PL_KERNEL=fused runs the same finish in the row
+// the fastest of the three where timed: docs/cuda.md); UNPWC_P2PL_KERNEL=fused runs the same finish in the row
 // pass's last block, =twopass the earlier one-thread-per-system eigh6 kernel.
 enum class P2plKernel { kFused, kSplit, kTwoPass };
 
@@ -321,9 +320,8 @@ P2plKernel p2pl_kernel_choice() {
 }
 
 // How the row pass sums a warp's 27 entries: by default a reduce-scatter with a sixth of the
-// shuffles and the same bits (the default since session 25: on an H100 its bit-equality tests
-// passed for every forward and the row kernel took 99.3 us against the trees' 105.1 for
-// 1000 x 8192, at the 99 us floor: docs/cuda.md); UNPWC_P2PL_REDUCE=tree, 27 shfl_down trees.
+// shuffles and the same bits as the trees (tests/test_cuda.py checks it for every forward);
+// UNPWC_P2PL_REDUCE=tree, 27 shfl_down trees.
 bool p2pl_scatter_choice() {
   const char* env = std::getenv("UNPWC_P2PL_REDUCE");
   if (env == nullptr || *env == 0 || std::strcmp(env, "scatter") == 0) return true;

@@ -51,7 +51,7 @@ def inference_state(ckpt: dict) -> dict:
     """The state dict a checkpoint offers for inference: ``ckpt["model"]``, except that a
     ``last.pt`` of a run with ``ema_decay`` > 0 offers its weight average (``ckpt["ema"]``,
     an AveragedModel state dict: ``module.``-prefixed keys plus ``n_averaged``), the
-    network such a run is meant to be used with (docs/decisions.md 44). Resuming reads
+    network such a run is meant to be used with. Resuming reads
     ``ckpt["model"]`` directly, never this."""
     ema = ckpt.get("ema") if isinstance(ckpt, dict) else None
     if not isinstance(ema, dict):

@@ -101,9 +101,8 @@ def _as_tensor(scan) -> tuple[torch.Tensor, object]:
 
 
 # The order in which from_pretrained() without a name tries the shipped weights: the better
-# by validation t_rel first, ties to the smaller (decision 29). Since session 32 the default
-# model leads: 0.198 % on the seven validation streets against lite's 0.280 (docs/results.md);
-# lite stays the faster on every device (--lite, name="lite").
+# by validation t_rel first, ties to the smaller (docs/results.md has the figures); lite is
+# the faster on every device (--lite, name="lite").
 PREFERRED = ("default", "lite")
 
 
@@ -144,9 +143,8 @@ class Odometry:
         cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
             size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`): the
             same kernels and poses, launched at once instead of one by one. None (the
-            default): for one-pair forwards only (``step``, the hybrid mode; the default
-            model's 8.9 ms against 21.8 on an H100), not for ``run``'s batches, where graphs
-            made the pipeline slower (180 against 219-227 frames/s; docs/decisions.md 70);
+            default): for one-pair forwards only (``step``, the hybrid mode), not for
+            ``run``'s batches, where graphs make the pipeline slower (docs/odometry.md);
             True: for every batch size; False: never.
         passes: network passes a pair (default 1, the paper's single pass). Pass n runs the
             network on frame k moved by the motion of passes 1..n-1 and composes its answer
@@ -448,9 +446,8 @@ class Odometry:
     # -- run: chunks, and the pipeline that prepares them ahead -------------------------------
     # True: scans are also prepared in the pipeline's stage thread (on CUDA: pinned, copied
     # and preprocessed on a second stream while the network works). None (the default): on
-    # CUDA only (session 22's H200 run: lite 214 frames/s against 132 with reading alone
-    # ahead, poses bit for bit those of prefetch 0, docs/odometry.md); on the CPU only
-    # reading goes ahead and the calling thread prepares (a second preprocessing thread
+    # CUDA only, with poses bit for bit those of prefetch 0 (docs/odometry.md); on the CPU
+    # only reading goes ahead and the calling thread prepares (a second preprocessing thread
     # would compete with the network for the cores). False: never. The tests set True to
     # drive the stage thread on the CPU; the benchmark's --no-prepare-ahead sets False.
     _prepare_ahead: bool | None = None

@@ -26,7 +26,7 @@ class PreprocessConfig:
     voxel_size: float = 0.3        # D, metres
     num_points: int = 8192         # C0
     normal_k: int = 16
-    # Loss side: RANSAC ground removal (the paper's; False keeps the ground, decision 45),
+    # Loss side: RANSAC ground removal (the paper's; False keeps the ground in the loss clouds),
     # then voxel downsampling.
     loss_remove_ground: bool = True
     ground_threshold: float = 0.2  # m from the plane counts as ground

@@ -55,8 +55,8 @@ class ModelConfig:
     def lite(cls, **overrides) -> "ModelConfig":
         """The documented CPU configuration: quarter widths, half-size levels, smaller
         neighbourhoods (see docs/architecture.md). Its predictor_k is 16, what the shipped
-        lite weights were trained with (decision 64: before it, the predictor silently used
-        the cost volume's cost_k neighbourhoods whatever predictor_k said)."""
+        lite weights were trained with; a PointConv's weights hold only for the
+        neighbourhood size they were trained with."""
         base = dict(num_points=(4096, 1024, 256, 128), width=0.25, conv_k=8, cost_k=16,
                     predictor_k=16, context_points=32)
         base.update(overrides)

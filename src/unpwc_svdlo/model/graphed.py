@@ -5,9 +5,9 @@ module calls and the launches themselves, the host needs about as long to issue 
 GPU needs to run them, and in ``Odometry.run`` that host time is shared with the thread that
 prepares the next scans. A CUDA graph captured once per input shape replays the same kernels
 with one launch. :class:`GraphedForward` wraps a model for that. ``Odometry`` replays
-graphs for its one-pair forwards by default (``step``: the default model's batch-1 forward
-8.9 ms against 21.8 eager on an H100) but not for ``run``'s batches, where they made the
-pipeline slower (180 against 219-227 frames/s; docs/decisions.md 70). Eager on the first call of
+graphs for its one-pair forwards by default (``step``, where the host's launches bound the
+forward) but not for ``run``'s batches, where they made the pipeline slower (the graph's
+dense stream of kernels delays the stage thread's preprocessing; docs/odometry.md). Eager on the first call of
 a shape (which also warms every lazy initialisation up), captured on the second, replayed
 from the third on; any failure to capture falls back to eager calls for good, with a warning.
 

@@ -101,7 +101,7 @@ class PointConv(nn.Module):
         feat = (gather(features, idx).to(rel.dtype).transpose(-1, -2) @ w).flatten(2)
         n = xyz.shape[-1]                                                       # (B, M, CW)
         # Contiguous copies of the two column blocks: a strided weight makes the CPU's
-        # backward matmuls several times slower (a lite training step 15 % slower in all).
+        # backward matmuls several times slower.
         weight = self.linear.weight
         w_feat, w_xyz = weight[:, n:].contiguous(), weight[:, :n].contiguous()
         return self.act(F.linear(feat, w_feat, self.linear.bias) + F.linear(xyz, w_xyz))
@@ -132,7 +132,7 @@ class CostVolume(nn.Module):
         # The first Linear of [f1(q), f2(t), t - q] is W1 f1(q) + W2 f2(t) + W3 (t - q) + b:
         # its target part is computed once per target point and gathered, its source part
         # once per source point and broadcast, so no (B, N, k, C1+C2+3) block is built
-        # (decision 63; the same parameters and function as the Linear of the concatenation).
+        # (the same parameters and function as the Linear of the concatenation).
         first, c1, c2, dt = self.mlp[0], src_feat.shape[-1], tgt_feat.shape[-1], rel.dtype
         w1, w2, w3 = (first.weight[:, a:b].contiguous()
                       for a, b in ((0, c1), (c1, c1 + c2), (c1 + c2, None)))

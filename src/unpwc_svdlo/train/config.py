@@ -33,24 +33,23 @@ class TrainConfig:
     in CPU memory; ``preprocess_on_device`` runs the preprocessing there (much faster on a
     GPU). ``val_batch_size`` None means ``batch_size``. ``frame_gaps``: the training pairs
     are (k, k+g) for every g in it; (1,) is the paper's consecutive frames, (1, 2) adds the
-    pairs two frames apart (twice the motion; docs/decisions.md 40). ``reverse_prob`` and
-    ``yaw_max_deg`` (both 0, off, by default) turn on the label-free pair augmentation of
+    pairs two frames apart (twice the motion). ``reverse_prob`` and ``yaw_max_deg`` (both 0,
+    off, by default) turn on the label-free pair augmentation of
     :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
-    probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees
-    (docs/decisions.md 41); ``scale_max`` (1, off, by default) scales both clouds of a
-    pair by one random factor in [1/scale_max, scale_max], log-uniform, and the pair's
-    translation with them (docs/decisions.md 48); ``turn_max_deg`` (0, off, by default)
-    adds one random yaw in +-turn_max_deg degrees to a pair's motion, split between its
-    two clouds as on an arc (docs/decisions.md 50), and ``tilt_max_deg`` (0, off) the same
-    about the sensor's y axis, a change of pitch (docs/decisions.md 51). ``ema_decay`` (0, off, by default)
-    keeps an exponential moving average of the weights, updated after every step with that decay; validation scores
-    it and ``best.pt`` holds it (docs/decisions.md 43). ``unchecked_kernels`` (off by
-    default) runs each training step's forward and loss under
+    probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees;
+    ``scale_max`` (1, off, by default) scales both clouds of a pair by one random factor in
+    [1/scale_max, scale_max], log-uniform, and the pair's translation with them;
+    ``turn_max_deg`` (0, off, by default) adds one random yaw in +-turn_max_deg degrees to a
+    pair's motion, split between its two clouds as on an arc, and ``tilt_max_deg`` (0, off)
+    the same about the sensor's y axis, a change of pitch. ``ema_decay`` (0, off, by
+    default) keeps an exponential moving average of the weights, updated after every step
+    with that decay; validation scores it and ``best.pt`` holds it. ``unchecked_kernels``
+    (off by default) runs each training step's forward and loss under
     :func:`unpwc_svdlo.ops.unchecked`: the CUDA kernels skip their synchronising data checks
-    (the CPU kernels check regardless; docs/decisions.md 75). ``keep_epochs`` (off by
-    default) also writes each epoch's evaluated network (the weight average with EMA on)
-    as ``epoch_NNN.pt``, so that a run's epochs can be compared on other data than its
-    validation set (docs/decisions.md 78).
+    (the CPU kernels check regardless). ``keep_epochs`` (off by default) also writes each
+    epoch's evaluated network (the weight average with EMA on) as ``epoch_NNN.pt``, so that
+    a run's epochs can be compared on other data than its validation set. docs/training.md
+    describes every field.
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)

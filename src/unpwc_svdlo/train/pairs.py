@@ -218,7 +218,7 @@ class FramePairs(Dataset):
     sequence by sequence, then gap by gap, k ascending. ``gaps=(1,)`` (the default, the
     paper's consecutive frames) gives the pairs (k, k+1).
 
-    Optional label-free augmentation (docs/decisions.md 41), off by default: with
+    Optional label-free augmentation, off by default: with
     probability ``reverse_prob`` a pair is given backwards (source frame k+g, target frame
     k, so the motion is the inverse), and ``yaw_max_deg`` > 0 turns both clouds of a pair
     (points and normals, network and loss clouds) by one yaw angle drawn uniformly from
@@ -226,16 +226,16 @@ class FramePairs(Dataset):
     both clouds' points (network and loss clouds; normals keep their directions) by one
     factor drawn log-uniformly from [1/scale_max, scale_max], which scales the pair's
     translation by it and leaves its rotation as it was: the same street driven faster or
-    slower, without a label (decision 48); and ``turn_max_deg`` > 0 turns the source's
+    slower, without a label; and ``turn_max_deg`` > 0 turns the source's
     clouds by +d/2 and the target's by -d/2 about the sensor's z axis, d drawn uniformly
     from [-turn_max_deg, turn_max_deg]: the motion (R, t) becomes
     (Rz(-d/2) R Rz(-d/2), Rz(-d/2) t), the same drive with its yaw changed by -d and the
     chord turned by half of it, as on an arc, so a car that drove straight now drives a
-    bend (decision 50); and ``tilt_max_deg`` > 0 does the same about the sensor's y axis
+    bend; and ``tilt_max_deg`` > 0 does the same about the sensor's y axis
     (source +d/2, target -d/2 of pitch, d drawn uniformly from [-tilt_max_deg,
     tilt_max_deg]): the motion becomes (Ry(-d/2) R Ry(-d/2), Ry(-d/2) t), the same drive
     over a crest or a dip whose pitch changes by -d a frame, the chord following by half
-    of it (decision 51). The draws are a function of
+    of it. The draws are a function of
     (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
     replays exactly on resume and in every DataLoader worker.
 

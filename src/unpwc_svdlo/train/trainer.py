@@ -128,7 +128,7 @@ class Trainer:
         rate, betas, weight decay and StepLR step/gamma; a resume that asks for other values
         (``--set lr=...``) would otherwise be ignored in silence. The requested values are
         applied as if the run had used them from the start: the rate now is
-        ``lr * lr_gamma ** (epochs_done // lr_step)`` (decision 49); Adam's moments are kept."""
+        ``lr * lr_gamma ** (epochs_done // lr_step)``; Adam's moments are kept."""
         old = ck.get("config", {})
         changed = {k: [old.get(k), getattr(self.cfg, k)] for k in self._SCHEDULE
                    if k in old and _as_plain(old[k]) != _as_plain(getattr(self.cfg, k))}
@@ -151,10 +151,10 @@ class Trainer:
     def _check_val_set(self, ck: dict) -> None:
         """A best score is only comparable on the validation set that gave it. When a resumed
         run validates on other sequences, best tracking starts again and the old best.pt is
-        kept as ``best_before_e<epoch>.pt`` rather than overwritten (decision 47)."""
+        kept as ``best_before_e<epoch>.pt`` rather than overwritten."""
         if not (self.dist.main and self.val_seqs):
             return
-        # Checkpoints before session 13 name their set only in the metrics' sequences.
+        # Checkpoints without ``val_seqs`` name their set only in the metrics' sequences.
         old = sorted(ck.get("val_seqs", self.metrics.get("per_sequence", {})))
         new = self.val_names
         if not old or old == new:
