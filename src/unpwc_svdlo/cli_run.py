@@ -151,8 +151,7 @@ def open_input(data: Path | None, seq: str | None, scans: Path | None, poses: Pa
 def open_bag(bag: Path, topic: str | None):
     """``--bag``: a ROS 1 ``.bag``, a ROS 2 bag folder (or a storage file in one), a plain
     ``.mcap`` file, or a folder holding exactly one ``.mcap`` file."""
-    from unpwc_svdlo.data import dataset
-    from unpwc_svdlo.data.base import recording_kind
+    from unpwc_svdlo.data.registry import dataset, recording_kind
 
     if not bag.exists():
         raise CliError(f"--bag {bag}: no such file or folder")

@@ -6,7 +6,7 @@ Apollo-SouthBay; ROS bags, MCAP files and Ouster pcaps) and the lidar simulator.
 """
 
 from unpwc_svdlo.data.apollo import ApolloSouthBaySequence
-from unpwc_svdlo.data.base import DATASETS, Sequence, dataset, open_sequence
+from unpwc_svdlo.data.base import Sequence
 from unpwc_svdlo.data.folder import FolderSequence
 from unpwc_svdlo.data.ford import FordCampusSequence
 from unpwc_svdlo.data.kitti import KittiSequence, read_calib
@@ -15,6 +15,7 @@ from unpwc_svdlo.data.ouster_pcap import OusterPcapSequence
 from unpwc_svdlo.data.poses import (cam_to_lidar, lidar_to_cam, read_kitti_poses, read_tum_poses,
                                     write_kitti_poses, write_tum_poses)
 from unpwc_svdlo.data.preprocess import PreprocessConfig, prepare_for_loss, preprocess
+from unpwc_svdlo.data.registry import DATASETS, dataset, open_sequence
 from unpwc_svdlo.data.rosbag import RosbagSequence
 from unpwc_svdlo.data.scans import SCAN_SUFFIXES, read_scan, write_scan
 from unpwc_svdlo.data.simulate import SimConfig, simulate, simulate_sequence

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unpwc_svdlo.data.base import ScanList, _numbers
-from unpwc_svdlo.data.poses import quat_to_matrix
+from unpwc_svdlo.data.base import ScanList
+from unpwc_svdlo.data.poses import parse_numbers, quat_to_matrix
 
 __all__ = ["ApolloSouthBaySequence", "quat_to_matrix", "read_apollo_poses"]
 
@@ -38,7 +38,7 @@ __all__ = ["ApolloSouthBaySequence", "quat_to_matrix", "read_apollo_poses"]
 def read_apollo_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``gt_poses.txt`` -> (indices (K,) int64, timestamps (K,) float64, poses (K, 4, 4))."""
     path = Path(path)
-    rows = [_numbers(path, ln, n, 9)
+    rows = [parse_numbers(path, ln, n, 9)
             for n, ln in enumerate(path.read_text().splitlines(), 1) if ln.strip()]
     arr = np.array(rows, dtype=np.float64).reshape(-1, 9)
     if np.any(arr[:, 0] != np.round(arr[:, 0])):

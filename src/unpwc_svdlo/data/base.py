@@ -1,10 +1,11 @@
-"""The sequence contract, shared frame access, pose-file parsing and ``open_sequence``.
+"""The sequence contract and the frame access the readers share.
 
 A sequence is a lazily read list of scans with per-frame timestamps and, when ground
 truth exists, per-frame poses in the lidar frame. Every dataset class (one per file:
 :mod:`.kitti`, :mod:`.folder`, :mod:`.ford`, :mod:`.apollo`, and the recordings of
 :mod:`.recording`: :mod:`.rosbag`, :mod:`.mcap_file`, :mod:`.ouster_pcap`) satisfies
-:class:`Sequence`.
+:class:`Sequence`. The readers import this module; :mod:`.registry` (``dataset``,
+``open_sequence``) imports the readers.
 """
 
 from __future__ import annotations
@@ -15,12 +16,10 @@ from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
-from unpwc_svdlo.data.poses import parse_numbers as _numbers
-from unpwc_svdlo.data.poses import read_kitti_poses
+from unpwc_svdlo.data.poses import parse_numbers
 from unpwc_svdlo.data.scans import read_scan
 
-__all__ = ["Sequence", "ScanList", "UnreadableScan", "open_sequence", "read_kitti_poses",
-           "read_times", "DATASETS", "RECORDINGS", "dataset", "frame_index", "recording_kind"]
+__all__ = ["Sequence", "ScanList", "UnreadableScan", "frame_index", "read_times"]
 
 UNREADABLE = ("raise", "mark")
 
@@ -150,72 +149,4 @@ def read_times(path: str | os.PathLike) -> np.ndarray:
     """A ``times.txt`` (one number of seconds a line) as (K,) float64."""
     path = Path(path)
     rows = [(n, ln) for n, ln in enumerate(path.read_text().splitlines(), 1) if ln.strip()]
-    return np.array([_numbers(path, ln, n, 1)[0] for n, ln in rows], dtype=np.float64)
-
-
-# What a recording's path opens as: its suffix (or, for a folder, its metadata.yaml).
-RECORDINGS = {".bag": "rosbag", ".db3": "rosbag", ".mcap": "mcap", ".pcap": "ouster"}
-
-
-def open_sequence(root: str | os.PathLike, seq: str | int | None = None, **kwargs) -> Sequence:
-    """Open ``root`` as KITTI (``root/sequences/<seq>`` exists), a recording or a folder of
-    scans.
-
-    ``seq`` may be an int (formatted ``%02d``) or a name. A recording is a ROS 1 ``.bag``,
-    a ROS 2 bag folder (``metadata.yaml``) or a storage file inside one
-    (:class:`RosbagSequence`), a plain ``.mcap`` file (:class:`McapSequence`) or an Ouster
-    ``.pcap`` (:class:`OusterPcapSequence`); ``kwargs`` go to the reader (``topic=``,
-    ``meta=``). Otherwise the folder ``root`` (or ``root/<seq>`` when given) is read by
-    :class:`FolderSequence`.
-    """
-    from unpwc_svdlo.data.folder import FolderSequence
-    from unpwc_svdlo.data.kitti import KittiSequence, seq_name
-
-    root = Path(root)
-    kind = recording_kind(root) if seq is None else None
-    if kind is not None:
-        return dataset(kind, root, **kwargs)
-    if seq is not None and (root / "sequences" / seq_name(seq)).is_dir():
-        return KittiSequence(root, seq, **kwargs)
-    folder = root if seq is None else root / str(seq)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: neither a KITTI sequence under "
-                                f"{root / 'sequences'} nor a folder of scans")
-    return FolderSequence(folder, **kwargs)
-
-
-def recording_kind(path: Path) -> str | None:
-    """The dataset name of the recording at ``path`` (:data:`RECORDINGS`; a folder with a
-    ``metadata.yaml`` is a ROS 2 bag, a ``.mcap`` beside one too), None if it is none."""
-    if path.is_dir():
-        return "rosbag" if (path / "metadata.yaml").is_file() else None
-    kind = RECORDINGS.get(path.suffix.lower())
-    if kind == "mcap" and (path.parent / "metadata.yaml").is_file():
-        return "rosbag"
-    return kind
-
-
-def _registry():
-    from unpwc_svdlo.data.apollo import ApolloSouthBaySequence
-    from unpwc_svdlo.data.folder import FolderSequence
-    from unpwc_svdlo.data.ford import FordCampusSequence
-    from unpwc_svdlo.data.kitti import KittiSequence
-    from unpwc_svdlo.data.mcap_file import McapSequence
-    from unpwc_svdlo.data.ouster_pcap import OusterPcapSequence
-    from unpwc_svdlo.data.rosbag import RosbagSequence
-
-    return {"kitti": KittiSequence, "folder": FolderSequence, "ford": FordCampusSequence,
-            "apollo": ApolloSouthBaySequence, "rosbag": RosbagSequence, "mcap": McapSequence,
-            "ouster": OusterPcapSequence}
-
-
-DATASETS = ("kitti", "folder", "ford", "apollo", "rosbag", "mcap", "ouster")
-
-
-def dataset(name: str, *args, **kwargs) -> Sequence:
-    """Factory by name: ``dataset("kitti", root, "00")``, ``dataset("apollo", path)``,
-    ``dataset("rosbag", "run.bag", topic="/points")``."""
-    reg = _registry()
-    if name not in reg:
-        raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
-    return reg[name](*args, **kwargs)
+    return np.array([parse_numbers(path, ln, n, 1)[0] for n, ln in rows], dtype=np.float64)

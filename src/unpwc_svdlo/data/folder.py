@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unpwc_svdlo.data.base import ScanList, read_kitti_poses, read_times
+from unpwc_svdlo.data.base import ScanList, read_times
+from unpwc_svdlo.data.poses import read_kitti_poses
 from unpwc_svdlo.data.scans import SCAN_SUFFIXES
 
 __all__ = ["FolderSequence"]

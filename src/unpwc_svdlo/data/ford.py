@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unpwc_svdlo.data.base import ScanList, _numbers
+from unpwc_svdlo.data.base import ScanList
+from unpwc_svdlo.data.poses import parse_numbers
 from unpwc_svdlo.data.scans import SCAN_SUFFIXES
 
 __all__ = ["FordCampusSequence", "rpy_to_matrix", "read_ford_poses"]
@@ -59,7 +60,7 @@ def read_ford_poses(path: str | os.PathLike) -> tuple[np.ndarray | None, np.ndar
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such pose file")
-    rows = [(n, _numbers(path, ln, n, None))
+    rows = [(n, parse_numbers(path, ln, n, None))
             for n, ln in enumerate(path.read_text().splitlines(), 1) if ln.strip()]
     widths = {len(r) for _, r in rows}
     if len(widths) > 1 or not widths <= {6, 7, 12}:

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unpwc_svdlo.data.base import ScanList, _numbers, read_kitti_poses, read_times
+from unpwc_svdlo.data.base import ScanList, read_times
+from unpwc_svdlo.data.poses import parse_numbers, read_kitti_poses
 
 __all__ = ["KittiSequence", "read_calib", "seq_name"]
 
@@ -43,7 +44,7 @@ def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
         key, sep, rest = line.partition(":")
         if not sep:
             raise ValueError(f"{path}: line {n} is not 'KEY: numbers'")
-        out[key.strip()] = np.reshape(_numbers(path, rest, n, 12), (3, 4))
+        out[key.strip()] = np.reshape(parse_numbers(path, rest, n, 12), (3, 4))
     if "Tr" not in out:
         raise ValueError(f"{path}: no 'Tr:' line (the velodyne -> cam0 transform)")
     return out
