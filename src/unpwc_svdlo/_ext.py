@@ -31,6 +31,11 @@ def build_info() -> dict:
     return info
 
 
+def extension_path() -> str:
+    """The file the compiled extension was loaded from."""
+    return _C.__file__
+
+
 def check_torch_version() -> None:
     """Raise when the running torch is not the one the extension was compiled against."""
     built = build_info()["torch_version"].split("+")[0]

@@ -33,6 +33,8 @@ import torch
 
 from unpwc_svdlo.data.base import Sequence, UnreadableScan
 from unpwc_svdlo.data.preprocess import preprocess
+from unpwc_svdlo.frames import BadFrame, as_tensor, finite_points
+from unpwc_svdlo.loading import WEIGHTS_DIR
 from unpwc_svdlo.train.checkpoint import FORMAT, atomic_save
 from unpwc_svdlo.train.config import TrainConfig
 from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs, loss_cloud
@@ -143,8 +145,6 @@ def _frames(odo, frames, cfg: TrainConfig, progress: bool):
     (:class:`PreprocessedSequence` s: a bad frame, left out with a warning or raised as
     ``odo.bad_frames`` says, ends a run), the number of frames given and the skipped ones
     ``{index: why}``."""
-    from unpwc_svdlo.odometry import _as_tensor, _BadFrame
-
     source = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
     runs, run, skipped, count = [], [], {}, 0
     bar = _bar(progress, len(frames) if hasattr(frames, "__len__") else None,
@@ -166,16 +166,16 @@ def _frames(odo, frames, cfg: TrainConfig, progress: bool):
                 if isinstance(scan, UnreadableScan):
                     if odo.bad_frames == "raise":
                         raise scan.error
-                    raise _BadFrame(scan.reason)
-                tensor, _ = _as_tensor(scan)
+                    raise BadFrame(scan.reason)
+                tensor, _ = as_tensor(scan)
                 with torch.no_grad():
-                    pts = odo._checked_points(tensor)
+                    pts = finite_points(tensor, odo.device, odo.min_points)
                     try:
                         p, nrm = preprocess(pts, odo.preprocess_config)
                         q, qn = loss_cloud(pts, cfg.preprocess, cfg.loss_normal_k)
                     except ValueError as err:
-                        raise _BadFrame(str(err)) from None
-            except _BadFrame as bad:
+                        raise BadFrame(str(err)) from None
+            except BadFrame as bad:
                 if odo.bad_frames == "raise":
                     raise ValueError(f"Odometry.adapt: frame {i}: {bad}") from None
                 warnings.warn(f"Odometry.adapt: frame {i} left out ({bad})", stacklevel=3)
@@ -370,8 +370,6 @@ def _check_levels(model: torch.nn.Module, pairs: FramePairs, dev: torch.device) 
 def refuse_shipped(path, what: str) -> Path:
     """``path`` resolved (symbolic links followed), or ValueError naming ``what`` when it
     lies in the shipped weights folder, which is never written."""
-    from unpwc_svdlo.odometry import WEIGHTS_DIR
-
     shipped = Path(WEIGHTS_DIR).resolve()
     target = Path(path).resolve()
     if target == shipped or shipped in target.parents:

@@ -379,22 +379,7 @@ def write_partial(out: Path, seq, odo, config: dict, stopped_by: str) -> str:
 def _plot(path: Path, gt, est, title: str) -> None:
     from unpwc_svdlo.eval import plot_trajectory
 
-    if gt is not None:
-        plot_trajectory(path, gt, est, title=title)
-        return
-    from unpwc_svdlo.eval.plots import _pyplot
-
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
-    p = est[:, :3, 3]
-    ax.plot(p[:, 0], p[:, 1], "r-", lw=1.2, label="estimate")
-    ax.plot(p[:1, 0], p[:1, 1], "bo", ms=4, label="start")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=title)
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    fig.savefig(path)
-    plt.close(fig)
+    plot_trajectory(path, gt, est, title=title)
 
 
 def write_outputs(out: Path, name: str, poses_lidar, timestamps, seconds, gt_lidar, tr,

@@ -12,7 +12,10 @@ import torch
 
 from unpwc_svdlo.model.config import ModelConfig
 
-__all__ = ["inference_state", "load_state", "load_weights", "resolve_device"]
+__all__ = ["WEIGHTS_DIR", "inference_state", "load_state", "load_weights", "resolve_device"]
+
+# The shipped weights: <name>.pt and, beside each, <name>_config.json (the training recipe).
+WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 _EXPECTED = ("is not a unpwc_svdlo checkpoint (expected a file written by torch.save with "
              "'config' and 'model' entries)")
@@ -24,7 +27,7 @@ def resolve_device(device, what: str = "Odometry") -> torch.device:
     """``"auto"`` (CUDA when usable, else CPU), ``"cpu"``, ``"cuda[:i]"`` or a torch.device;
     ``what`` names the caller in the error messages."""
     if isinstance(device, str) and device == "auto":
-        from unpwc_svdlo import build_info
+        from unpwc_svdlo._ext import build_info
         cuda = torch.cuda.is_available() and build_info()["cuda"]
         return torch.device("cuda" if cuda else "cpu")
     if not isinstance(device, (str, torch.device)):
@@ -35,7 +38,7 @@ def resolve_device(device, what: str = "Odometry") -> torch.device:
     except RuntimeError as err:
         raise ValueError(f"{what}: unknown device {device!r} ({err})") from None
     if dev.type == "cuda":
-        from unpwc_svdlo import build_info
+        from unpwc_svdlo._ext import build_info
         if not torch.cuda.is_available():
             raise RuntimeError(f"{what}: device {str(dev)!r} asked for, but CUDA is not "
                                f"available (torch {torch.__version__}, no GPU or a CPU build)")

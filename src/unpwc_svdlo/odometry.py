@@ -22,8 +22,9 @@ from unpwc_svdlo._prefetch import Prefetcher
 from unpwc_svdlo.data.base import Sequence, UnreadableScan
 from unpwc_svdlo.data.deskew import deskew as deskew_points
 from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
+from unpwc_svdlo.frames import BadFrame, as_tensor, finite_points
 from unpwc_svdlo.geometry import compose, nearest_rigid, to_matrix
-from unpwc_svdlo.loading import load_state, load_weights, resolve_device
+from unpwc_svdlo.loading import WEIGHTS_DIR, load_state, load_weights, resolve_device
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model.config import ModelConfig
 from unpwc_svdlo.model.graphed import graphed_or_eager
@@ -37,7 +38,6 @@ __all__ = ["DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "T
 # point-to-plane system carries under 10^-2.5 (0.3 %) of a unit normal's constraint per
 # point. Calibrated on the simulator (docs/odometry.md).
 DEGENERACY_THRESHOLD = 2.5
-WEIGHTS_DIR = Path(__file__).parent / "weights"
 BAD_FRAMES = ("skip", "raise")
 REFINE = (None, "p2pl")
 # The mode of Odometry(...), from_pretrained() and the `run` and `demo` commands when none is
@@ -60,17 +60,13 @@ def degeneracy_score(eigvals: torch.Tensor, rows: int) -> float:
     return -math.log10(lam)
 
 
-class _BadFrame(Exception):
-    pass
-
-
 class _Frame:
     """One scan on its way through ``run``: how to return its pose (``kind``: "numpy" or a
     torch.device) and either its ``tensor`` (prepared by ``run`` itself) or, from the
     pipeline's stage thread, its preprocessing ``prep`` (``(raw points or None, (points,
-    normals))`` or the :class:`_BadFrame`), the CUDA event after which ``prep`` is ready
+    normals))`` or the :class:`BadFrame`), the CUDA event after which ``prep`` is ready
     (None on the CPU) and the ``seconds`` the preparation took; or the ``error`` that
-    ``_as_tensor`` raised for it (wrong type or shape), raised again at its frame."""
+    ``as_tensor`` raised for it (wrong type or shape), raised again at its frame."""
 
     __slots__ = ("kind", "tensor", "prep", "event", "seconds", "error")
 
@@ -78,26 +74,6 @@ class _Frame:
                  error=None):
         self.kind, self.tensor, self.prep, self.event, self.seconds, self.error = \
             kind, tensor, prep, event, seconds, error
-
-
-def _as_tensor(scan) -> tuple[torch.Tensor, object]:
-    """A scan -> ((N, C) tensor, how to return poses: "numpy" or a torch.device). Wrong
-    types, dtypes and shapes raise whatever the bad-frame policy."""
-    if isinstance(scan, np.ndarray):
-        if not np.issubdtype(scan.dtype, np.floating):
-            raise TypeError(f"Odometry: a scan must hold floating-point numbers, got {scan.dtype}")
-        kind, scan = "numpy", torch.from_numpy(np.ascontiguousarray(scan))
-    elif isinstance(scan, torch.Tensor):
-        if not scan.is_floating_point():
-            raise TypeError(f"Odometry: a scan must hold floating-point numbers, got {scan.dtype}")
-        kind = scan.device
-    else:
-        raise TypeError(f"Odometry: a scan must be a numpy array or a torch tensor, got "
-                        f"{type(scan).__name__}")
-    if scan.dim() != 2 or scan.shape[1] < 3:
-        raise ValueError(f"Odometry: a scan must have shape (N, 3) or (N, 4), got "
-                         f"{tuple(scan.shape)}")
-    return scan, kind
 
 
 # The order in which from_pretrained() without a name tries the shipped weights: the better
@@ -263,7 +239,7 @@ class Odometry:
         return self._step_timed(scan)
 
     def _step_timed(self, scan, prepared=None, ahead=None, shared: float = 0.0, kind=None):
-        # ``kind`` given: ``scan`` went through _as_tensor already (or is None, when
+        # ``kind`` given: ``scan`` went through as_tensor already (or is None, when
         # ``prepared`` holds its preprocessing).
         t0 = time.perf_counter()
         if kind is None and isinstance(scan, UnreadableScan):
@@ -271,7 +247,7 @@ class Odometry:
             if frame.error is not None:
                 raise frame.error
             scan, prepared, kind = None, frame.prep, frame.kind
-        tensor, kind = _as_tensor(scan) if kind is None else (scan, kind)
+        tensor, kind = as_tensor(scan) if kind is None else (scan, kind)
         with torch.inference_mode():
             info = self._step(tensor, prepared, ahead)
         info.runtime = time.perf_counter() - t0 + shared
@@ -282,7 +258,7 @@ class Odometry:
     def _step(self, scan: torch.Tensor, prepared=None, ahead: dict | None = None) -> FrameInfo:
         info = FrameInfo(index=self._index, runtime=0.0)
         try:
-            if isinstance(prepared, _BadFrame):
+            if isinstance(prepared, BadFrame):
                 raise prepared
             raw, cur = self._prepare(scan) if prepared is None else prepared
             score, motion, down = float("nan"), None, None
@@ -290,7 +266,7 @@ class Odometry:
             if self._prev is not None and hit is not None and hit[0] is self._prev[0]:
                 motion, score, bad = hit[1]
                 if bad:
-                    raise _BadFrame(bad)
+                    raise BadFrame(bad)
             elif self._prev is not None:
                 motion, score = self._motion(self._prev, cur)
             pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
@@ -299,9 +275,9 @@ class Odometry:
                 if motion is not None:
                     pose = self.local_map.register(down, pose)
             if not np.all(np.isfinite(pose)):
-                raise _BadFrame("the estimated pose is not finite")
+                raise BadFrame("the estimated pose is not finite")
             pose = nearest_rigid(pose)
-        except _BadFrame as bad:
+        except BadFrame as bad:
             if self.bad_frames == "raise":
                 raise ValueError(f"Odometry: frame {self._index}: {bad}") from None
             warnings.warn(f"Odometry: frame {self._index} skipped ({bad}); constant-velocity "
@@ -329,29 +305,20 @@ class Odometry:
         try:
             cur = preprocess(pts.contiguous(), self.preprocess_config)
         except ValueError as err:
-            raise _BadFrame(str(err)) from None
+            raise BadFrame(str(err)) from None
         return pts, cur
 
     def _checked_points(self, scan: torch.Tensor) -> torch.Tensor:
         """The finite points (N, 3) float32 of a scan on the model's device, or a
-        :class:`_BadFrame` saying why it is not usable."""
-        if scan.shape[0] == 0:
-            raise _BadFrame("empty scan (0 points)")
-        pts = scan[:, :3].to(self.device, torch.float32)
-        pts = pts[torch.isfinite(pts).all(1)]
-        if pts.shape[0] == 0:
-            raise _BadFrame(f"no finite points among {scan.shape[0]} (all NaN or inf)")
-        if pts.shape[0] < self.min_points:
-            raise _BadFrame(f"{pts.shape[0]} finite points, fewer than min_points="
-                            f"{self.min_points} for the network")
-        return pts
+        :class:`~unpwc_svdlo.frames.BadFrame` saying why it is not usable."""
+        return finite_points(scan, self.device, self.min_points)
 
     def _motion(self, prev, cur) -> tuple[np.ndarray, float]:
         """The sensor's motion from the last good frame to this one (4, 4) float64, and the
         degeneracy score of the level-0 system."""
         motion, score, bad = self._motions([prev], [cur])[0]
         if bad:
-            raise _BadFrame(bad)
+            raise BadFrame(bad)
         return motion, score
 
     def _motions(self, prevs, curs) -> list[tuple[np.ndarray | None, float, str | None]]:
@@ -420,7 +387,7 @@ class Odometry:
         out bad on the network's side; ``_step`` checks that the reference matches)."""
         prev, pairs = self._prev, []
         for p in preps:
-            if isinstance(p, _BadFrame):
+            if isinstance(p, BadFrame):
                 continue
             if prev is not None:
                 pairs.append((prev, p[1]))
@@ -433,7 +400,7 @@ class Odometry:
     def _try_prepare(self, scan: torch.Tensor):
         try:
             return self._prepare(scan)
-        except _BadFrame as bad:
+        except BadFrame as bad:
             return bad
 
     def _unreadable(self, scan: UnreadableScan) -> _Frame:
@@ -441,7 +408,7 @@ class Odometry:
         ``bad_frames="raise"`` the reader's own error, raised at its frame."""
         if self.bad_frames == "raise":
             return _Frame(error=scan.error)
-        return _Frame("numpy", prep=_BadFrame(scan.reason))
+        return _Frame("numpy", prep=BadFrame(scan.reason))
 
     # -- run: chunks, and the pipeline that prepares them ahead -------------------------------
     # True: scans are also prepared in the pipeline's stage thread (on CUDA: pinned, copied
@@ -475,7 +442,7 @@ class Odometry:
             if isinstance(scan, UnreadableScan):
                 return self._unreadable(scan)
             try:
-                tensor, kind = _as_tensor(scan)
+                tensor, kind = as_tensor(scan)
             except (TypeError, ValueError) as err:
                 return _Frame(error=err)
             t0 = time.perf_counter()
@@ -538,7 +505,7 @@ class Odometry:
                 item = self._unreadable(item)
             elif not isinstance(item, _Frame):
                 try:
-                    tensor, kind = _as_tensor(item)
+                    tensor, kind = as_tensor(item)
                     item = _Frame(kind, tensor=tensor)
                 except (TypeError, ValueError) as err:
                     item = _Frame(error=err)

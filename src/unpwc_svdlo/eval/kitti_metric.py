@@ -108,7 +108,10 @@ def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, str]:
     return _segment_errors(gt, est, pairs), "frame_to_frame"
 
 
-def _sequence(gt, est) -> tuple[dict, np.ndarray]:
+def sequence_metrics(gt, est) -> tuple[dict, np.ndarray]:
+    """:func:`kitti_metrics` of one sequence and the segment errors behind them: (S, 3) rows
+    of translation error (fraction of the length), rotation error (rad per m) and segment
+    length (m)."""
     gt, est = _as_poses("gt", gt), _as_poses("est", est)
     if gt.shape != est.shape:
         raise ValueError(f"kitti_metrics: gt has {len(gt)} poses but est has {len(est)}")
@@ -134,7 +137,7 @@ def kitti_metrics(gt, est) -> dict:
         ``mode`` ("kitti", or "frame_to_frame" for sequences under 100 m), ``ate`` (m, after
         SE(3) alignment), ``length`` (m of ground-truth path) and ``frames``.
     """
-    return _sequence(gt, est)[0]
+    return sequence_metrics(gt, est)[0]
 
 
 def kitti_metrics_multi(sequences: dict) -> dict:
@@ -145,7 +148,7 @@ def kitti_metrics_multi(sequences: dict) -> dict:
     submission)."""
     if not sequences:
         raise ValueError("kitti_metrics_multi: no sequences given")
-    results = {name: _sequence(gt, est) for name, (gt, est) in sequences.items()}
+    results = {name: sequence_metrics(gt, est) for name, (gt, est) in sequences.items()}
     per = {name: r[0] for name, r in results.items()}
     modes = {m["mode"] for m in per.values()}
     t_pool, r_pool = _summary(np.concatenate([r[1] for r in results.values()]))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from unpwc_svdlo.eval.kitti_metric import LENGTHS, _sequence
+from unpwc_svdlo.eval.kitti_metric import LENGTHS, sequence_metrics
 
 
 def _pyplot():
@@ -19,8 +19,9 @@ def _pyplot():
 
 
 def plot_trajectory(path, gt, est=None, title: str = "", axes: str = "xy") -> Path:
-    """Top view of ground truth (and estimate): axes "xy" for lidar-frame poses (x forward,
-    y left), "xz" for KITTI cam0 poses. Returns the PNG path."""
+    """Top view of ground truth and estimate (either may be None, not both): axes "xy" for
+    lidar-frame poses (x forward, y left), "xz" for KITTI cam0 poses; the start marked at
+    the ground truth's first pose, else the estimate's. Returns the PNG path."""
     ia, ib = {"xy": (0, 1), "xz": (0, 2)}[axes]
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
@@ -29,7 +30,7 @@ def plot_trajectory(path, gt, est=None, title: str = "", axes: str = "xy") -> Pa
             continue
         p = np.asarray(poses, dtype=np.float64)[:, :3, 3]
         ax.plot(p[:, ia], p[:, ib], style, lw=1.2, label=label)
-    start = np.asarray(gt, dtype=np.float64)[0, :3, 3]
+    start = np.asarray(est if gt is None else gt, dtype=np.float64)[0, :3, 3]
     ax.plot([start[ia]], [start[ib]], "bo", ms=4, label="start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel(f"{axes[0]} [m]")
@@ -83,7 +84,7 @@ def plot_comparison(path, gt, estimates: dict, errors: dict, title: str = "") ->
 def plot_segment_errors(path, gt, est, title: str = "") -> Path:
     """Translational (%) and rotational (deg / 100 m) error against segment length, as the
     devkit plots them. Returns the PNG path."""
-    _, errs = _sequence(gt, est)
+    _, errs = sequence_metrics(gt, est)
     plt = _pyplot()
     fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
     lengths = [L for L in LENGTHS if np.any(errs[:, 2] == L)] if len(errs) else []

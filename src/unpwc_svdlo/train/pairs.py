@@ -142,8 +142,8 @@ def _code_key() -> tuple:
                     root / "train" / "loss.py", root / "train" / "pairs.py"])
     key = [[f.relative_to(root).as_posix(), hashlib.sha256(f.read_bytes()).hexdigest()]
            for f in files]
-    from unpwc_svdlo import _C
-    st = os.stat(_C.__file__)
+    from unpwc_svdlo._ext import extension_path
+    st = os.stat(extension_path())
     return tuple(map(tuple, key)) + (("_C", st.st_size, st.st_mtime_ns),)
 
 
