@@ -70,5 +70,24 @@ def test_two_gloo_processes_match_each_other_and_one_process(root, tmp_path):
     moved = max(float((single[k] - initial[k]).abs().max()) for k in single)
     assert moved > 1e-3 > 100 * worst, (moved, worst)
 
+
+
+def test_torchrun_runs_the_training_command_as_a_module(root, tmp_path):
+    """``torchrun -m unpwc_svdlo.train``: the typer command in every process, one run
+    folder, one printed line (rank 0's)."""
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
+           "--nproc_per_node", "2", "-m", "unpwc_svdlo.train", "--data", str(root),
+           "--train-seqs", "00", "--out", str(out), "--device", "cpu", "--epochs", "1"]
+    cmd += sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY.items()), [])
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("run folder") == 1, proc.stdout
+    start = json.loads((out / "log.jsonl").read_text().splitlines()[0])
+    assert start["world_size"] == 2
+    assert torch.load(out / "last.pt", weights_only=True)["step"] == 2
+
+
 if __name__ == "__main__":
     worker(*sys.argv[1:3])

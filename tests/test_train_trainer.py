@@ -2,6 +2,7 @@
 
 import itertools
 import json
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -141,8 +142,45 @@ def test_max_steps_per_epoch_and_the_module_entry_point(root, tmp_path, capsys):
     assert module_main(argv) == 0
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert ck["step"] == 1 and not (tmp_path / "run" / "best.pt").exists()  # no validation
-    assert module_main(argv) == 2                               # the folder holds a run
-    assert "already holds a training run" in capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert f"run folder {tmp_path / 'run'}" in out               # the typer command's line
+    assert module_main(argv) == 1                               # the folder holds a run
+    assert "error: train: " in capsys.readouterr().err
+    assert module_main([*argv, "--bogus"]) == 2                 # a bad option: usage error
+    assert "No such option" in capsys.readouterr().err
+
+
+def test_the_module_entry_point_is_the_typer_command(root, tmp_path, monkeypatch, capsys):
+    """``python -m unpwc_svdlo.train`` shows and takes the options of ``unpwc-svdlo train``
+    (the ones scripts/ and torchrun pass too), and under torchrun only rank 0 prints."""
+    import subprocess
+    import sys
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "unpwc_svdlo.train", "--help"], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for option in ("--config", "--data", "--train-seqs", "--val-seqs", "--out", "--resume",
+                   "--device", "--epochs", "--time-budget", "--set", "--init",
+                   "--preprocess-cac"):
+        assert option in proc.stdout, option
+    assert "python -m unpwc_svdlo.train" in proc.stdout
+    import unpwc_svdlo.train as train_package
+    calls = []
+    monkeypatch.setattr(train_package, "train_main",
+                        lambda *a, **kw: calls.append((a, kw)) or tmp_path / "run")
+    argv = ["--data", str(root), "--train-seqs", "00", "--out", str(tmp_path / "run"),
+            "--device", "cpu", "--epochs", "3", "--time-budget", "60", "--resume",
+            "--set", "batch_size=4", "--set", 'model.head="mlp"', "--preprocess-cache",
+            str(tmp_path / "c")]
+    for rank, printed in (("1", False), ("0", True)):
+        monkeypatch.setenv("RANK", rank)
+        assert module_main(argv) == 0
+        assert ("run folder" in capsys.readouterr().out) == printed
+    (a, kw), _ = calls
+    assert a[1:] == (root, "00", "", tmp_path / "run") and kw["resume"]
+    assert (kw["epochs"], kw["time_budget"], kw["device"]) == (3, 60.0, "cpu")
+    assert kw["overrides"] == {"batch_size": 4, "model.head": "mlp"}
+    assert kw["preprocess_cache"] == tmp_path / "c" and kw["init"] is None
 
 
 def test_bad_runs_get_clear_errors(root, straight, tmp_path):

@@ -18,6 +18,7 @@ is in :mod:`unpwc_svdlo.cli_run`.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -306,12 +307,14 @@ def eval_(gt: Path = typer.Option(..., help="Ground-truth pose file."),
 
 
 def _override(text: str) -> tuple[str, object]:
-    from unpwc_svdlo.train.__main__ import _override as parse
-
+    """One ``--set KEY=VALUE``: the value parsed as JSON, else kept as a bare string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise typer.BadParameter(f"--set expects KEY=VALUE, got {text!r}", param_hint="--set")
     try:
-        return parse(text)
-    except Exception as err:
-        raise typer.BadParameter(str(err), param_hint="--set") from None
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 @app.command()
@@ -333,7 +336,8 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
           preprocess_cache: Optional[Path] = typer.Option(
               None, help="Keep the preprocessed frames in this folder; a later run or chunk "
               "on the same data and settings reads them instead of preprocessing again.")):
-    """Train UnPWC-SVDLO without ground truth (multi-GPU: torchrun -m unpwc_svdlo.train)."""
+    """Train UnPWC-SVDLO without ground truth (multi-GPU: torchrun -m unpwc_svdlo.train, the
+    same command)."""
     overrides = dict(_override(s) for s in set_)
     with reported("train"):
         if not data.is_dir():
@@ -347,6 +351,8 @@ def train(data: Path = typer.Option(..., help="Dataset root (KITTI layout)."),
                             device=device, epochs=epochs, time_budget=time_budget,
                             overrides=overrides, init=init,
                             preprocess_cache=preprocess_cache)
+    if os.environ.get("RANK", "0") != "0":
+        return                      # under torchrun the first process speaks for all
     val = _last_val(Path(folder) / "log.jsonl")
     typer.echo(f"run folder {folder} (config.json, log.jsonl, last.pt, best.pt)" +
                (f"; last validation: t_rel {val['t_rel']:.3f} %" if val else ""))
