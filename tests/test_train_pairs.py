@@ -10,9 +10,15 @@ from unpwc_svdlo.data import PreprocessConfig, open_sequence, prepare_for_loss, 
 from unpwc_svdlo.data.scans import write_scan
 from unpwc_svdlo.data.simulate import simulate
 from unpwc_svdlo.train import FramePairs, PreprocessedSequence, collate_pairs, loss_normals
+from unpwc_svdlo.train.augment import Augmentation
 from unpwc_svdlo.train.pairs import open_sequences
 
 PRE = PreprocessConfig(num_points=256)
+
+
+def pairs(sequences, seed=0, gaps=(1,), **augmentation):
+    """:class:`FramePairs` with the :class:`Augmentation` of these fields."""
+    return FramePairs(sequences, gaps, Augmentation(**augmentation), seed)
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +123,7 @@ def _split_motion(root, key, rot):
     true motion; returns the item, the true motion and H R H."""
     (name, seq), = open_sequences(root, ["00"])
     s = PreprocessedSequence(name, seq, PRE, 16)
-    item = FramePairs([s], seed=2, **{f"{key}_max_deg": 10.0})[0]
+    item = pairs([s], seed=2, **{f"{key}_max_deg": 10.0})[0]
     h = rot(-item[key] / 2).double()
     motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
     r, t = h @ motion[:3, :3] @ h, h @ motion[:3, 3]
@@ -129,7 +135,7 @@ def _split_motion(root, key, rot):
 
 
 def test_reversed_pairs_swap_source_and_target(prepped):
-    ds = FramePairs(prepped, reverse_prob=1.0)
+    ds = pairs(prepped, reverse_prob=1.0)
     item = ds[5]          # sequence 1, pair (1, 2), given as (2, 1)
     assert (item["seq"], item["frame"], item["gap"], item["yaw"]) == (1, 2, -1, 0.0)
     s = prepped[1]
@@ -142,7 +148,7 @@ def test_reversed_pairs_swap_source_and_target(prepped):
     assert torch.equal(item["tgt_loss_normals"], s.loss_normals[1])
     assert collate_pairs([item, ds[0]])["gap"].tolist() == [-1, -1]
     # off by default and at probability 0: the paper's pairs, item for item
-    plain, zero = FramePairs(prepped), FramePairs(prepped, reverse_prob=0.0, yaw_max_deg=0.0)
+    plain, zero = FramePairs(prepped), pairs(prepped, reverse_prob=0.0, yaw_max_deg=0.0)
     for i in range(len(plain)):
         a, b = plain[i], zero[i]
         assert all(torch.equal(a[k], b[k]) for k in ("src_points", "tgt_loss_normals"))
@@ -150,7 +156,7 @@ def test_reversed_pairs_swap_source_and_target(prepped):
 
 
 def test_yaw_turns_both_clouds_of_a_pair_by_one_angle(prepped):
-    ds = FramePairs(prepped, yaw_max_deg=30.0, seed=3)
+    ds = pairs(prepped, yaw_max_deg=30.0, seed=3)
     plain = FramePairs(prepped)
     yaws = []
     for i in range(len(ds)):
@@ -174,7 +180,7 @@ def test_turned_pairs_keep_the_true_motion_in_the_turned_frame(root):
     lands where the same turn puts the truly moved point."""
     (name, seq), = open_sequences(root, ["00"])
     s = PreprocessedSequence(name, seq, PRE, 16)
-    ds = FramePairs([s], yaw_max_deg=90.0, seed=1)
+    ds = pairs([s], yaw_max_deg=90.0, seed=1)
     item = ds[0]
     q = _rz(item["yaw"]).double()
     motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
@@ -190,7 +196,7 @@ def test_turned_pairs_keep_the_true_motion_in_the_turned_frame(root):
 def test_scale_multiplies_the_points_of_a_pair_by_one_factor(prepped):
     """scale_max: every point cloud of a pair (network and loss) times one factor in
     [1/scale_max, scale_max], the normals untouched; the factors spread over the range."""
-    ds = FramePairs(prepped, scale_max=1.5, seed=2)
+    ds = pairs(prepped, scale_max=1.5, seed=2)
     plain = FramePairs(prepped)
     scales = []
     for i in range(len(ds)):
@@ -216,7 +222,7 @@ def test_scaled_pairs_keep_the_rotation_and_scale_the_translation(root):
     simulator's true motion: checked through the points."""
     (name, seq), = open_sequences(root, ["00"])
     s = PreprocessedSequence(name, seq, PRE, 16)
-    item = FramePairs([s], scale_max=2.0, seed=5)[0]
+    item = pairs([s], scale_max=2.0, seed=5)[0]
     f = item["scale"]
     motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
     src = s.points[0].double()
@@ -227,8 +233,8 @@ def test_scaled_pairs_keep_the_rotation_and_scale_the_translation(root):
 
 def test_adding_the_scale_draw_left_the_older_draws_as_they_were(prepped):
     """Runs made before scale_max existed resume onto the same reversals and turns."""
-    old = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
-    new = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
+    old = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    new = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
     for i in range(len(old)):
         assert (old[i]["gap"], old[i]["yaw"]) == (new[i]["gap"], new[i]["yaw"])
         assert old[i]["scale"] == 1.0 != new[i]["scale"]
@@ -237,7 +243,7 @@ def test_adding_the_scale_draw_left_the_older_draws_as_they_were(prepped):
 def test_turn_splits_one_yaw_between_the_two_clouds_of_a_pair(prepped):
     """turn_max_deg: the source's clouds (network and loss, points and normals) turned by
     +d/2 about z, the target's by -d/2, d in [-turn_max_deg, turn_max_deg]."""
-    _check_split(FramePairs(prepped, turn_max_deg=4.0, seed=6), FramePairs(prepped), "turn",
+    _check_split(pairs(prepped, turn_max_deg=4.0, seed=6), FramePairs(prepped), "turn",
                  _rz, 4.0, {"yaw": 0.0, "scale": 1.0, "tilt": 0.0})
 
 
@@ -251,8 +257,8 @@ def test_turned_pairs_drive_the_same_arc_with_another_yaw(root):
 
 
 def test_adding_the_turn_draw_left_the_older_draws_as_they_were(prepped):
-    old = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
-    new = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3,
+    old = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3)
+    new = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3,
                      turn_max_deg=2.0)
     for i in range(len(old)):
         assert (old[i]["gap"], old[i]["yaw"], old[i]["scale"]) == (
@@ -264,9 +270,9 @@ def test_tilt_splits_one_pitch_between_the_two_clouds_of_a_pair(prepped):
     """tilt_max_deg: the source's clouds turned by +d/2 about y, the target's by -d/2,
     d in [-tilt_max_deg, tilt_max_deg]; with the turn too, the turn about z comes first."""
     plain = FramePairs(prepped)
-    _check_split(FramePairs(prepped, tilt_max_deg=3.0, seed=6), plain, "tilt", _ry, 3.0,
+    _check_split(pairs(prepped, tilt_max_deg=3.0, seed=6), plain, "tilt", _ry, 3.0,
                  {"yaw": 0.0, "scale": 1.0, "turn": 0.0})
-    both = FramePairs(prepped, turn_max_deg=2.0, tilt_max_deg=3.0, seed=6)[0]
+    both = pairs(prepped, turn_max_deg=2.0, tilt_max_deg=3.0, seed=6)[0]
     ref = plain[0]
     want = ref["src_points"] @ _rz(both["turn"] / 2).T @ _ry(both["tilt"] / 2).T
     torch.testing.assert_close(both["src_points"], want, atol=1e-5, rtol=0)
@@ -284,7 +290,7 @@ def test_tilted_pairs_drive_over_a_crest(root):
 
 def test_adding_the_tilt_draw_left_the_older_draws_as_they_were(prepped):
     kw = dict(reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3, turn_max_deg=2.0)
-    old, new = FramePairs(prepped, **kw), FramePairs(prepped, **kw, tilt_max_deg=1.0)
+    old, new = pairs(prepped, **kw), pairs(prepped, **kw, tilt_max_deg=1.0)
     for i in range(len(old)):
         assert (old[i]["gap"], old[i]["yaw"], old[i]["scale"], old[i]["turn"]) == (
             new[i]["gap"], new[i]["yaw"], new[i]["scale"], new[i]["turn"])
@@ -294,8 +300,8 @@ def test_adding_the_tilt_draw_left_the_older_draws_as_they_were(prepped):
 def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):
     def draws(ds):
         return [(ds[i]["gap"], ds[i]["yaw"]) for i in range(len(ds))]
-    a = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
-    b = FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    a = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
+    b = pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=7)
     first = draws(a)
     assert first == draws(a) == draws(b)             # replayable, e.g. in a worker
     assert draws(a)[::-1] == [(a[i]["gap"], a[i]["yaw"]) for i in reversed(range(len(a)))]
@@ -303,7 +309,7 @@ def test_augmentation_draws_depend_on_seed_epoch_and_index_only(prepped):
     assert draws(a) != first
     a.set_epoch(0)
     assert draws(a) == first
-    assert draws(FramePairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=8)) != first
+    assert draws(pairs(prepped, reverse_prob=0.5, yaw_max_deg=10.0, seed=8)) != first
     gaps = []
     for epoch in range(30):
         a.set_epoch(epoch)
@@ -320,7 +326,19 @@ def test_bad_augmentation_values_are_refused(prepped):
                       ({"scale_max": None}, "scale_max"), ({"turn_max_deg": -0.5},
                       "turn_max_deg"), ({"turn_max_deg": 11.0}, "turn_max_deg")):
         with pytest.raises(ValueError, match=f"FramePairs: {match} must be a number"):
-            FramePairs(prepped, **kw)
+            pairs(prepped, **kw)
+
+
+def test_the_augmentation_is_one_frozen_value(prepped):
+    aug = Augmentation(reverse_prob=0.5, yaw_max_deg=10)
+    with pytest.raises(AttributeError):
+        aug.reverse_prob = 1.0
+    ds = FramePairs(prepped, augmentation=aug)
+    assert ds.augmentation == Augmentation(0.5, 10.0)
+    assert type(ds.augmentation.yaw_max_deg) is float        # checked() makes floats
+    assert ds.augmentation.active and not FramePairs(prepped).augmentation.active
+    with pytest.raises(TypeError, match="FramePairs: augmentation must be an Augmentation"):
+        FramePairs(prepped, augmentation={"reverse_prob": 0.5})
 
 
 def test_collate_pads_loss_clouds_with_masks(prepped):

@@ -15,6 +15,7 @@ from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
 from unpwc_svdlo.train import (PreprocessedSequence, TrainConfig, build_trainer,
                                load_checkpoint_weights, train_main)
 from unpwc_svdlo.train.__main__ import main as module_main
+from unpwc_svdlo.train.augment import Augmentation
 from unpwc_svdlo.train.pairs import open_sequences
 from unpwc_svdlo.train.validate import validate
 
@@ -126,8 +127,8 @@ def test_augmentation_reaches_the_pairs_and_follows_the_epoch(root, tmp_path):
                                                  "scale_max": 1.2, "turn_max_deg": 3.0,
                                                  "tilt_max_deg": 0.5})
     pairs = trainer.pairs
-    assert (pairs.reverse_prob, pairs.yaw_max_deg, pairs.seed) == (0.5, 20.0, 4)
-    assert (pairs.scale_max, pairs.turn_max_deg, pairs.tilt_max_deg) == (1.2, 3.0, 0.5)
+    assert pairs.augmentation == Augmentation(0.5, 20.0, 1.2, 3.0, 0.5) and pairs.seed == 4
+    assert trainer.cfg.augmentation == pairs.augmentation
     assert trainer.fit() == "done" and pairs.epoch == 1      # set for each epoch's batches
     saved = TrainConfig.load(tmp_path / "run" / "config.json")
     assert (saved.reverse_prob, saved.yaw_max_deg, saved.scale_max, saved.turn_max_deg,

@@ -236,8 +236,7 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
     held_set = FramePairs(runs)                   # the pairs (k, k+1), not augmented
     held_idx = list(range(HOLD_EVERY // 2, len(held_set), HOLD_EVERY)) or [len(held_set) // 2]
     hold = {held_set.index[i] for i in held_idx}
-    train_set = FramePairs(runs, cfg.frame_gaps, cfg.reverse_prob, cfg.yaw_max_deg, cfg.seed,
-                           cfg.scale_max, cfg.turn_max_deg, cfg.tilt_max_deg)
+    train_set = FramePairs(runs, cfg.frame_gaps, cfg.augmentation, cfg.seed)
     train_idx = np.array([i for i, key in enumerate(train_set.index) if key not in hold])
     batch = min(cfg.batch_size, len(train_idx))
     per_epoch = len(train_idx) // batch

@@ -6,6 +6,7 @@ datasets and the trainer (checkpoints, exact resume, DDP through ``torchrun``).
 docs/training.md.
 """
 
+from unpwc_svdlo.train.augment import Augmentation
 from unpwc_svdlo.train.checkpoint import load_checkpoint, load_checkpoint_weights
 from unpwc_svdlo.train.config import TrainConfig, apply_overrides
 from unpwc_svdlo.train.entry import build_trainer, train_main
@@ -14,7 +15,7 @@ from unpwc_svdlo.train.loss import (LossResult, loss_normals, pad_clouds,
 from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs
 from unpwc_svdlo.train.trainer import Trainer
 
-__all__ = ["FramePairs", "LossResult", "PreprocessedSequence", "TrainConfig", "Trainer",
+__all__ = ["Augmentation", "FramePairs", "LossResult", "PreprocessedSequence", "TrainConfig", "Trainer",
            "apply_overrides", "build_trainer", "collate_pairs", "load_checkpoint",
            "load_checkpoint_weights", "loss_normals", "pad_clouds", "point_to_plane_residuals",
            "train_main", "unsupervised_loss"]

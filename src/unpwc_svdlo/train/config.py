@@ -14,7 +14,7 @@ from pathlib import Path
 
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.model.config import ModelConfig
-from unpwc_svdlo.train.pairs import check_augmentation, check_frame_gaps
+from unpwc_svdlo.train.augment import Augmentation, check_frame_gaps
 
 __all__ = ["TrainConfig", "apply_overrides"]
 
@@ -34,8 +34,8 @@ class TrainConfig:
     GPU). ``val_batch_size`` None means ``batch_size``. ``frame_gaps``: the training pairs
     are (k, k+g) for every g in it; (1,) is the paper's consecutive frames, (1, 2) adds the
     pairs two frames apart (twice the motion). ``reverse_prob`` and ``yaw_max_deg`` (both 0,
-    off, by default) turn on the label-free pair augmentation of
-    :class:`~unpwc_svdlo.train.pairs.FramePairs`: pairs given backwards with that
+    off, by default) turn on the label-free pair augmentation (:attr:`augmentation`, which
+    :class:`~unpwc_svdlo.train.pairs.FramePairs` draws from): pairs given backwards with that
     probability, both clouds of a pair turned by one random yaw in +-yaw_max_deg degrees;
     ``scale_max`` (1, off, by default) scales both clouds of a pair by one random factor in
     [1/scale_max, scale_max], log-uniform, and the pair's translation with them;
@@ -88,8 +88,7 @@ class TrainConfig:
             self.preprocess = _preprocess_from_dict(self.preprocess)
         self.betas = tuple(float(b) for b in self.betas)
         self.frame_gaps = check_frame_gaps(self.frame_gaps, "TrainConfig: frame_gaps")
-        check_augmentation(self.reverse_prob, self.yaw_max_deg, "TrainConfig", self.scale_max,
-                           self.turn_max_deg, self.tilt_max_deg)
+        self.augmentation.checked("TrainConfig")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: betas must be two numbers in [0, 1), got {self.betas}")
         if self.preprocess.num_points != self.model.num_points[0]:
@@ -118,6 +117,14 @@ class TrainConfig:
                                  f"{getattr(self, name)!r}")
         if self.loss_normal_k < 3:
             raise ValueError(f"TrainConfig: loss_normal_k must be >= 3, got {self.loss_normal_k}")
+
+    @property
+    def augmentation(self) -> Augmentation:
+        """The pair augmentation these settings describe (``reverse_prob``, ``yaw_max_deg``,
+        ``scale_max``, ``turn_max_deg``, ``tilt_max_deg``), for
+        :class:`~unpwc_svdlo.train.pairs.FramePairs`."""
+        return Augmentation(self.reverse_prob, self.yaw_max_deg, self.scale_max,
+                            self.turn_max_deg, self.tilt_max_deg)
 
     # JSON -----------------------------------------------------------------------------
     def to_dict(self) -> dict:

@@ -169,8 +169,7 @@ def _build(config, data, train_seqs, val_seqs, out, resume, epochs, time_budget,
     train = _preprocess_all(opened_train, cfg, True, pre_dev, cache, console, "training", cdir)
     val = _preprocess_all(opened_val, cfg, False, pre_dev, cache, console, "validation",
                           cdir) if info.main else []
-    pairs = FramePairs(train, cfg.frame_gaps, cfg.reverse_prob, cfg.yaw_max_deg, cfg.seed,
-                       cfg.scale_max, cfg.turn_max_deg, cfg.tilt_max_deg)
+    pairs = FramePairs(train, cfg.frame_gaps, cfg.augmentation, cfg.seed)
     return Trainer(cfg, pairs, val, out, dev, info, checkpoint=ck, time_budget=time_budget,
                    start_time=start, clock=clock, model_factory=model_factory, console=console)
 

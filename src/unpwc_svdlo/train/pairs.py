@@ -29,6 +29,7 @@ from torch.utils.data import Dataset
 from unpwc_svdlo.data import open_sequence, prepare_for_loss, preprocess
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.geometry import euler_to_matrix
+from unpwc_svdlo.train.augment import Augmentation, check_frame_gaps
 from unpwc_svdlo.train.checkpoint import atomic_save
 from unpwc_svdlo.train.loss import loss_normals, pad_clouds
 
@@ -203,22 +204,13 @@ def preprocessed_sequence(name: str, seq, cfg: PreprocessConfig, loss_normal_k: 
     return out
 
 
-def check_frame_gaps(gaps, what: str) -> tuple[int, ...]:
-    """``gaps`` as a tuple of distinct integers >= 1, or ``ValueError`` naming ``what``."""
-    ok = not isinstance(gaps, (int, str)) and all(
-        isinstance(g, int) and not isinstance(g, bool) and g >= 1 for g in gaps)
-    if not ok or not gaps or len(set(gaps)) != len(gaps):
-        shown = list(gaps) if ok else gaps
-        raise ValueError(f"{what} must be distinct integers >= 1, got {shown!r}")
-    return tuple(gaps)
-
-
 class FramePairs(Dataset):
     """The pairs (k, k+g) of every sequence for every frame gap g in ``gaps``, in order:
     sequence by sequence, then gap by gap, k ascending. ``gaps=(1,)`` (the default, the
     paper's consecutive frames) gives the pairs (k, k+1).
 
-    Optional label-free augmentation, off by default: with
+    Optional label-free augmentation (``augmentation``, an
+    :class:`~unpwc_svdlo.train.augment.Augmentation`), off by default: with
     probability ``reverse_prob`` a pair is given backwards (source frame k+g, target frame
     k, so the motion is the inverse), and ``yaw_max_deg`` > 0 turns both clouds of a pair
     (points and normals, network and loss clouds) by one yaw angle drawn uniformly from
@@ -248,33 +240,26 @@ class FramePairs(Dataset):
     """
 
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
-                 reverse_prob: float = 0.0, yaw_max_deg: float = 0.0, seed: int = 0,
-                 scale_max: float = 1.0, turn_max_deg: float = 0.0,
-                 tilt_max_deg: float = 0.0):
+                 augmentation: Augmentation | None = None, seed: int = 0):
         if not sequences:
             raise ValueError("FramePairs: no sequences")
         gaps = check_frame_gaps(gaps, "FramePairs: gaps")
-        check_augmentation(reverse_prob, yaw_max_deg, "FramePairs", scale_max, turn_max_deg,
-                           tilt_max_deg)
+        augmentation = Augmentation() if augmentation is None else augmentation
+        if not isinstance(augmentation, Augmentation):
+            raise TypeError(f"FramePairs: augmentation must be an Augmentation or None, got "
+                            f"{type(augmentation).__name__}")
+        self.augmentation = augmentation.checked("FramePairs")
         for s in sequences:
             if not s.loss_points:
                 raise ValueError(f"FramePairs: sequence {s.name!r} was preprocessed without "
                                  f"loss clouds")
         self.sequences, self.gaps = sequences, gaps
-        self.reverse_prob, self.yaw_max_deg = float(reverse_prob), float(yaw_max_deg)
-        self.scale_max, self.turn_max_deg = float(scale_max), float(turn_max_deg)
-        self.tilt_max_deg = float(tilt_max_deg)
         self.seed, self.epoch = int(seed), 0
         self.index = [(j, k, g) for j, s in enumerate(sequences) for g in gaps
                       for k in range(len(s) - g)]
         if not self.index:
             raise ValueError(f"FramePairs: no sequence is longer than the smallest frame gap "
                              f"{min(gaps)}, so there are no pairs")
-
-    @property
-    def augments(self) -> bool:
-        return (self.reverse_prob > 0 or self.yaw_max_deg > 0 or self.scale_max > 1
-                or self.turn_max_deg > 0 or self.tilt_max_deg > 0)
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch whose augmentation draws :meth:`__getitem__` makes."""
@@ -287,19 +272,20 @@ class FramePairs(Dataset):
         j, k, g = self.index[i]
         s = self.sequences[j]
         a, b, yaw, scale, turn, tilt = k, k + g, 0.0, 1.0, 0.0, 0.0
-        if self.augments:
+        aug = self.augmentation
+        if aug.active:
             rng = np.random.default_rng([self.seed, self.epoch, i])
             # Drawn in this order always, so adding the scale, the turn and the tilt left
             # older runs' draws as they were.
-            reverse, u = rng.random() < self.reverse_prob, rng.uniform(-1.0, 1.0)
+            reverse, u = rng.random() < aug.reverse_prob, rng.uniform(-1.0, 1.0)
             v, w = rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)
             x = rng.uniform(-1.0, 1.0)
             if reverse:
                 a, b, g = b, a, -g
-            yaw = math.radians(self.yaw_max_deg) * u if self.yaw_max_deg > 0 else 0.0
-            scale = self.scale_max ** v if self.scale_max > 1 else 1.0
-            turn = math.radians(self.turn_max_deg) * w if self.turn_max_deg > 0 else 0.0
-            tilt = math.radians(self.tilt_max_deg) * x if self.tilt_max_deg > 0 else 0.0
+            yaw = math.radians(aug.yaw_max_deg) * u if aug.yaw_max_deg > 0 else 0.0
+            scale = aug.scale_max ** v if aug.scale_max > 1 else 1.0
+            turn = math.radians(aug.turn_max_deg) * w if aug.turn_max_deg > 0 else 0.0
+            tilt = math.radians(aug.tilt_max_deg) * x if aug.tilt_max_deg > 0 else 0.0
         item = {"src_points": s.points[a], "src_normals": s.normals[a],
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
@@ -338,21 +324,6 @@ def _split(item: dict, angle: float, axis: int) -> None:
     target's by -angle/2, so the pair's motion turns by -angle as on an arc."""
     _turn(item, _SRC_KEYS, angle / 2, axis)
     _turn(item, _TGT_KEYS, -angle / 2, axis)
-
-
-def check_augmentation(reverse_prob, yaw_max_deg, what: str, scale_max=1.0,
-                       turn_max_deg=0.0, tilt_max_deg=0.0) -> None:
-    """``ValueError`` naming ``what`` unless 0 <= reverse_prob <= 1,
-    0 <= yaw_max_deg <= 180, 1 <= scale_max <= 2, 0 <= turn_max_deg <= 10 and
-    0 <= tilt_max_deg <= 10."""
-    for name, v, lo, hi in (("reverse_prob", reverse_prob, 0.0, 1.0),
-                            ("yaw_max_deg", yaw_max_deg, 0.0, 180.0),
-                            ("scale_max", scale_max, 1.0, 2.0),
-                            ("turn_max_deg", turn_max_deg, 0.0, 10.0),
-                            ("tilt_max_deg", tilt_max_deg, 0.0, 10.0)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-            raise ValueError(f"{what}: {name} must be a number in [{lo:g}, {hi:g}], "
-                             f"got {v!r}")
 
 
 def collate_pairs(items: list[dict]) -> dict:
