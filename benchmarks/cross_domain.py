@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import lzma
 import platform
@@ -47,6 +48,8 @@ LEARNED = ("default", "lite", "default+p2pl", "lite+p2pl")
 CLASSICAL = ("po2pl", "gicp", "kiss")
 METHODS = LEARNED + CLASSICAL
 DEFAULT_METHODS = ("default", "lite", "default+p2pl", "po2pl", "gicp", "kiss")
+REAL_REFS = ("kiss", "po2pl")
+REF_NAMES = {"kiss": "KISS-ICP", "po2pl": "ICP-po2pl"}
 
 
 def ensure_test_data(root: Path, names) -> dict:
@@ -132,13 +135,15 @@ def _md(results: dict, names: list, methods: list) -> str:
     real = {k: v for k, v in results.items() if k.startswith("real/")}
     if real:
         frames = next(iter(real.values())).get("frames", "")
+        refs = [r for r in REAL_REFS if any(f"vs_{r}" in v for v in real.values())]
         lines += ["", f"## {frames} real scans: per-frame disagreement, cm / deg", "",
-                  "| method | with KISS-ICP | with ICP-po2pl |", "| --- | --- | --- |"]
+                  "| method | " + " | ".join(f"with {REF_NAMES[r]}" for r in refs) + " |",
+                  "| --- |" + " --- |" * len(refs)]
         for m in methods:
             r = real.get(f"real/{m}")
             if r:
-                lines.append(f"| {m} | {r['vs_kiss'][0]:.1f} / {r['vs_kiss'][1]:.3f} | "
-                             f"{r['vs_po2pl'][0]:.1f} / {r['vs_po2pl'][1]:.3f} |")
+                lines.append(f"| {m} | " + " | ".join(
+                    f"{r[f'vs_{ref}'][0]:.1f} / {r[f'vs_{ref}'][1]:.3f}" for ref in refs) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -172,6 +177,12 @@ def main(argv=None):
         sys.exit(f"cross_domain: unknown test sequences {bad}; known: {', '.join(every)}")
     if a.real is not None and not a.real.is_dir():
         sys.exit(f"cross_domain: --real {a.real}: no such folder")
+    have_kiss = importlib.util.find_spec("kiss_icp") is not None
+    if "kiss" in methods and not have_kiss:
+        sys.exit("cross_domain: method kiss needs kiss-icp: pip install kiss-icp")
+    # Real scans have no ground truth: each method is compared with the classical references
+    # available here (KISS-ICP only where kiss-icp is installed).
+    refs = [r for r in REAL_REFS if r != "kiss" or have_kiss]
     if a.threads:
         torch.set_num_threads(a.threads)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -200,7 +211,7 @@ def main(argv=None):
     if a.real is not None:
         seq = FolderSequence(real_scans(a.real, a.out / "real_scans"))
         traj = {}
-        for m in sorted(set(methods) | {"kiss", "po2pl"}):
+        for m in sorted(set(methods) | set(refs)):
             key = f"real/{m}"
             if key in results and "poses" in results[key]:
                 traj[m] = np.asarray(results[key]["poses"])
@@ -209,7 +220,7 @@ def main(argv=None):
             results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq)}
         for m, poses in traj.items():
             res = results[f"real/{m}"]
-            for ref in ("kiss", "po2pl"):
+            for ref in refs:
                 te, re = frame_errors(traj[ref], poses)
                 res[f"vs_{ref}"] = [round(float(te.mean()) * 100, 2), round(float(re.mean()), 4)]
         path.write_text(json.dumps(results, indent=1))

@@ -3,6 +3,7 @@ learned and classical methods on the same frames, scores them, reads real scans 
 .bin.xz checked against SHA256SUMS, and writes its tables; a rerun reuses the results."""
 
 import hashlib
+import importlib.util
 import json
 import lzma
 
@@ -40,20 +41,27 @@ def _real(folder, corrupt=False):
     return folder
 
 
+HAVE_KISS = importlib.util.find_spec("kiss_icp") is not None
+
+
 def test_scores_every_method_on_the_same_frames(xd, tmp_path):
     real = _real(tmp_path / "real")
     out = tmp_path / "out"
-    xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,po2pl,kiss",
+    methods = ("lite", "po2pl", "kiss") if HAVE_KISS else ("lite", "po2pl")
+    xd.main([str(tmp_path / "data"), str(out), "--methods", ",".join(methods),
              "--real", str(real), "--threads", "1"])
     res = json.loads((out / "cross_domain.json").read_text())
-    for m in ("lite", "po2pl", "kiss"):
+    for m in methods:
         for n in ("test-a", "other-b"):
             r = res[f"{m}/{n}"]
             assert r["frames"] == (4 if n == "test-a" else 3) and np.isfinite(r["t_rel"])
         assert len(res[f"real/{m}"]["poses"]) == 3
     # Agreement with itself is exact; the two classical references are each other's scale.
-    assert res["real/kiss"]["vs_kiss"] == [0.0, 0.0]
-    assert res["real/po2pl"]["vs_kiss"] == res["real/kiss"]["vs_po2pl"]
+    assert res["real/po2pl"]["vs_po2pl"] == [0.0, 0.0]
+    assert ("vs_kiss" in res["real/lite"]) == HAVE_KISS
+    if HAVE_KISS:
+        assert res["real/kiss"]["vs_kiss"] == [0.0, 0.0]
+        assert res["real/po2pl"]["vs_kiss"] == res["real/kiss"]["vs_po2pl"]
     md = (out / "cross_domain.md").read_text()
     assert "| test-a |" in md and "3 real scans" in md and "mean t_rel, tunnel apart" in md
     manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
@@ -61,18 +69,23 @@ def test_scores_every_method_on_the_same_frames(xd, tmp_path):
     # A rerun keeps the results and runs nothing again.
     before = (out / "cross_domain.json").read_text()
     xd.run_method = None   # would fail if called
-    xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,po2pl,kiss",
+    xd.main([str(tmp_path / "data"), str(out), "--methods", ",".join(methods),
              "--real", str(real)])
     assert json.loads(before).keys() == json.loads((out / "cross_domain.json").read_text()).keys()
 
 
-def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path):
+def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="unknown methods"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "lite,icp"])
     with pytest.raises(SystemExit, match="unknown test sequences"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--seqs", "test-z"])
     with pytest.raises(SystemExit, match="no such folder"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--real", str(tmp_path / "none")])
+    find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda n, *a: None if n == "kiss_icp" else find(n, *a))
+    with pytest.raises(SystemExit, match="kiss needs kiss-icp"):
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "po2pl,kiss"])
     real = _real(tmp_path / "bad", corrupt=True)
     with pytest.raises(ValueError, match="does not match its SHA256SUMS"):
         xd.real_scans(real, tmp_path / "work")
