@@ -178,9 +178,10 @@ class SceneBuilder:
                         self.rng.uniform(0.3, 0.45), self.rng.uniform(0.1, 0.3))
             s += seg
 
-    def wall(self, s0, s1, lateral, height, thick, refl, bottom=0.0, seg=4.0, posts=0.0):
+    def wall(self, s0, s1, lateral, height, thick, refl, bottom=0.0, seg=4.0, posts=0.0,
+             post_radius=0.06):
         """A run of boxes (fence, wall, barrier, rail) following the road; ``posts`` > 0
-        adds vertical posts that far apart."""
+        adds vertical posts of ``post_radius`` that far apart."""
         s = s0
         while s < s1:
             ln = min(seg, s1 - s)
@@ -190,7 +191,7 @@ class SceneBuilder:
         if posts > 0:
             for sp in np.arange(s0, s1, posts):
                 xy, _, z = self.at(sp, lateral)
-                self.cylinder(xy, z, bottom + height, 0.06, 0.4)
+                self.cylinder(xy, z, bottom + height, post_radius, 0.4)
 
     def slab(self, s0, s1, l0, l1, height, refl=0.3):
         """A raised slab (sidewalk, island, walkway) between lateral offsets ``l0..l1``; its

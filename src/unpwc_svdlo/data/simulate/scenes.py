@@ -236,22 +236,38 @@ def highway(rng) -> Layout:
             b.pole(s, 0.0, height=r.uniform(10, 14), light=True)
         for sg in (-1, 1):
             b.wall(b.s_lo, b.s_hi, sg * (road_half + 0.3), 0.3, 0.1, 0.6, bottom=0.45,
-                   seg=6.0, posts=4.0)
+                   seg=6.0, posts=r.uniform(2.0, 4.0), post_radius=0.09)
+            for s in b.positions(50.0, 0.02):        # delineator posts with reflectors
+                xy, head, z = b.at(s, sg * (road_half + 0.9))
+                b.cylinder(xy, z, 1.0, 0.05, 0.5)
+                b.box(xy, z + 0.85, (0.03, 0.06, 0.1), head, 0.95)
             s = b.s_lo
-            while s < b.s_hi:                        # noise walls on some stretches
+            while s < b.s_hi:        # noise walls, woods and scrub, or sheds beside the road
                 ln = r.uniform(100, 400)
-                if r.random() < 0.35:
+                kind = r.random()
+                if kind < 0.3:
                     b.wall(s, s + ln, sg * (road_half + r.uniform(4, 8)),
                            r.uniform(3, 6), 0.3, 0.3)
-                else:
-                    for sv in np.arange(s, s + ln, r.uniform(6, 20)):
+                elif kind < 0.85:
+                    for sv in np.arange(s, s + ln, r.uniform(4, 12)):
                         if r.random() < 0.6:
-                            b.tree(sv, sg * (road_half + r.uniform(8, 30)))
+                            b.tree(sv, sg * (road_half + r.uniform(4, 20)))
                         else:
-                            b.bush(sv, sg * (road_half + r.uniform(5, 15)), r.uniform(0.8, 2))
+                            b.bush(sv, sg * (road_half + r.uniform(3, 10)), r.uniform(0.8, 2))
+                else:
+                    for sv in np.arange(s, s + ln, r.uniform(30, 70)):
+                        b.building(sv, sg * (road_half + r.uniform(12, 35)), r.uniform(20, 50),
+                                   r.uniform(15, 30), r.uniform(5, 12), sg, facade=False)
                 s += ln
             for s in b.positions(r.uniform(150, 400)):
                 b.sign(s, sg * (road_half + 1.0))
+        for s in b.positions(r.uniform(300, 900)):   # overpasses: a deck on piers
+            deck = r.uniform(10, 18)
+            xy, head, z = b.at(s, 0.0)
+            b.box(xy, z + r.uniform(5.2, 6.2), (deck / 2, road_half + 20, 0.6), head, 0.3)
+            for lat in (0.0, road_half + 2.0, -(road_half + 2.0)):
+                pxy, phead, pz = b.at(s, lat)
+                b.box(pxy, pz, (deck / 3, 0.6, 3.0), phead, 0.3)
         for s in b.positions(r.uniform(400, 900)):   # gantries over the carriageways
             for sg in (-1, 1):
                 b.cylinder(b.at(s, sg * (road_half + 0.8))[0], b.at(s, sg * road_half)[2], 7.0,
@@ -269,8 +285,8 @@ def highway(rng) -> Layout:
             b.traffic(r.uniform(b.s_lo, b.s_hi), -sg * (a + (lane + 0.5) * lane_w),
                       sg * r.uniform(18.0, 32.0))
 
-    return Layout("highway: several lanes each way, barriers, guard rails, noise walls, "
-                  "gantries, embankments, fast traffic",
+    return Layout("highway: several lanes each way, barriers, guard rails, delineators, "
+                  "noise walls, woods, sheds, gantries, overpasses, embankments, fast traffic",
                   _segments((200, 800), (600, 2500), (600, 2500), 0.0, (0.05, 0.3)),
                   0.03, 1.0, 2.0, lat,
                   DriveStyle((18.0, 25.0), a_lat=2.0, accel=1.2, brake=2.0,
