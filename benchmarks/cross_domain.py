@@ -21,7 +21,8 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
 ``--real DIR``: a folder of real scans without ground truth (the 22 KITTI scans in
 ``shared/realdata/kitti_unlabeled_22``: ``.bin`` or ``.bin.xz``, checked against its
 ``SHA256SUMS`` when there). Every method runs on them too, and the table gives each one's
-per-frame disagreement with KISS-ICP and with ICP-po2pl (mean translation, cm, and rotation,
+per-frame disagreement with ICP-po2pl and, where kiss-icp is installed, with KISS-ICP
+(the method ``kiss`` itself needs it; mean translation, cm, and rotation,
 deg, of ``inv(rel_a) rel_b`` over the frame pairs), with the two classical methods' own
 disagreement for scale.
 
