@@ -6,7 +6,6 @@ import subprocess
 import sys
 import threading
 import time
-import types
 import warnings
 
 import numpy as np
@@ -16,11 +15,13 @@ import torch
 from unpwc_svdlo import Odometry, Trajectory, ops
 from unpwc_svdlo import odometry as odometry_module
 from unpwc_svdlo.data import open_sequence, read_kitti_poses, read_tum_poses, simulate
-from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
+from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
 from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+
+from stand_ins import GroundTruthStandIn
 
 TINY = ModelConfig(num_points=(256, 64, 32, 16), width=0.125, conv_k=8, cost_k=8,
                    predictor_k=8, context_points=8)
@@ -49,37 +50,6 @@ def make_odo(model=None, config=TINY, refine=None, **kw):
     hybrid mode)."""
     return Odometry(config, model=model if model is not None else tiny_model(),
                     preprocess=PRE, device="cpu", refine=refine, **kw)
-
-
-class GroundTruthStandIn(torch.nn.Module):
-    """A stand-in network that returns the exact ground-truth motion between the frames it
-    is given (recognised by their preprocessed clouds), in UnPWCSVDLO's output convention:
-    ``(R, T)`` maps points of the source frame into the target frame. No eigenvalues, as
-    the mlp and svd_po2po heads, so the odometry computes them from the geometry."""
-
-    def __init__(self, scans, poses, perturb=None, nan_pairs=()):
-        super().__init__()
-        self.clouds = [preprocess(s, PRE)[0] for s in scans]
-        self.poses, self.perturb, self.nan_pairs = poses, perturb, set(nan_pairs)
-        self.pairs = []
-
-    def frame_of(self, pts):
-        return next(i for i, c in enumerate(self.clouds) if torch.equal(c, pts))
-
-    def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
-        ms = []
-        for b in range(src_pts.shape[0]):
-            i, j = self.frame_of(src_pts[b]), self.frame_of(tgt_pts[b])
-            self.pairs.append((i, j))
-            m = np.linalg.inv(self.poses[j]) @ self.poses[i]
-            if self.perturb is not None:
-                m = self.perturb @ m
-            m = torch.from_numpy(m).float()
-            if (i, j) in self.nan_pairs:
-                m = m * float("nan")
-            ms.append(m)
-        m = torch.stack(ms)
-        return types.SimpleNamespace(R=m[:, :3, :3], T=m[:, :3, 3], eigvals=None)
 
 
 def rigid(yaw_deg, t):

@@ -1,17 +1,17 @@
 """Every motion and pose is a rigid transform to float64 precision, however many frames
 compose it: the projection helpers on 10,000 frames, and ``Odometry`` in both modes."""
 
-import types
-
 import numpy as np
 import pytest
 import torch
 
 from unpwc_svdlo import Odometry
-from unpwc_svdlo.data.preprocess import PreprocessConfig, preprocess
+from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
 from unpwc_svdlo.geometry import accumulate, compose, euler_to_matrix, nearest_rigid, to_matrix
 from unpwc_svdlo.model import ModelConfig
+
+from stand_ins import GroundTruthStandIn
 
 TINY = ModelConfig(num_points=(256, 64, 32, 16), width=0.125, conv_k=8, cost_k=8,
                    predictor_k=8, context_points=8)
@@ -96,29 +96,10 @@ def test_accumulate_keeps_non_finite_motions_non_finite():
     assert np.isfinite(poses[:3]).all() and np.isnan(poses[3:]).all()
 
 
-class SkewedStandIn(torch.nn.Module):
-    """A stand-in network whose rotations are the simulator's motions made slightly
-    non-orthonormal (scaled and sheared by about 1e-4), in float32 as a network gives them;
-    no eigenvalues (the odometry computes them from the geometry)."""
-
-    def __init__(self, scans, poses):
-        super().__init__()
-        self.clouds = [preprocess(s, PRE)[0] for s in scans]
-        self.poses = poses
-        self.skew = np.eye(4)
-        self.skew[:3, :3] += 1e-4 * np.array([[1.0, 0.5, 0.0], [0.0, -1.0, 0.3], [0.2, 0.0, 2.0]])
-
-    def frame_of(self, pts):
-        return next(i for i, c in enumerate(self.clouds) if torch.equal(c, pts))
-
-    def forward(self, src_pts, src_nrm, tgt_pts, tgt_nrm):
-        ms = []
-        for b in range(src_pts.shape[0]):
-            i, j = self.frame_of(src_pts[b]), self.frame_of(tgt_pts[b])
-            ms.append(torch.from_numpy(self.skew @ np.linalg.inv(self.poses[j]) @
-                                       self.poses[i]).float())
-        m = torch.stack(ms)
-        return types.SimpleNamespace(R=m[:, :3, :3], T=m[:, :3, 3], eigvals=None)
+# Rotations made slightly non-orthonormal (scaled and sheared by about 1e-4), as a float32
+# network may give them.
+SKEW = np.eye(4)
+SKEW[:3, :3] += 1e-4 * np.array([[1.0, 0.5, 0.0], [0.0, -1.0, 0.3], [0.2, 0.0, 2.0]])
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +111,7 @@ def street():
 @pytest.mark.parametrize("refine", [None, "p2pl"])
 def test_odometry_poses_are_rigid_in_both_modes(street, refine):
     scans, poses = street
-    odo = Odometry(TINY, model=SkewedStandIn(scans, poses), preprocess=PRE, device="cpu",
+    odo = Odometry(TINY, model=GroundTruthStandIn(scans, poses, perturb=SKEW), preprocess=PRE, device="cpu",
                    refine=refine)
     traj = odo.run(scans, progress=False)
     gram, det = rigidity(traj.poses)
