@@ -710,4 +710,17 @@ def test_trajectory_files_and_sequences(tmp_path):
     stamps, tum = read_tum_poses(tmp_path / "est.tum")
     np.testing.assert_allclose(stamps, seq.timestamps)
     np.testing.assert_allclose(tum, traj.poses, atol=1e-8)
+    # The cam0 frame, as KITTI's ground truth: the sequence's own pose file, with Tr as
+    # calib.txt's 3x4 rows or as a 4x4 matrix.
+    gt_cam = read_kitti_poses(tmp_path / "sim" / "poses" / "00.txt")
+    for tr in (seq.calib["Tr"], seq.Tr):
+        traj.save_kitti(tmp_path / "est_cam0.txt", frame="cam0", tr=tr)
+        np.testing.assert_allclose(read_kitti_poses(tmp_path / "est_cam0.txt"), gt_cam,
+                                   atol=1e-4)
+    for kw, msg in [({"frame": "cam0"}, "needs tr"), ({"frame": "camera"}, "'lidar' or 'cam0'"),
+                    ({"tr": seq.Tr}, "tr is for frame='cam0'"),
+                    ({"frame": "cam0", "tr": np.eye(3)}, "Tr must be a finite")]:
+        with pytest.raises(ValueError, match=msg):
+            traj.save_kitti(tmp_path / "bad.txt", **kw)
+    assert not (tmp_path / "bad.txt").exists()
     assert folder.is_dir()

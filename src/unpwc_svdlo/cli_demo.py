@@ -144,11 +144,10 @@ def _demo(out, frames, seed, lite, weights, refine, device, batch_size, progress
     import numpy as np
 
     from unpwc_svdlo.cli_run import frames_record, make_odometry, odometry_config, run_odometry
-    from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses
+    from unpwc_svdlo.data import lidar_to_cam, write_kitti_cam0_poses, write_kitti_poses
     from unpwc_svdlo.data.simulate import TR_VELO_TO_CAM, SimConfig, simulate_sequence
     from unpwc_svdlo.eval.baselines import IcpConfig
     from unpwc_svdlo.eval.plots import plot_comparison
-    from unpwc_svdlo.geometry import nearest_rigid
 
     t_start = time.perf_counter()
     odo, used = make_odometry(weights, pick_lite(lite, weights, device), None, device, refine,
@@ -173,8 +172,7 @@ def _demo(out, frames, seed, lite, weights, refine, device, batch_size, progress
 
     out.mkdir(parents=True, exist_ok=True)
     for r in others:
-        write_kitti_poses(out / f"demo_{r.key}.txt",
-                          nearest_rigid(lidar_to_cam(r.poses, TR_VELO_TO_CAM)))
+        write_kitti_cam0_poses(out / f"demo_{r.key}.txt", r.poses, TR_VELO_TO_CAM)
     write_kitti_poses(out / "demo_gt.txt", lidar_to_cam(gt, TR_VELO_TO_CAM))
     title = f"{sim.scene} drive, {_metres(metres)}, {frames} frames ({sim.sensor})"
     plot_comparison(out / "demo.png", gt, {r.label: r.poses for r in results},

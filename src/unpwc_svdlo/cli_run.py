@@ -389,16 +389,12 @@ def write_outputs(out: Path, name: str, poses_lidar, timestamps, seconds, gt_lid
     truth). ``seconds`` (K,) are the per-frame processing times (frame 0 counts 0)."""
     import numpy as np
 
-    from unpwc_svdlo.data import lidar_to_cam, write_kitti_poses, write_tum_poses
+    from unpwc_svdlo.data import write_kitti_cam0_poses, write_tum_poses
     from unpwc_svdlo.eval import kitti_metrics
-    from unpwc_svdlo.geometry import nearest_rigid
 
     poses_lidar = np.asarray(poses_lidar, dtype=np.float64)
     out.mkdir(parents=True, exist_ok=True)
-    tr = np.eye(4) if tr is None else np.asarray(tr, dtype=np.float64)
-    # Rigid in cam0 too: a calibration's Tr is orthonormal only to the digits it was written
-    # with, and Tr @ P @ inv(Tr) carries that into P.
-    write_kitti_poses(out / f"{name}.txt", nearest_rigid(lidar_to_cam(poses_lidar, tr)))
+    write_kitti_cam0_poses(out / f"{name}.txt", poses_lidar, np.eye(4) if tr is None else tr)
     if timestamps is None:
         timestamps = 0.1 * np.arange(len(poses_lidar))
     write_tum_poses(out / f"{name}_tum.txt", timestamps, poses_lidar)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from unpwc_svdlo.data.poses import write_kitti_poses, write_tum_poses
+from unpwc_svdlo.data.poses import write_kitti_cam0_poses, write_kitti_poses, write_tum_poses
 
 __all__ = ["FrameInfo", "Trajectory"]
 
@@ -53,9 +53,24 @@ class Trajectory:
         p = self.poses
         return p.detach().cpu().numpy() if isinstance(p, torch.Tensor) else np.asarray(p)
 
-    def save_kitti(self, path) -> None:
-        """Write the poses as a KITTI pose file (lidar frame, 12 numbers a line)."""
-        write_kitti_poses(path, self._numpy())
+    def save_kitti(self, path, frame: str = "lidar", tr=None) -> None:
+        """Write the poses as a KITTI pose file (12 numbers a line) in ``frame``:
+        ``"lidar"`` (the poses as they are, the first frame's lidar frame) or ``"cam0"`` (as
+        KITTI's ground truth and ``unpwc-svdlo run``'s ``NAME.txt`` are), which needs ``tr``,
+        the velo -> cam0 calibration (KITTI calib.txt's ``Tr``, (3, 4) or (4, 4);
+        ``unpwc_svdlo.data.read_calib`` reads it)."""
+        if frame == "lidar":
+            if tr is not None:
+                raise ValueError("save_kitti: tr is for frame='cam0'; lidar-frame poses need "
+                                 "no calibration")
+            write_kitti_poses(path, self._numpy())
+        elif frame == "cam0":
+            if tr is None:
+                raise ValueError("save_kitti: frame='cam0' needs tr, the velo -> cam0 "
+                                 "calibration (KITTI calib.txt's Tr)")
+            write_kitti_cam0_poses(path, self._numpy(), tr)
+        else:
+            raise ValueError(f"save_kitti: frame must be 'lidar' or 'cam0', got {frame!r}")
 
     def save_tum(self, path) -> None:
         """Write ``timestamp tx ty tz qx qy qz qw`` lines (TUM format)."""

@@ -13,7 +13,7 @@ from unpwc_svdlo.data.kitti import KittiSequence, read_calib
 from unpwc_svdlo.data.mcap_file import McapSequence
 from unpwc_svdlo.data.ouster_pcap import OusterPcapSequence
 from unpwc_svdlo.data.poses import (cam_to_lidar, lidar_to_cam, read_kitti_poses, read_tum_poses,
-                                    write_kitti_poses, write_tum_poses)
+                                    write_kitti_cam0_poses, write_kitti_poses, write_tum_poses)
 from unpwc_svdlo.data.preprocess import PreprocessConfig, prepare_for_loss, preprocess
 from unpwc_svdlo.data.registry import DATASETS, dataset, open_sequence
 from unpwc_svdlo.data.rosbag import RosbagSequence
@@ -26,5 +26,5 @@ __all__ = [
     "RosbagSequence", "SCAN_SUFFIXES", "Sequence", "SimConfig", "cam_to_lidar", "dataset",
     "lidar_to_cam", "open_sequence", "prepare_for_loss", "preprocess", "read_calib",
     "read_kitti_poses", "read_scan", "read_tum_poses", "simulate", "simulate_sequence",
-    "write_kitti_poses", "write_scan", "write_tum_poses",
+    "write_kitti_cam0_poses", "write_kitti_poses", "write_scan", "write_tum_poses",
 ]

@@ -123,6 +123,26 @@ def lidar_to_cam(poses, tr) -> np.ndarray:
     return tr @ poses @ np.linalg.inv(tr)
 
 
+def calibration(tr) -> np.ndarray:
+    """``Tr`` (velo -> cam0) as a (4, 4) float64 matrix, from (4, 4) or KITTI's (3, 4);
+    ValueError for another shape or a non-finite value."""
+    tr = np.asarray(tr, dtype=np.float64)
+    if tr.shape == (3, 4):
+        tr = np.vstack([tr, [0.0, 0.0, 0.0, 1.0]])
+    if tr.shape != (4, 4) or not np.all(np.isfinite(tr)):
+        raise ValueError(f"Tr must be a finite (4, 4) or (3, 4) matrix, got shape {tr.shape}")
+    return tr
+
+
+def write_kitti_cam0_poses(path, poses_lidar, tr) -> None:
+    """Write lidar-frame poses (K, 4, 4) as a KITTI pose file in the cam0 frame, as KITTI's
+    ground truth is: ``Tr @ P @ inv(Tr)``, made exactly rigid again (a calibration's ``Tr``
+    is orthonormal only to the digits it was written with)."""
+    from unpwc_svdlo.geometry import nearest_rigid
+
+    write_kitti_poses(path, nearest_rigid(lidar_to_cam(poses_lidar, calibration(tr))))
+
+
 def cam_to_lidar(poses, tr) -> np.ndarray:
     """cam0-frame poses -> lidar-frame poses: ``inv(Tr) @ P @ Tr``."""
     poses, tr = _poses(poses, "cam_to_lidar"), np.asarray(tr, dtype=np.float64)
