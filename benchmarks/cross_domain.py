@@ -14,6 +14,8 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
   ``default+p2pl``, ``lite+p2pl``: the hybrid mode (``refine="p2pl"``); ``--weights
   NAME=CKPT`` adds ``NAME`` and ``NAME+p2pl``, a checkpoint of one's own (e.g. a candidate
   for shipping, once chosen on validation data);
+- ``NAME@N`` for a learned method: ``N`` network passes a pair (``Odometry(passes=N)``),
+  e.g. ``lite@2``, ``default+p2pl@2``;
 - ``po2pl``: frame-to-frame ICP-po2pl; ``gicp``: GICP (small_gicp); ``kiss``: KISS-ICP as
   it runs on KITTI (scan to map, no deskewing; one thread, so that runs repeat exactly);
   all on the CPU.
@@ -72,6 +74,18 @@ def ensure_test_data(root: Path, names) -> dict:
     return {n: entries.get(n, {}).get("metres") for n in names}
 
 
+def split_passes(method: str) -> tuple[str, int]:
+    """``"lite@2"`` -> ``("lite", 2)``: a learned method with that many network passes a
+    pair (``Odometry(passes=)``); without ``@`` one pass. ValueError for a count that is not
+    a whole number of 1 or more."""
+    base, at, count = method.partition("@")
+    if not at:
+        return method, 1
+    if not count.isdigit() or int(count) < 1:
+        raise ValueError(f"{method}: the passes after @ must be a whole number of 1 or more")
+    return base, int(count)
+
+
 def run_method(method: str, seq, device: str, weights: dict | None = None
                ) -> tuple[np.ndarray, float]:
     """Poses (K, 4, 4) in the first frame's lidar frame and frames per second."""
@@ -79,11 +93,12 @@ def run_method(method: str, seq, device: str, weights: dict | None = None
     from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
 
     t0 = time.perf_counter()
-    name, _, refine = method.partition("+")
-    if method in LEARNED or name in (weights or {}):
-        odo = (Odometry(weights=weights[name], device=device, refine=refine or None)
-               if name in (weights or {}) else
-               Odometry.from_pretrained(device, name=name, refine=refine or None))
+    base, passes = split_passes(method)
+    name, _, refine = base.partition("+")
+    if base in LEARNED or name in (weights or {}):
+        kw = {"device": device, "refine": refine or None, "passes": passes}
+        odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else
+               Odometry.from_pretrained(name=name, **kw))
         poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
     elif method == "kiss":
         poses = run_kiss_icp(iter(seq), threads=1)[0]
@@ -168,9 +183,18 @@ def main(argv=None):
         sys.exit("cross_domain: --weights takes NAME=CKPT with a NAME that is not a method")
     methods = a.methods.split(",")
     known = METHODS + tuple(k + s for k in weights for s in ("", "+p2pl"))
-    bad = [m for m in methods if m not in known]
+    learned = LEARNED + tuple(known[len(METHODS):])
+    bad = []
+    for m in methods:
+        try:
+            base, passes = split_passes(m)
+        except ValueError:
+            base, passes = m, 0
+        if base not in known or (passes != 1 and base not in learned):
+            bad.append(m)
     if bad:
-        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(known)}")
+        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(known)} (a learned "
+                 "one with @N for N network passes a pair, e.g. lite@2)")
     every = split_names("cross-domain", "test") + split_names("cross-domain", "other")
     names = a.seqs.split(",") if a.seqs else every
     bad = [n for n in names if n not in every]

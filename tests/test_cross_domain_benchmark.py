@@ -47,7 +47,7 @@ HAVE_KISS = importlib.util.find_spec("kiss_icp") is not None
 def test_scores_every_method_on_the_same_frames(xd, tmp_path):
     real = _real(tmp_path / "real")
     out = tmp_path / "out"
-    methods = ("lite", "po2pl", "kiss") if HAVE_KISS else ("lite", "po2pl")
+    methods = ("lite", "lite@2", "po2pl") + (("kiss",) if HAVE_KISS else ())
     xd.main([str(tmp_path / "data"), str(out), "--methods", ",".join(methods),
              "--real", str(real), "--threads", "1"])
     res = json.loads((out / "cross_domain.json").read_text())
@@ -62,6 +62,8 @@ def test_scores_every_method_on_the_same_frames(xd, tmp_path):
     if HAVE_KISS:
         assert res["real/kiss"]["vs_kiss"] == [0.0, 0.0]
         assert res["real/po2pl"]["vs_kiss"] == res["real/kiss"]["vs_po2pl"]
+    # A second network pass a pair changes the learned poses (the same network, moved frames).
+    assert res["lite@2/test-a"]["t_rel"] != res["lite/test-a"]["t_rel"]
     md = (out / "cross_domain.md").read_text()
     assert "| test-a |" in md and "3 real scans" in md and "mean t_rel, tunnel apart" in md
     manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
@@ -77,6 +79,9 @@ def test_scores_every_method_on_the_same_frames(xd, tmp_path):
 def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="unknown methods"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "lite,icp"])
+    for bad in ("po2pl@2", "lite@0", "lite@two"):
+        with pytest.raises(SystemExit, match="unknown methods"):
+            xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", bad])
     with pytest.raises(SystemExit, match="unknown test sequences"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--seqs", "test-z"])
     with pytest.raises(SystemExit, match="no such folder"):
