@@ -15,6 +15,7 @@ it.
 
 from __future__ import annotations
 
+import abc
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -28,7 +29,7 @@ __all__ = ["Recording"]
 Frame = tuple[np.ndarray, "np.ndarray | None"]
 
 
-class Recording(ScanList):
+class Recording(ScanList, abc.ABC):
     """Base of the recording readers; satisfies :class:`~unpwc_svdlo.data.base.Sequence`.
 
     ``Tr`` is the identity, ``poses`` and ``poses_cam`` are None (recordings carry no
@@ -89,14 +90,14 @@ class Recording(ScanList):
                 scan = UnreadableScan(self.path, err)
             yield scan
 
+    @abc.abstractmethod
     def _frame(self, k: int) -> Frame:
         """Frame ``k`` (0 <= k < len) read on its own."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _stream(self) -> Iterator[tuple[int, Callable[[], Frame]]]:
         """Yield ``(k, decode)`` for every frame in order; ``decode()`` gives the frame or
         raises ``ValueError`` for that frame alone."""
-        raise NotImplementedError
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.path)!r}, {len(self)} frames)"
