@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from unpwc_svdlo.data.base import ScanList, read_times
-from unpwc_svdlo.data.poses import parse_numbers, read_kitti_poses
+from unpwc_svdlo.data.poses import calibration, parse_numbers, read_kitti_poses
 
 __all__ = ["KittiSequence", "read_calib", "seq_name"]
 
@@ -71,8 +71,7 @@ class KittiSequence(ScanList):
             raise ValueError(f"{velo}: no .bin scans")
         calib = read_calib(self.path / "calib.txt")
         self.calib = calib
-        self.Tr = np.eye(4)
-        self.Tr[:3, :] = calib["Tr"]
+        self.Tr = calibration(calib["Tr"])
         if abs(np.linalg.det(self.Tr[:3, :3]) - 1.0) > 1e-3:
             raise ValueError(f"{self.path / 'calib.txt'}: Tr is not a rigid transform "
                              f"(det of its rotation {np.linalg.det(self.Tr[:3, :3]):.4f})")
