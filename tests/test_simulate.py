@@ -216,3 +216,24 @@ def test_choices_list_every_scene_and_sensor():
     c = choices()
     assert set(c["scenes"]) == set(SCENES) and set(c["sensors"]) == set(SENSORS)
     assert all(isinstance(v, str) and v for t in c.values() for v in t.values())
+
+
+def test_a_lane_change_never_slides_the_car_sideways_at_rest():
+    """A drive whose lane change falls on a stop (the cross-domain validation street
+    val-urban-hdl64-01): the car turned by 85 degrees in two frames while standing still
+    when the change ran on the wall clock. Now it turns at most a car's rate and its
+    sideways motion stays a small fraction of its forward motion."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from unpwc_svdlo.data.splits import split
+
+    cfg = dataclasses.replace(split("cross-domain")["val-urban-hdl64-01"].config(),
+                              azimuth_steps=60)
+    poses = simulate_sequence(cfg)[1]
+    rel = np.linalg.inv(poses[:-1]) @ poses[1:]
+    turn = np.degrees(np.linalg.norm(Rotation.from_matrix(rel[:, :3, :3]).as_rotvec(), axis=1))
+    assert turn.max() < 3.0
+    side, forward = np.abs(rel[:, 1, 3]), np.abs(rel[:, 0, 3])
+    assert np.all(side <= 0.1 * forward + 0.005)

@@ -17,6 +17,7 @@ import numpy as np
 from unpwc_svdlo.data.simulate.road import DS, MARGIN, Centreline, Ground
 
 RATE = 200.0            # Hz of the pose table
+LANE_SPEED = 5.0        # m/s below which a lane change slows down with the car
 WHEELBASE, TRACK = 2.7, 1.6
 
 
@@ -133,7 +134,11 @@ def drive(rng: np.random.Generator, road: Centreline, ground: Ground, style: Dri
     if tt[-1] < times[-1]:
         raise ValueError("simulate: the road is too short for the drive")
     s = np.interp(times, tt, ss)
-    # Lane changes: smooth steps of one lane width over 3-6 s of driving.
+    # Lane changes: smooth steps of one lane width over 3-6 s of driving. A change progresses
+    # on a driving clock (time less ``lag``) that slows with the car below LANE_SPEED (and stops with it), so
+    # that the sideways motion stays a fraction of the forward one: a car does not slide
+    # sideways at rest.
+    lag = np.r_[0.0, np.cumsum(1.0 - np.minimum(np.diff(s) * RATE / LANE_SPEED, 1.0))] / RATE
     lat = np.full(len(times), lane_offset0)
     if style.lane_change_every > 0 and style.lanes > 1:
         lane = int(round((-lane_offset0 - style.lane_base) / style.lane_width - 0.5))
@@ -142,7 +147,7 @@ def drive(rng: np.random.Generator, road: Centreline, ground: Ground, style: Dri
             dur = rng.uniform(3.0, 6.0)
             new = lane + (1 if lane == 0 else -1 if lane == style.lanes - 1
                           else int(rng.choice([-1, 1])))
-            a = np.clip((times - tc) / dur, 0.0, 1.0)
+            a = np.clip(((times - tc) - (lag - np.interp(tc, times, lag))) / dur, 0.0, 1.0)
             a = 0.5 - 0.5 * np.cos(math.pi * a)
             lat += a * (lane - new) * style.lane_width
             lane = new
