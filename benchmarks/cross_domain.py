@@ -2,7 +2,8 @@
 training sequence comes from, and on real scans.
 
     python benchmarks/cross_domain.py ROOT OUT [--methods default,lite,default+p2pl,po2pl,gicp,kiss]
-                                               [--seqs NAME,...] [--real DIR] [--threads N]
+                                               [--seqs NAME,...] [--role test|val]
+                                               [--real DIR] [--threads N]
                                                [--device cpu|cuda] [--weights NAME=CKPT]
 
 ROOT holds (or receives: missing sequences are simulated first) the test sequences of the
@@ -16,9 +17,16 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
   for shipping, once chosen on validation data);
 - ``NAME@N`` for a learned method: ``N`` network passes a pair (``Odometry(passes=N)``),
   e.g. ``lite@2``, ``default+p2pl@2``;
+- ``NAME+adapt`` (also ``NAME+adapt+p2pl``, ``NAME+adapt@N``): the network first fine-tuned
+  without labels on the very sequence it then runs on (``Odometry.adapt`` at its defaults,
+  the unlabeled frames only), what a user can do on their own data; the adaptation's summary
+  (steps, seconds, held-back loss before and after) is kept with the result;
 - ``po2pl``: frame-to-frame ICP-po2pl; ``gicp``: GICP (small_gicp); ``kiss``: KISS-ICP as
   it runs on KITTI (scan to map, no deskewing; one thread, so that runs repeat exactly);
   all on the CPU.
+
+``--role val`` runs the same methods on the split's validation sequences instead, the data
+that weights, epochs and defaults are chosen on (never the test sequences).
 
 ``--real DIR``: a folder of real scans without ground truth (the 22 KITTI scans in
 ``shared/realdata/kitti_unlabeled_22``: ``.bin`` or ``.bin.xz``, checked against its
@@ -47,9 +55,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-LEARNED = ("default", "lite", "default+p2pl", "lite+p2pl")
 CLASSICAL = ("po2pl", "gicp", "kiss")
-METHODS = LEARNED + CLASSICAL
 DEFAULT_METHODS = ("default", "lite", "default+p2pl", "po2pl", "gicp", "kiss")
 REAL_REFS = ("kiss", "po2pl")
 REF_NAMES = {"kiss": "KISS-ICP", "po2pl": "ICP-po2pl"}
@@ -74,6 +80,19 @@ def ensure_test_data(root: Path, names) -> dict:
     return {n: entries.get(n, {}).get("metres") for n in names}
 
 
+def parse_learned(method: str) -> tuple[str, bool, str | None, int]:
+    """``"lite+adapt+p2pl@2"`` -> ``("lite", True, "p2pl", 2)``: the network's name, whether
+    it adapts first, the refinement and the passes. ValueError for an unknown modifier or a
+    bad pass count."""
+    base, passes = split_passes(method)
+    name, *mods = base.split("+")
+    adapt = bool(mods) and mods[0] == "adapt"
+    rest = mods[1:] if adapt else mods
+    if rest not in ([], ["p2pl"]):
+        raise ValueError(f"{method}: a learned method is NAME[+adapt][+p2pl][@N]")
+    return name, adapt, rest[0] if rest else None, passes
+
+
 def split_passes(method: str) -> tuple[str, int]:
     """``"lite@2"`` -> ``("lite", 2)``: a learned method with that many network passes a
     pair (``Odometry(passes=)``); without ``@`` one pass. ValueError for a count that is not
@@ -87,24 +106,29 @@ def split_passes(method: str) -> tuple[str, int]:
 
 
 def run_method(method: str, seq, device: str, weights: dict | None = None
-               ) -> tuple[np.ndarray, float]:
-    """Poses (K, 4, 4) in the first frame's lidar frame and frames per second."""
+               ) -> tuple[np.ndarray, float, dict]:
+    """Poses (K, 4, 4) in the first frame's lidar frame, frames per second (adaptation
+    included) and, for a ``+adapt`` method, what the adaptation did."""
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
 
     t0 = time.perf_counter()
-    base, passes = split_passes(method)
-    name, _, refine = base.partition("+")
-    if base in LEARNED or name in (weights or {}):
-        kw = {"device": device, "refine": refine or None, "passes": passes}
-        odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else
-               Odometry.from_pretrained(name=name, **kw))
-        poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
-    elif method == "kiss":
-        poses = run_kiss_icp(iter(seq), threads=1)[0]
-    else:
-        poses = run_icp_odometry(iter(seq), method)[0]
-    return poses, len(seq) / (time.perf_counter() - t0)
+    info = {}
+    if method in CLASSICAL:
+        poses = (run_kiss_icp(iter(seq), threads=1)[0] if method == "kiss" else
+                 run_icp_odometry(iter(seq), method)[0])
+        return poses, len(seq) / (time.perf_counter() - t0), info
+    name, adapt, refine, passes = parse_learned(method)
+    kw = {"device": device, "refine": refine, "passes": passes}
+    odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else
+           Odometry.from_pretrained(name=name, **kw))
+    if adapt:
+        s = odo.adapt(seq, progress=False)
+        info = {"adapt": {"steps": s.steps, "seconds": round(s.seconds, 1),
+                          "loss_before": round(s.loss_before, 5),
+                          "loss_after": round(s.loss_after, 5), "kept": s.kept}}
+    poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
+    return poses, len(seq) / (time.perf_counter() - t0), info
 
 
 def real_scans(folder: Path, work: Path) -> Path:
@@ -172,34 +196,39 @@ def main(argv=None):
     p.add_argument("root", type=Path)
     p.add_argument("out", type=Path)
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
-    p.add_argument("--seqs", default="", help="test sequences (default: all, tunnel too)")
+    p.add_argument("--seqs", default="", help="sequences of the role (default: all, the "
+                   "tunnel too)")
+    p.add_argument("--role", choices=("test", "val"), default="test",
+                   help="test sequences (the default) or the validation ones, to choose on")
     p.add_argument("--real", type=Path, default=None)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--weights", action="append", default=[], metavar="NAME=CKPT")
     a = p.parse_args(argv)
     weights = dict(w.split("=", 1) for w in a.weights if "=" in w)
-    if len(weights) != len(a.weights) or any(k in METHODS for k in weights):
+    taken = CLASSICAL + ("default", "lite")
+    if len(weights) != len(a.weights) or any(k in taken or "+" in k or "@" in k for k in weights):
         sys.exit("cross_domain: --weights takes NAME=CKPT with a NAME that is not a method")
     methods = a.methods.split(",")
-    known = METHODS + tuple(k + s for k in weights for s in ("", "+p2pl"))
-    learned = LEARNED + tuple(known[len(METHODS):])
+    networks = ("default", "lite") + tuple(weights)
     bad = []
     for m in methods:
         try:
-            base, passes = split_passes(m)
+            ok = m in CLASSICAL or parse_learned(m)[0] in networks
         except ValueError:
-            base, passes = m, 0
-        if base not in known or (passes != 1 and base not in learned):
+            ok = False
+        if not ok:
             bad.append(m)
     if bad:
-        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(known)} (a learned "
-                 "one with @N for N network passes a pair, e.g. lite@2)")
-    every = split_names("cross-domain", "test") + split_names("cross-domain", "other")
+        sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(CLASSICAL)} and, for "
+                 f"a network NAME in {', '.join(networks)}, NAME[+adapt][+p2pl][@N] (+adapt: "
+                 "fine-tuned on the sequence first; @N: N network passes a pair)")
+    every = split_names("cross-domain", a.role) + (
+        split_names("cross-domain", "other") if a.role == "test" else [])
     names = a.seqs.split(",") if a.seqs else every
     bad = [n for n in names if n not in every]
     if bad:
-        sys.exit(f"cross_domain: unknown test sequences {bad}; known: {', '.join(every)}")
+        sys.exit(f"cross_domain: unknown {a.role} sequences {bad}; known: {', '.join(every)}")
     if a.real is not None and not a.real.is_dir():
         sys.exit(f"cross_domain: --real {a.real}: no such folder")
     have_kiss = importlib.util.find_spec("kiss_icp") is not None
@@ -223,13 +252,13 @@ def main(argv=None):
             key = f"{m}/{n}"
             if key in results:
                 continue
-            poses, fps = run_method(m, seq, a.device, weights)
+            poses, fps, info = run_method(m, seq, a.device, weights)
             met = kitti_metrics(gt, poses)
             te, re = frame_errors(gt, poses)
             results[key] = {**{k: (round(v, 4) if isinstance(v, float) else v)
                                for k, v in met.items()}, "fps": round(fps, 2),
                             "frame_cm": round(float(te.mean()) * 100, 2),
-                            "frame_deg": round(float(re.mean()), 4)}
+                            "frame_deg": round(float(re.mean()), 4), **info}
             print(key, f"t_rel {met['t_rel']:.3f} % r_rel {met['r_rel']:.3f}, {fps:.1f} fps",
                   flush=True)
             path.write_text(json.dumps(results, indent=1))
@@ -241,8 +270,9 @@ def main(argv=None):
             if key in results and "poses" in results[key]:
                 traj[m] = np.asarray(results[key]["poses"])
                 continue
-            traj[m], fps = run_method(m, seq, a.device, weights)
-            results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq)}
+            traj[m], fps, info = run_method(m, seq, a.device, weights)
+            results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq),
+                            **info}
         for m, poses in traj.items():
             res = results[f"real/{m}"]
             for ref in refs:

@@ -19,7 +19,8 @@ from unpwc_svdlo.data.splits import SeqSpec
 @pytest.fixture
 def xd(monkeypatch):
     tiny = {"test-a": SeqSpec("test-a", "test", "rural", 4, 5, "vlp16"),
-            "other-b": SeqSpec("other-b", "other", "tunnel", 3, 6, "vlp16")}
+            "other-b": SeqSpec("other-b", "other", "tunnel", 3, 6, "vlp16"),
+            "val-c": SeqSpec("val-c", "val", "urban", 7, 7, "vlp16")}
     monkeypatch.setitem(splits.SPLITS, "cross-domain", tiny)
     monkeypatch.setattr(SeqSpec, "config", lambda s: SimConfig(
         frames=s.frames, seed=s.seed, scene=s.scene, sensor=s.sensor, azimuth_steps=200))
@@ -79,11 +80,16 @@ def test_scores_every_method_on_the_same_frames(xd, tmp_path):
 def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="unknown methods"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "lite,icp"])
-    for bad in ("po2pl@2", "lite@0", "lite@two"):
+    for bad in ("po2pl@2", "lite@0", "lite@two", "po2pl+adapt", "lite+p2pl+adapt", "lite+x",
+                "mine+adapt"):
         with pytest.raises(SystemExit, match="unknown methods"):
             xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", bad])
     with pytest.raises(SystemExit, match="unknown test sequences"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--seqs", "test-z"])
+    with pytest.raises(SystemExit, match="unknown val sequences"):   # test ones are not val
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--role", "val", "--seqs", "test-a"])
+    with pytest.raises(SystemExit, match="not a method"):
+        xd.main([str(tmp_path), str(tmp_path / "o"), "--weights", "lite=x.pt"])
     with pytest.raises(SystemExit, match="no such folder"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--real", str(tmp_path / "none")])
     find = importlib.util.find_spec
@@ -94,3 +100,20 @@ def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path, monkeypatch):
     real = _real(tmp_path / "bad", corrupt=True)
     with pytest.raises(ValueError, match="does not match its SHA256SUMS"):
         xd.real_scans(real, tmp_path / "work")
+
+
+def test_adapt_methods_fine_tune_on_the_sequence_and_role_val_scores_validation(xd, tmp_path):
+    """``lite+adapt`` adapts the network on the unlabeled sequence before running it (a
+    summary is kept, the poses change); ``--role val`` scores the validation sequences only."""
+    out = tmp_path / "out"
+    xd.main([str(tmp_path / "data"), str(out), "--role", "val", "--methods",
+             "lite,lite+adapt", "--threads", "1"])
+    res = json.loads((out / "cross_domain.json").read_text())
+    assert {k for k in res if not k.startswith("_")} == {"lite/val-c", "lite+adapt/val-c"}
+    summary = res["lite+adapt/val-c"]["adapt"]
+    assert summary["steps"] > 0 and summary["kept"] in ("last", "earlier", "initial")
+    assert summary["loss_after"] <= summary["loss_before"]   # the kept state is never worse
+    assert "adapt" not in res["lite/val-c"]
+    if summary["kept"] != "initial":
+        assert res["lite+adapt/val-c"]["t_rel"] != res["lite/val-c"]["t_rel"]
+    assert "| val-c |" in (out / "cross_domain.md").read_text()
