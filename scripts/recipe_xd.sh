@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# The cross-domain recipe: the shipped networks fine-tuned on the cross-domain split's
+# training streets (unpwc_svdlo.data.splits, "cross-domain"), chosen on its validation
+# streets, scored on its test streets. One GPU machine a stage; each stage simulates the
+# streets it needs (the simulation is seeded, so every machine makes the same streets).
+#
+#   STAGE=train scripts/recipe_xd.sh OUT   simulate train + val, fine-tune default and lite
+#                                          until DEADLINE s (default 560) after the start;
+#                                          OUT gets each epoch's weights (NAME_eNNN.pt,
+#                                          float16, the weight average) and the logs
+#   STAGE=score scripts/recipe_xd.sh OUT   simulate val + test, score the shipped networks
+#                                          and every CANDS/*.pt through Odometry on the
+#                                          validation streets (OUT/val), choose the best
+#                                          of each model there (OUT/chosen.json), and score
+#                                          the chosen ones on the test streets (OUT/test):
+#                                          alone, with two passes, and adapted on each
+#                                          street (+adapt)
+# Options (environment): INIT=DIR warm-starts a fresh train stage from DIR/NAME.pt (default
+# the shipped weights, src/unpwc_svdlo/weights); CANDS=DIR (default .carry/cands) holds the
+# candidates; TESTS=0 skips the CUDA tests beside the train stage's simulation; RUNS="default
+# lite"; DATA=/tmp/xd; WORKERS=14 simulation processes.
+set -uo pipefail
+OUT=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
+mkdir -p "$OUT" runs
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
+DATA=${DATA:-/tmp/xd}; STAGE=${STAGE:-train}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
+RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}
+t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
+source scripts/gpu_build.sh "$OUT" || exit 1
+role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
+TRAIN=$(role train); VAL=$(role val); TEST=$(role test)
+simulate() {
+  python scripts/make_sim_data.py "$DATA" --split cross-domain --workers "$WORKERS" --only "$1" \
+    >> "$OUT/sim.log" 2>&1 || { tail "$OUT/sim.log"; exit 1; }
+  stamp simulated
+}
+# The fine-tune: each shipped recipe (W/NAME_config.json) with wider motion (speeds up to
+# 1.5x through scaling, turns of +-4 deg and pitch of +-1 deg added, pairs one and two frames
+# apart), short epochs so that a chunk leaves several to choose from.
+SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_deg=1
+      --set 'frame_gaps=[1,2]' --set max_steps_per_epoch=400 --set epochs=60 --set seed=5
+      --set keep_epochs=true --set ema_decay=0.995)
+
+if [ "$STAGE" = train ]; then
+  if [ "${TESTS:-1}" = 1 ]; then
+    timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > "$OUT/tests_cuda.log" 2>&1 &
+    tests=$!
+  fi
+  simulate "$TRAIN,$VAL"
+  budget=$(( DEADLINE - ($(date +%s) - t0) )); [ "$budget" -lt 30 ] && budget=30
+  stamp "training budget $budget s"
+  pids=()
+  for n in $RUNS; do
+    if [ -f "runs/$n/last.pt" ]; then args=(--resume)
+    else args=(--config "$W/${n}_config.json" "${SETS[@]}" --init "${INIT:-$W}/$n.pt"); fi
+    python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
+      --val-seqs "$VAL" --out "runs/$n" --device cuda --time-budget "$budget" \
+      --preprocess-cache runs/.preprocessed > "$OUT/$n.log" 2>&1 &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p"; done
+  stamp trained
+  for n in $RUNS; do
+    grep -E "validation|stopped" "$OUT/$n.log" | tail -n 6
+    python - "$n" "$OUT" <<'EOF'
+import sys
+from pathlib import Path
+sys.path.insert(0, "scripts")
+from eval_sim import export
+name, out = sys.argv[1], Path(sys.argv[2])
+for e in sorted(Path("runs", name).glob("epoch_*.pt")):
+    export(e, out / f"{name}_e{e.stem[len('epoch_'):]}.pt")
+EOF
+    cp "runs/$n/config.json" "$OUT/${n}_config.json"; cp "runs/$n/log.jsonl" "$OUT/${n}_log.jsonl"
+  done
+  ls -la "$OUT"
+  if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT/tests_cuda.log"; fi
+  exit 0
+fi
+
+# STAGE=score
+simulate "$VAL,$TEST"
+python - "$DATA" "$TEST" > "$OUT/test_scan_hashes.json" <<'EOF'
+import hashlib, json, sys
+from pathlib import Path
+root = Path(sys.argv[1])
+print(json.dumps({n: hashlib.sha256((root / "sequences" / n / "velodyne" / "000000.bin")
+                                    .read_bytes()).hexdigest() for n in sys.argv[2].split(",")}))
+EOF
+CANDS=${CANDS:-.carry/cands}
+wargs=(); names=()
+for f in "$CANDS"/*.pt; do
+  [ -f "$f" ] || continue
+  n=$(basename "$f" .pt); wargs+=(--weights "$n=$f"); names+=("$n")
+done
+methods=default,lite$(printf ',%s' "${names[@]}")
+python benchmarks/cross_domain.py "$DATA" "$OUT/val" --role val --device cuda "${wargs[@]}" \
+  --methods "$methods" 2>&1 | tail -n 20
+stamp "validation scored"
+python scripts/choose_xd.py "$OUT/val/cross_domain.json" > "$OUT/chosen.json" || exit 1
+cat "$OUT/chosen.json"
+read -r d l < <(python -c "import json; c = json.load(open('$OUT/chosen.json')); print(c['default']['method'], c['lite']['method'])")
+python benchmarks/cross_domain.py "$DATA" "$OUT/test" --device cuda "${wargs[@]}" \
+  --seqs "$TEST" --methods "$d,$l,$d@2,$l@2,$d+adapt,$l+adapt" 2>&1 | tail -n 20
+stamp "test scored"
