@@ -1,7 +1,7 @@
 """Choose, for each model, the weights with the lowest mean t_rel over the validation
 streets of a ``benchmarks/cross_domain.py --role val`` run.
 
-    python scripts/choose_xd.py VAL_DIR/cross_domain.json > chosen.json
+    python scripts/choose_xd.py VAL_DIR/cross_domain.json [--models default,lite] > chosen.json
 
 A method belongs to the model ``default`` when it is ``default`` (the shipped weights) or a
 candidate named ``default_...`` (likewise ``lite``); only single-pass, unrefined, unadapted
@@ -11,14 +11,17 @@ methods that scored every validation street with a finite t_rel compete. Prints
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 
-def choose(results: dict) -> dict:
+MODELS = ("default", "lite")
+
+
+def choose(results: dict, models=MODELS) -> dict:
     rows = defaultdict(dict)
     for key, r in results.items():
         if key.startswith(("_", "real/")) or "/" not in key:
@@ -27,7 +30,10 @@ def choose(results: dict) -> dict:
         rows[method][seq] = r["t_rel"]
     streets = set().union(*rows.values()) if rows else set()
     chosen = {}
-    for model in ("default", "lite"):
+    bad = [m for m in models if m not in MODELS]
+    if bad or not models:
+        raise SystemExit(f"choose_xd: models must be some of {', '.join(MODELS)}; got {bad or 'none'}")
+    for model in models:
         means = {m: sum(v.values()) / len(v) for m, v in rows.items()
                  if (m == model or m.startswith(model + "_")) and not set("+@") & set(m)
                  and set(v) == streets and all(math.isfinite(x) for x in v.values())}
@@ -39,5 +45,13 @@ def choose(results: dict) -> dict:
     return chosen
 
 
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("results", type=Path)
+    p.add_argument("--models", default=",".join(MODELS))
+    a = p.parse_args(argv)
+    print(json.dumps(choose(json.loads(a.results.read_text()), a.models.split(",")), indent=1))
+
+
 if __name__ == "__main__":
-    print(json.dumps(choose(json.loads(Path(sys.argv[1]).read_text())), indent=1))
+    main()

@@ -18,15 +18,19 @@
 # Options (environment): INIT=DIR warm-starts a fresh train stage from DIR/NAME.pt (default
 # the shipped weights, src/unpwc_svdlo/weights); CANDS=DIR (default .carry/cands) holds the
 # candidates; TESTS=0 skips the CUDA tests beside the train stage's simulation; RUNS="default
-# lite"; DATA=/tmp/xd; WORKERS=14 simulation processes.
+# lite"; DATA=/tmp/xd; WORKERS=14 simulation processes; DEVICE=cuda (cpu runs either stage
+# on the CPU, the extension as installed); STEPS=400 steps an epoch; EPOCHS=60 at most;
+# TEST_METHODS (default: each chosen model alone, with two passes and adapted: "D,L,D@2,L@2,
+# D+adapt,L+adapt", D and L standing for the chosen default and lite).
 set -uo pipefail
 OUT=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
 mkdir -p "$OUT" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/xd}; STAGE=${STAGE:-train}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
-RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}
+RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}; DEVICE=${DEVICE:-cuda}
+STEPS=${STEPS:-400}; EPOCHS=${EPOCHS:-60}; TEST_METHODS=${TEST_METHODS:-D,L,D@2,L@2,D+adapt,L+adapt}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-source scripts/gpu_build.sh "$OUT" || exit 1
+if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
 TRAIN=$(role train); VAL=$(role val); TEST=$(role test)
 simulate() {
@@ -38,7 +42,7 @@ simulate() {
 # 1.5x through scaling, turns of +-4 deg and pitch of +-1 deg added, pairs one and two frames
 # apart), short epochs so that a chunk leaves several to choose from.
 SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_deg=1
-      --set 'frame_gaps=[1,2]' --set max_steps_per_epoch=400 --set epochs=60 --set seed=5
+      --set 'frame_gaps=[1,2]' --set max_steps_per_epoch="$STEPS" --set epochs="$EPOCHS" --set seed=5
       --set keep_epochs=true --set ema_decay=0.995)
 
 if [ "$STAGE" = train ]; then
@@ -54,7 +58,7 @@ if [ "$STAGE" = train ]; then
     if [ -f "runs/$n/last.pt" ]; then args=(--resume)
     else args=(--config "$W/${n}_config.json" "${SETS[@]}" --init "${INIT:-$W}/$n.pt"); fi
     python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
-      --val-seqs "$VAL" --out "runs/$n" --device cuda --time-budget "$budget" \
+      --val-seqs "$VAL" --out "runs/$n" --device "$DEVICE" --time-budget "$budget" \
       --preprocess-cache runs/.preprocessed > "$OUT/$n.log" 2>&1 &
     pids+=($!)
   done
@@ -93,13 +97,24 @@ for f in "$CANDS"/*.pt; do
   [ -f "$f" ] || continue
   n=$(basename "$f" .pt); wargs+=(--weights "$n=$f"); names+=("$n")
 done
-methods=default,lite$(printf ',%s' "${names[@]}")
-python benchmarks/cross_domain.py "$DATA" "$OUT/val" --role val --device cuda "${wargs[@]}" \
+runs=${RUNS// /,}
+methods=$runs$(printf ',%s' "${names[@]}")
+python benchmarks/cross_domain.py "$DATA" "$OUT/val" --role val --device "$DEVICE" "${wargs[@]}" \
   --methods "$methods" 2>&1 | tail -n 20
 stamp "validation scored"
-python scripts/choose_xd.py "$OUT/val/cross_domain.json" > "$OUT/chosen.json" || exit 1
+python scripts/choose_xd.py "$OUT/val/cross_domain.json" --models "$runs" > "$OUT/chosen.json" || exit 1
 cat "$OUT/chosen.json"
-read -r d l < <(python -c "import json; c = json.load(open('$OUT/chosen.json')); print(c['default']['method'], c['lite']['method'])")
-python benchmarks/cross_domain.py "$DATA" "$OUT/test" --device cuda "${wargs[@]}" \
-  --seqs "$TEST" --methods "$d,$l,$d@2,$l@2,$d+adapt,$l+adapt" 2>&1 | tail -n 20
+# TEST_METHODS with D and L replaced by the chosen default and lite (a term of a model not
+# in RUNS is dropped)
+methods=$(python - "$OUT/chosen.json" "$TEST_METHODS" <<'EOF'
+import json, re, sys
+chosen = json.load(open(sys.argv[1]))
+names = {"D": chosen.get("default", {}).get("method"), "L": chosen.get("lite", {}).get("method")}
+terms = [re.sub(r"^[DL]\b", lambda m: names[m.group()], t) for t in sys.argv[2].split(",")
+         if names.get(t[:1]) or t[:1] not in "DL" or t[1:2].isalnum()]
+print(",".join(terms))
+EOF
+)
+python benchmarks/cross_domain.py "$DATA" "$OUT/test" --device "$DEVICE" "${wargs[@]}" \
+  --seqs "$TEST" --methods "$methods" 2>&1 | tail -n 20
 stamp "test scored"

@@ -50,3 +50,16 @@ def test_no_candidate_is_a_clear_error(tmp_path):
     out = subprocess.run([sys.executable, str(SCRIPTS / "choose_xd.py"), str(path)],
                          capture_output=True, text=True, check=True).stdout
     assert json.loads(out)["lite"]["method"] == "lite"
+
+
+def test_models_limits_the_choice_and_a_bad_model_is_a_clear_error(tmp_path):
+    res = _results({"lite": {"a": 3.0}, "lite_e001": {"a": 1.0}})
+    assert set(choose_xd.choose(res, ["lite"])) == {"lite"}
+    with pytest.raises(SystemExit, match="models must be some of default, lite; got \\['big'\\]"):
+        choose_xd.choose(res, ["big"])
+    path = tmp_path / "cross_domain.json"
+    path.write_text(json.dumps(res))
+    out = subprocess.run([sys.executable, str(SCRIPTS / "choose_xd.py"), str(path), "--models", "lite"],
+                         capture_output=True, text=True, check=True).stdout
+    assert json.loads(out) == {"lite": {"method": "lite_e001", "mean_t_rel": 1.0,
+                                        "candidates": {"lite": 3.0, "lite_e001": 1.0}}}
