@@ -25,14 +25,15 @@ import torch
 def export(run: Path, dest: Path) -> None:
     """RUN's best.pt (else last.pt), or the checkpoint file RUN, as float16 weights: the
     weight average where a last.pt has one (``inference_state``; a run cut by its time
-    budget has no best.pt)."""
+    budget has no best.pt), with the run's whole training configuration, so that
+    ``Odometry.adapt`` on the exported file trains with the recipe that made it."""
     from unpwc_svdlo.loading import inference_state
     from unpwc_svdlo.train import load_checkpoint
     ck = load_checkpoint(run if run.is_file() else pick(run))
     state = {k: (v.half() if v.is_floating_point() else v)
              for k, v in inference_state(ck).items()}
     meta = {k: ck[k] for k in ("kind", "epoch", "step", "best_t_rel", "metrics") if k in ck}
-    torch.save({"format": 1, "config": {"model": ck["config"]["model"]}, "model": state,
+    torch.save({"format": 1, "config": ck["config"], "model": state,
                 "meta": json.loads(json.dumps(meta, default=float))}, dest)
     print(f"exported {run} -> {dest} ({dest.stat().st_size / 1e6:.1f} MB)", flush=True)
 

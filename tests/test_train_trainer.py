@@ -347,6 +347,7 @@ def test_keep_epochs_writes_each_epochs_evaluated_network(root, tmp_path):
     load_script("eval_sim").export(out / "epoch_001.pt", tmp_path / "e1.pt")
     shipped = torch.load(tmp_path / "e1.pt", weights_only=True)
     assert shipped["meta"]["epoch"] == 1
+    assert shipped["config"] == first["config"]   # the recipe, for adapt on the export
     assert same_state({k: v.float() for k, v in shipped["model"].items()},
                       {k: v.half().float() for k, v in first["model"].items()})
     plain = run(root, tmp_path / "plain", epochs=1)
