@@ -201,7 +201,8 @@ def test_adapting_shipped_weights_takes_their_recipe_and_never_writes_them(tmp_p
     recipe = TrainConfig.load(WEIGHTS_DIR / "lite_config.json")
     assert s.recipe.endswith("lite_config.json") and s.lr == recipe.lr
     assert recipe.ema_decay > 0                        # the recipe's average is not used
-    assert (s.train_pairs, s.held_pairs, s.batch_size) == (4, 1, 4)
+    train = sum(MIN_FRAMES - g for g in recipe.frame_gaps) - 1   # the recipe's gaps, one held
+    assert (s.train_pairs, s.held_pairs, s.batch_size) == (train, 1, min(recipe.batch_size, train))
     odo.save(tmp_path / "lite_adapted.pt")
     assert Odometry(weights=tmp_path / "lite_adapted.pt", device="cpu").config == odo.config
     assert [(p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())

@@ -7,6 +7,7 @@ import pytest
 
 from script_runs import BENCHMARKS, load_script
 from unpwc_svdlo.odometry import WEIGHTS_DIR
+from unpwc_svdlo.train import TrainConfig
 
 pytestmark = pytest.mark.skipif(not (WEIGHTS_DIR / "lite.pt").is_file(),
                                 reason="lite.pt not shipped")
@@ -18,7 +19,9 @@ def test_bench_adapt_measures_and_extrapolates(tmp_path, capsys):
         ["--model", "lite", "--frames", "6", "--azimuth-steps", "128", "--threads", "1",
          "--sim-dir", str(tmp_path / "sim"), "--json", str(out)])
     row = json.loads(out.read_text())
-    assert row["frames"] == 6 and row["steps"] == 5 and row["batch"] == 4   # 5 epochs of 1
+    recipe = TrainConfig.load(WEIGHTS_DIR / "lite_config.json")
+    train = sum(6 - g for g in recipe.frame_gaps) - 1      # the recipe's pairs, one held back
+    assert row["frames"] == 6 and row["steps"] == 5 and row["batch"] == min(recipe.batch_size, train)
     assert row["seconds"] >= row["preprocess_s"] > 0 and row["s_per_step"] > 0
     assert "extrapolated linearly from 6 frames" in row["target_note"]
     assert row["target_estimate_s"] == pytest.approx(row["seconds"] * 200 / 6, rel=1e-3)
