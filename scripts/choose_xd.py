@@ -22,6 +22,9 @@ MODELS = ("default", "lite")
 
 
 def choose(results: dict, models=MODELS) -> dict:
+    bad = [m for m in models if m not in MODELS]
+    if bad or not models:
+        raise SystemExit(f"choose_xd: models must be some of {', '.join(MODELS)}; got {bad or 'none'}")
     rows = defaultdict(dict)
     for key, r in results.items():
         if key.startswith(("_", "real/")) or "/" not in key:
@@ -30,9 +33,6 @@ def choose(results: dict, models=MODELS) -> dict:
         rows[method][seq] = r["t_rel"]
     streets = set().union(*rows.values()) if rows else set()
     chosen = {}
-    bad = [m for m in models if m not in MODELS]
-    if bad or not models:
-        raise SystemExit(f"choose_xd: models must be some of {', '.join(MODELS)}; got {bad or 'none'}")
     for model in models:
         means = {m: sum(v.values()) / len(v) for m, v in rows.items()
                  if (m == model or m.startswith(model + "_")) and not set("+@") & set(m)

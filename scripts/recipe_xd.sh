@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The cross-domain recipe: the shipped networks fine-tuned on the cross-domain split's
 # training streets (unpwc_svdlo.data.splits, "cross-domain"), chosen on its validation
-# streets, scored on its test streets. One GPU machine a stage; each stage simulates the
-# streets it needs (the simulation is seeded, so every machine makes the same streets).
+# streets, scored on its test streets. One machine a stage (a GPU, or DEVICE=cpu); each
+# stage simulates the streets it needs (the simulation is seeded, so every machine makes
+# the same streets).
 #
 #   STAGE=train scripts/recipe_xd.sh OUT   simulate train + val, fine-tune default and lite
 #                                          until DEADLINE s (default 560) after the start;
@@ -23,19 +24,19 @@
 # TEST_METHODS (default: each chosen model alone, with two passes and adapted: "D,L,D@2,L@2,
 # D+adapt,L+adapt", D and L standing for the chosen default and lite).
 set -uo pipefail
-OUT=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
-mkdir -p "$OUT" runs
+OUT_DIR=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
+mkdir -p "$OUT_DIR" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/xd}; STAGE=${STAGE:-train}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
 RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}; DEVICE=${DEVICE:-cuda}
 STEPS=${STEPS:-400}; EPOCHS=${EPOCHS:-60}; TEST_METHODS=${TEST_METHODS:-D,L,D@2,L@2,D+adapt,L+adapt}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT" || exit 1; fi
+if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT_DIR" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
 TRAIN=$(role train); VAL=$(role val); TEST=$(role test)
 simulate() {
   python scripts/make_sim_data.py "$DATA" --split cross-domain --workers "$WORKERS" --only "$1" \
-    >> "$OUT/sim.log" 2>&1 || { tail "$OUT/sim.log"; exit 1; }
+    >> "$OUT_DIR/sim.log" 2>&1 || { tail "$OUT_DIR/sim.log"; exit 1; }
   stamp simulated
 }
 # The fine-tune: each shipped recipe (W/NAME_config.json) with wider motion (speeds up to
@@ -47,7 +48,7 @@ SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_d
 
 if [ "$STAGE" = train ]; then
   if [ "${TESTS:-1}" = 1 ]; then
-    timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > "$OUT/tests_cuda.log" 2>&1 &
+    timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > "$OUT_DIR/tests_cuda.log" 2>&1 &
     tests=$!
   fi
   simulate "$TRAIN,$VAL"
@@ -59,14 +60,14 @@ if [ "$STAGE" = train ]; then
     else args=(--config "$W/${n}_config.json" "${SETS[@]}" --init "${INIT:-$W}/$n.pt"); fi
     python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
       --val-seqs "$VAL" --out "runs/$n" --device "$DEVICE" --time-budget "$budget" \
-      --preprocess-cache runs/.preprocessed > "$OUT/$n.log" 2>&1 &
+      --preprocess-cache runs/.preprocessed > "$OUT_DIR/$n.log" 2>&1 &
     pids+=($!)
   done
   for p in "${pids[@]}"; do wait "$p"; done
   stamp trained
   for n in $RUNS; do
-    grep -E "validation|stopped" "$OUT/$n.log" | tail -n 6
-    python - "$n" "$OUT" <<'EOF'
+    grep -E "validation|stopped" "$OUT_DIR/$n.log" | tail -n 6
+    python - "$n" "$OUT_DIR" <<'EOF'
 import sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
@@ -75,16 +76,16 @@ name, out = sys.argv[1], Path(sys.argv[2])
 for e in sorted(Path("runs", name).glob("epoch_*.pt")):
     export(e, out / f"{name}_e{e.stem[len('epoch_'):]}.pt")
 EOF
-    cp "runs/$n/config.json" "$OUT/${n}_config.json"; cp "runs/$n/log.jsonl" "$OUT/${n}_log.jsonl"
+    cp "runs/$n/config.json" "$OUT_DIR/${n}_config.json"; cp "runs/$n/log.jsonl" "$OUT_DIR/${n}_log.jsonl"
   done
-  ls -la "$OUT"
-  if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT/tests_cuda.log"; fi
+  ls -la "$OUT_DIR"
+  if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi
   exit 0
 fi
 
 # STAGE=score
 simulate "$VAL,$TEST"
-python - "$DATA" "$TEST" > "$OUT/test_scan_hashes.json" <<'EOF'
+python - "$DATA" "$TEST" > "$OUT_DIR/test_scan_hashes.json" <<'EOF'
 import hashlib, json, sys
 from pathlib import Path
 root = Path(sys.argv[1])
@@ -99,22 +100,27 @@ for f in "$CANDS"/*.pt; do
 done
 runs=${RUNS// /,}
 methods=$runs$(printf ',%s' "${names[@]}")
-python benchmarks/cross_domain.py "$DATA" "$OUT/val" --role val --device "$DEVICE" "${wargs[@]}" \
+python benchmarks/cross_domain.py "$DATA" "$OUT_DIR/val" --role val --device "$DEVICE" "${wargs[@]}" \
   --methods "$methods" 2>&1 | tail -n 20
 stamp "validation scored"
-python scripts/choose_xd.py "$OUT/val/cross_domain.json" --models "$runs" > "$OUT/chosen.json" || exit 1
-cat "$OUT/chosen.json"
+python scripts/choose_xd.py "$OUT_DIR/val/cross_domain.json" --models "$runs" > "$OUT_DIR/chosen.json" || exit 1
+cat "$OUT_DIR/chosen.json"
 # TEST_METHODS with D and L replaced by the chosen default and lite (a term of a model not
 # in RUNS is dropped)
-methods=$(python - "$OUT/chosen.json" "$TEST_METHODS" <<'EOF'
+methods=$(python - "$OUT_DIR/chosen.json" "$TEST_METHODS" <<'EOF'
 import json, re, sys
 chosen = json.load(open(sys.argv[1]))
 names = {"D": chosen.get("default", {}).get("method"), "L": chosen.get("lite", {}).get("method")}
-terms = [re.sub(r"^[DL]\b", lambda m: names[m.group()], t) for t in sys.argv[2].split(",")
-         if names.get(t[:1]) or t[:1] not in "DL" or t[1:2].isalnum()]
+terms = []
+for t in sys.argv[2].split(","):
+    m = re.match(r"[DL](?!\w)", t)
+    if m is None:
+        terms.append(t)
+    elif names[m.group()]:
+        terms.append(names[m.group()] + t[1:])
 print(",".join(terms))
 EOF
 )
-python benchmarks/cross_domain.py "$DATA" "$OUT/test" --device "$DEVICE" "${wargs[@]}" \
+python benchmarks/cross_domain.py "$DATA" "$OUT_DIR/test" --device "$DEVICE" "${wargs[@]}" \
   --seqs "$TEST" --methods "$methods" 2>&1 | tail -n 20
 stamp "test scored"
