@@ -24,7 +24,7 @@ for bit. ``--repeat R`` alternates the two R times and keeps the faster of each.
 OpenMP's spinning barriers can make a 2-thread run 20x slower (measured on the 2-core VM);
 ``OMP_WAIT_POLICY=PASSIVE`` in the environment or ``--threads 1`` avoids it.
 
-``--breakdown``: one more pipelined run per model with timers on its parts, printed as
+``--breakdown``: one more pipelined run per model, its runner's timeline printed as
 seconds and shares of the wall time: on the calling thread the batched network call (its
 host syncs included), the per-frame steps, the waits for the stage's CUDA events and for
 frames from the pipeline; in the background the reading (the reader thread) and the
@@ -48,12 +48,10 @@ initialised: the speed does not depend on the values, the accuracy does (none is
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import resource
 import sys
 import tempfile
-import threading
 import time
 import warnings
 from collections import defaultdict
@@ -67,6 +65,7 @@ from bench_kernels import cpu_model  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
 from unpwc_svdlo import odometry as odo_mod  # noqa: E402
+from unpwc_svdlo.runners import StagedRunner  # noqa: E402
 from unpwc_svdlo.data import SimConfig, open_sequence, simulate, simulate_sequence  # noqa
 from unpwc_svdlo.model import ModelConfig  # noqa: E402
 
@@ -102,41 +101,6 @@ def make_odometry(name: str, device: str, refine: str | None, batch_size: int | 
         return odo_mod.Odometry(cfg, **kw), "random (not shipped yet)"
 
 
-@contextlib.contextmanager
-def part_timers(odo):
-    """Seconds spent in each part of ``odo.run`` (see ``--breakdown``), summed over threads:
-    the dict it yields fills while the run inside the ``with`` goes."""
-    spent: dict = defaultdict(float)
-    lock = threading.Lock()
-
-    def timed(name, fn):
-        def inner(*a, **kw):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **kw)
-            finally:
-                with lock:
-                    spent[name] += time.perf_counter() - t0
-        return inner
-
-    parts = {"_lookahead": "network batch (main)", "_step_timed": "per-frame steps (main)",
-             "_adopt": "stage events (main)", "_try_prepare": "preprocessing (stage, else main)"}
-    for attr, name in parts.items():
-        setattr(odo, attr, timed(name, getattr(odo, attr)))
-    base = odo_mod.Prefetcher
-
-    class TimedPrefetcher(base):
-        def __next__(self):
-            return timed("waiting for frames (main)", super().__next__)()
-    odo_mod.Prefetcher = TimedPrefetcher
-    try:
-        yield spent
-    finally:
-        odo_mod.Prefetcher = base
-        for attr in parts:
-            delattr(odo, attr)
-
-
 def timed_reads(seq, spent: dict):
     """``seq``'s scans, the seconds taken to read each added to ``spent`` (reader thread)."""
     it = iter(seq)
@@ -150,15 +114,20 @@ def timed_reads(seq, spent: dict):
         yield scan
 
 
-def breakdown(odo, seq) -> dict:
-    """One pipelined run of ``odo`` over ``seq`` with :func:`part_timers`: the seconds per
-    part and the wall time."""
-    with warnings.catch_warnings(), part_timers(odo) as spent:
+def breakdown(odo, seq, runner) -> dict:
+    """One pipelined run of ``odo`` over ``seq``: the seconds of each stage of its runner's
+    timeline (calling thread; the preparation as the stage thread reports it), the reader
+    thread's reading, and the wall time."""
+    spent: dict = defaultdict(float)
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t0 = time.perf_counter()
-        odo.run(timed_reads(seq, spent), progress=False)
+        odo.run(timed_reads(seq, spent), progress=False, runner=runner)
         wall = time.perf_counter() - t0
-    out = {"wall_s": round(wall, 3), "frames": len(seq)}
+    out = {"wall_s": round(wall, 3), "frames": len(seq), "runner": type(odo.runner).__name__}
+    where = "stage" if isinstance(odo.runner, StagedRunner) else "main"
+    for k, v in odo.runner.timeline.items():
+        spent[f"{k} ({where if k == 'preparation' else 'main'})"] += v
     out.update({k: round(v, 3) for k, v in sorted(spent.items())})
     return out
 
@@ -187,7 +156,8 @@ def throughput(args, device: str) -> list[dict]:
                                       args.cuda_graphs, passes, args.deskew)
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
                 (f", {passes} passes" if passes != 1 else "") + (", deskew" if args.deskew else "")
-            depth = odo._prefetch_depth(args.prefetch)
+            depth = args.prefetch or max(2, 2 * (1 if odo.estimator.sequential
+                                                 else odo.batch_size))
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
             # the side stream, the allocator's blocks) on CUDA; three frames on the CPU.
             warm = [seq[i] for i in range(min(len(seq), 3 if device == "cpu"
@@ -195,12 +165,14 @@ def throughput(args, device: str) -> list[dict]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 for pf in (args.prefetch, 0):
-                    odo.run(warm, progress=False, prefetch=pf)
+                    odo.run(warm, progress=False, prefetch=pf,
+                            runner=args.runner if pf != 0 else None)
                 best = {}
                 for _ in range(args.repeat):       # alternating, the faster of each kept
                     for pf in (args.prefetch, 0):
                         t0 = time.perf_counter()
-                        traj = odo.run(seq, progress=False, prefetch=pf)
+                        traj = odo.run(seq, progress=False, prefetch=pf,
+                                       runner=args.runner if pf != 0 else None)
                         wall = time.perf_counter() - t0
                         if pf not in best or wall < best[pf][0]:
                             best[pf] = (wall, traj)
@@ -213,19 +185,20 @@ def throughput(args, device: str) -> list[dict]:
                 rows.append(dict(method=label, model=name, device=device, weights=note,
                                  passes=passes, deskew=args.deskew,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
-                                 cuda_graphs=bool(getattr(odo._forward, "replays", 0)),
+                                 cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
                                  step_ms=round(float(np.median(t.runtime[1:])) * 1e3, 1)))
                 if pf:
                     rows[-1].update(vs_prefetch_0=round(wall0 / wall, 3), same_as_prefetch_0=same,
                                     max_pose_diff=diff)
                     if args.breakdown:
-                        parts = breakdown(odo, seq)
+                        parts = breakdown(odo, seq, args.runner)
                         rows[-1]["breakdown"] = parts
                         print(f"  {label}, where a pipelined run's time goes ("
-                              f"{parts['wall_s']:.2f} s wall, {len(seq)} frames):", flush=True)
+                              f"{parts['wall_s']:.2f} s wall, {len(seq)} frames, "
+                              f"{parts['runner']}):", flush=True)
                         for k, v in parts.items():
-                            if k not in ("wall_s", "frames"):
+                            if k not in ("wall_s", "frames", "runner"):
                                 print(f"    {k:34s} {v:7.3f} s  {v / parts['wall_s']:6.1%}")
                 print(json.dumps(rows[-1]), flush=True)
         if args.kiss:
@@ -322,10 +295,10 @@ def main(argv=None):
                    help="frame pairs per network call in Odometry.run (default: 16 on CUDA)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--prepare-ahead", action=argparse.BooleanOptionalAction, default=None,
-                   help="whether pipelined rows also prepare scans in the pipeline's stage "
-                        "thread (on CUDA: pinned copy and preprocessing on a second stream); "
-                        "default: Odometry.run's own choice, on CUDA only")
+    p.add_argument("--runner", choices=["prefetch", "staged"], default=None,
+                   help="the pipelined rows' runner (staged: the scans also prepared in the "
+                        "stage thread, on CUDA on a second stream); default: Odometry.run's "
+                        "own choice, staged on CUDA")
     p.add_argument("--prefetch", type=int, default=None,
                    help="Odometry.run's prefetch for the pipelined rows (default: its own, "
                         "twice the batch); every model also gets a prefetch-0 row")
@@ -370,8 +343,6 @@ def main(argv=None):
         sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
     if args.frames < 4:
         sys.exit("bench_odometry: --frames must be at least 4")
-    if args.prepare_ahead is not None:
-        odo_mod.Odometry._prepare_ahead = args.prepare_ahead
     if args.prefetch is not None and args.prefetch < 1:
         sys.exit("bench_odometry: --prefetch must be at least 1 (prefetch 0 is the peer row)")
     if args.repeat < 1:

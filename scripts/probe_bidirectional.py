@@ -39,21 +39,22 @@ def midpoint(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def bidirectional(odo):
-    """Replace ``odo``'s network call by the two-way one (research only: a private hook)."""
+    """Replace ``odo``'s network call by the two-way one (research only: the estimator's
+    ``estimate`` replaced on this instance)."""
+    from unpwc_svdlo.estimator import Estimate, degeneracy_score
     from unpwc_svdlo.geometry import to_matrix
-    from unpwc_svdlo.odometry import degeneracy_score
 
-    def motions(prevs, curs):
+    def estimate(prevs, curs):
         n, src, tgt = len(prevs), list(prevs) + list(curs), list(curs) + list(prevs)
-        out = odo.model(torch.stack([p[0] for p in src]), torch.stack([p[1] for p in src]),
-                        torch.stack([c[0] for c in tgt]), torch.stack([c[1] for c in tgt]))
+        out = odo.model(torch.stack([p.points for p in src]), torch.stack([p.normals for p in src]),
+                        torch.stack([c.points for c in tgt]), torch.stack([c.normals for c in tgt]))
         mats = to_matrix(out.R.double(), out.T.double()).cpu().numpy()
         eig = out.eigvals.cpu()
-        rows = src[0][0].shape[0]
-        return [(midpoint(np.linalg.inv(mats[j]), mats[n + j]),
-                 degeneracy_score(eig[j], rows), None) for j in range(n)]
+        rows = src[0].points.shape[0]
+        return [Estimate(midpoint(np.linalg.inv(mats[j]), mats[n + j]),
+                         degeneracy_score(eig[j], rows)) for j in range(n)]
 
-    odo._motions = motions
+    odo.estimator.estimate = estimate
     return odo
 
 

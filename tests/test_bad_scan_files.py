@@ -93,9 +93,9 @@ def test_iterating_a_sequence_still_raises_the_readers_error(root):
 def test_an_unreadable_scan_is_a_skipped_frame(root, prefetch, ahead, batch):
     seq = KittiSequence(root, "00")
     odo = make_odo(batch_size=batch)
-    odo._prepare_ahead = ahead
+    runner = "staged" if ahead and prefetch != 0 else None
     with pytest.warns(UserWarning, match=r"frame 3 skipped \(could not read 000003\.bin"):
-        traj = odo.run(seq, progress=False, prefetch=prefetch)
+        traj = odo.run(seq, progress=False, prefetch=prefetch, runner=runner)
     assert len(traj) == 6 and traj.skipped_frames == [3] and not traj.partial
     assert traj.reasons[3].startswith(TRUNCATED)
     np.testing.assert_array_equal(traj.timestamps, seq.timestamps)
@@ -155,9 +155,9 @@ def test_an_interrupted_run_keeps_the_frames_done(root, monkeypatch, prefetch, a
     full = make_odo().run(good_scans(root)[:3], progress=False)
     fail_at(monkeypatch, "000003.bin", KeyboardInterrupt())
     odo = make_odo(batch_size=batch)
-    odo._prepare_ahead = ahead
+    runner = "staged" if ahead and prefetch != 0 else None
     with pytest.raises(KeyboardInterrupt):
-        odo.run(KittiSequence(root, "00"), progress=False, prefetch=prefetch)
+        odo.run(KittiSequence(root, "00"), progress=False, prefetch=prefetch, runner=runner)
     part = odo.partial_trajectory
     assert part.partial and len(part) == done and part.poses.shape == (done, 4, 4)
     np.testing.assert_array_equal(part.poses, full.poses[:done])

@@ -1,5 +1,5 @@
 """benchmarks/bench_odometry.py --breakdown runs end to end on the CPU: the timed parts of a
-pipelined run are written beside its row, the timers leave nothing patched behind, and a
+pipelined run (its runner's timeline) are written beside its row, and a
 bad --switch-interval is refused, --sim-dir simulates once and reuses (a diagnosis tool:
 its figures are not checked)."""
 
@@ -15,9 +15,8 @@ def load():
     return load_script("bench_odometry", BENCHMARKS)
 
 
-def test_breakdown_writes_the_parts_and_restores_the_pipeline(tmp_path, capsys):
+def test_breakdown_writes_the_runner_timeline_beside_the_row(tmp_path, capsys):
     mod = load()
-    prefetcher = mod.odo_mod.Prefetcher
     out = tmp_path / "o.json"
     mod.main(["--quick", "--no-kiss", "--breakdown", "--threads", "1", "--frames", "4",
               "--json", str(out)])
@@ -27,21 +26,10 @@ def test_breakdown_writes_the_parts_and_restores_the_pipeline(tmp_path, capsys):
     parts = piped[0]["breakdown"]
     assert parts["frames"] == 4 and parts["wall_s"] > 0
     assert parts["per-frame steps (main)"] > 0 and parts["reading (reader)"] > 0
-    assert all(v <= parts["wall_s"] * 1.5 for k, v in parts.items() if k != "frames")
-    assert mod.odo_mod.Prefetcher is prefetcher
+    assert parts["runner"] == "PrefetchRunner" and parts["network batch (main)"] == 0
+    assert all(v <= parts["wall_s"] * 1.5 for k, v in parts.items()
+               if k not in ("frames", "runner"))
     assert "where a pipelined run's time goes" in capsys.readouterr().out
-
-
-def test_part_timers_undo_their_patches():
-    mod = load()
-    odo, _ = mod.make_odometry("lite", "cpu", None)
-    before = {a: getattr(type(odo), a) for a in ("_lookahead", "_step_timed", "_adopt",
-                                                  "_try_prepare")}
-    with mod.part_timers(odo) as spent:
-        assert "_lookahead" in vars(odo)
-        assert isinstance(spent, dict)
-    assert not any(a in vars(odo) for a in before)
-    assert all(getattr(type(odo), a) is f for a, f in before.items())
 
 
 def test_switch_interval_must_be_positive():

@@ -59,13 +59,15 @@ def test_two_way_motion_and_report_on_a_tiny_run(probe, tmp_path):
     weights = run / "last.pt"
     odo = Odometry(weights=weights, device="cpu")
     seq = open_sequence(tmp_path / "sim", "00")
-    p, c = odo._prepare(torch.as_tensor(seq[0]))[1], odo._prepare(torch.as_tensor(seq[1]))[1]
+    est = odo.estimator
+    p, c = est.prepare(torch.as_tensor(seq[0])), est.prepare(torch.as_tensor(seq[1]))
     with torch.no_grad():                       # as Odometry.run calls the network
-        fwd = odo._motions([p], [c])[0][0]      # prev -> cur, as Odometry ships
-        back = odo._motions([c], [p])[0][0]     # the reversed pair's motion, cur -> prev
-        two = probe.bidirectional(Odometry(weights=weights, device="cpu"))._motions([p], [c])[0]
-    np.testing.assert_allclose(two[0], probe.midpoint(fwd, np.linalg.inv(back)), atol=1e-5)
-    assert np.isfinite(two[1]) and two[2] is None
+        fwd = est.estimate([p], [c])[0].motion  # prev -> cur, as Odometry ships
+        back = est.estimate([c], [p])[0].motion  # the reversed pair's motion, cur -> prev
+        two = probe.bidirectional(Odometry(weights=weights, device="cpu")).estimator.estimate(
+            [p], [c])[0]
+    np.testing.assert_allclose(two.motion, probe.midpoint(fwd, np.linalg.inv(back)), atol=1e-5)
+    assert np.isfinite(two.score) and two.reason is None
 
     out = tmp_path / "probe.json"
     probe.main([str(tmp_path / "sim"), "--weights", str(weights), "--out", str(out),

@@ -12,6 +12,7 @@ from unpwc_svdlo.data import PreprocessConfig
 from unpwc_svdlo.data.simulate import SimConfig, simulate, simulate_sequence
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
 from unpwc_svdlo.train import load_checkpoint_weights, train_main
+from unpwc_svdlo.runners import PrefetchRunner, SerialRunner, StagedRunner
 
 pytestmark = pytest.mark.cuda
 
@@ -59,19 +60,19 @@ def test_cuda_batched_run_equals_stepping_and_torch_stays_on_device(street):
 
 
 def test_cuda_run_prepares_ahead_by_default_and_equals_serial_bit_for_bit(street):
-    """On CUDA, run's stage thread (pinned copy, preprocessing on a side stream) is on by
-    default; its trajectory is that of prefetch 0 (everything on the calling thread) bit for
-    bit, a bad frame included, and that of the stage thread switched off."""
+    """On CUDA, run's default runner is the staged one (pinned copy, preprocessing on a side
+    stream); its trajectory is the serial runner's (everything on the calling thread) bit
+    for bit, a bad frame included, and the prefetching runner's."""
     scans, _ = street
     frames = list(scans[:3]) + [np.full((50, 4), np.nan, np.float32)] + list(scans[3:])
     odo = odometry("cuda", batch_size=3)
-    assert odo._prepare_ahead is None
     with pytest.warns(UserWarning):
         serial = odo.run(frames, progress=False, prefetch=0)
-    for ahead in (None, False):
-        odo._prepare_ahead = ahead
+    assert isinstance(odo.runner, SerialRunner)
+    for runner, kind in ((None, StagedRunner), ("prefetch", PrefetchRunner)):
         with pytest.warns(UserWarning):
-            piped = odo.run(frames, progress=False)
+            piped = odo.run(frames, progress=False, runner=runner)
+        assert type(odo.runner) is kind
         np.testing.assert_array_equal(piped.poses, serial.poses)
         np.testing.assert_array_equal(piped.score, serial.score)
         np.testing.assert_array_equal(piped.skipped, serial.skipped)
@@ -121,19 +122,19 @@ def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
     (step) replay, run's batches do not; and cuda_graphs is validated."""
     scans, _ = street
     plain = odometry("cuda", batch_size=2, cuda_graphs=False)
-    assert not hasattr(plain._forward, "replays")
+    assert not hasattr(plain.forward, "replays")
     eager = plain.run(scans, progress=False)
     odo = odometry("cuda", batch_size=2, cuda_graphs=True)
     graphed = odo.run(scans, progress=False)
-    assert odo._forward.replays >= 1
+    assert odo.forward.replays >= 1
     np.testing.assert_allclose(graphed.poses, eager.poses, atol=1e-6)
     np.testing.assert_allclose(graphed.score, eager.score, rtol=1e-6)
     default = odometry("cuda", batch_size=2)
     np.testing.assert_allclose(default.run(scans, progress=False).poses, eager.poses, atol=1e-6)
-    assert default._forward.replays == 0 and default._forward.max_batch == 1
+    assert default.forward.replays == 0 and default.forward.max_batch == 1
     stepper = odometry("cuda")
     stepped = np.stack([stepper.step(s) for s in scans])   # batch 1 from the third pair on
-    assert stepper._forward.replays >= 1
+    assert stepper.forward.replays >= 1
     np.testing.assert_allclose(stepped, eager.poses, atol=1e-4)
     with pytest.raises(ValueError, match="cuda_graphs"):
         odometry("cuda", cuda_graphs="yes")

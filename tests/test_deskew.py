@@ -11,7 +11,7 @@ import torch
 from scipy.linalg import logm
 
 from unpwc_svdlo import Odometry
-from unpwc_svdlo import odometry as odometry_module
+from unpwc_svdlo import estimator as estimator_module
 from unpwc_svdlo.data.deskew import deskew, sweep_times
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
@@ -137,12 +137,12 @@ class MotionStandIn(torch.nn.Module):
 
 def recording(monkeypatch):
     seen = []
-    real = odometry_module.preprocess
+    real = estimator_module.preprocess
 
     def record(pts, cfg):
         seen.append(pts.clone())
         return real(pts, cfg)
-    monkeypatch.setattr(odometry_module, "preprocess", record)
+    monkeypatch.setattr(estimator_module, "preprocess", record)
     return seen
 
 
@@ -174,18 +174,17 @@ def test_deskew_off_is_the_scans_as_they_came(sweeps, monkeypatch):
         np.testing.assert_array_equal(seen[k].numpy(), raw[k][:, :3])
 
 
-@pytest.mark.parametrize("ahead", [False, True])
-def test_run_with_deskew_equals_stepping(sweeps, ahead, monkeypatch):
+@pytest.mark.parametrize("runner", ["serial", "prefetch", "staged"])
+def test_run_with_deskew_equals_stepping(sweeps, runner):
     """run() forms the pairs one at a time when deskewing (each scan waits for the motion
     before it), whatever the batch size and the pipeline: the same poses as step()."""
     raw, _, poses = sweeps
     odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True,
                    refine=None)
     want = [odo.step(s) for s in raw]
-    monkeypatch.setattr(Odometry, "_prepare_ahead", ahead)
     odo = Odometry(TINY, model=MotionStandIn(poses), preprocess=PRE, device="cpu", deskew=True,
                    batch_size=4, refine=None)
-    traj = odo.run(raw, progress=False)
+    traj = odo.run(raw, progress=False, runner=runner)
     np.testing.assert_array_equal(traj.poses, np.stack(want))
 
 

@@ -321,12 +321,20 @@ def same_trajectory(a, b):
     assert a.reasons == b.reasons
 
 
-def pipelined(ahead, **kw):
-    """An Odometry whose run prepares scans in the stage thread (the CUDA pipeline's
-    layout, driven on the CPU) when ``ahead``; else the CPU default (a reading thread)."""
-    odo = make_odo(**kw)
-    odo._prepare_ahead = ahead
-    return odo
+class pipelined:
+    """An Odometry whose run takes the staged runner (reading and preparing ahead: the CUDA
+    pipeline's layout, driven on the CPU) when ``ahead``, else the CPU default (reading
+    ahead); ``prefetch=0`` is the serial runner either way."""
+
+    def __init__(self, ahead, **kw):
+        self.odo, self.ahead = make_odo(**kw), ahead
+
+    def run(self, frames, prefetch=None, **kw):
+        runner = "staged" if self.ahead and prefetch != 0 else None
+        return self.odo.run(frames, prefetch=prefetch, runner=runner, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self.odo, name)
 
 
 @pytest.mark.parametrize("ahead", [None, True])
@@ -480,7 +488,7 @@ def test_run_reads_ahead_boundedly(street):
 
         def forward(self, *args):
             time.sleep(0.02)
-            ahead_seen.append(pulled[0] - (odo._index + 1))
+            ahead_seen.append(pulled[0] - (odo.estimator.index + 1))
             return self.inner(*args)
 
     def frames(n):

@@ -144,3 +144,45 @@ def test_odometry_passes_compose_the_network_again(drive, passes):
 def test_odometry_passes_checked(bad):
     with pytest.raises(ValueError, match="Odometry: passes must be a positive int"):
         _odometry(passes=bad)
+
+
+# -- validation runs the code Odometry runs -------------------------------------------------
+
+@pytest.mark.parametrize("batch, passes", [(1, 1), (3, 1), (2, 2)])
+def test_validation_trajectory_is_odometrys_bit_for_bit(setup, batch, passes):
+    """estimate_trajectory (the training loop's validation, scripts/eval_sim.py) gives the
+    poses Odometry(refine=None) gives on the same scans with the same batch size."""
+    model, seq = setup
+    scans, _, _ = simulate_sequence(SimConfig(frames=4, seed=2, scene="legacy-street"))
+    odo = _odometry(passes, batch_size=batch)
+    odo.model.load_state_dict(model.state_dict())
+    want = odo.run(scans, progress=False, prefetch=0).poses
+    got = estimate_trajectory(model, seq, batch, torch.device("cpu"), passes=passes)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_validation_guesses_through_a_pair_the_network_cannot_estimate(setup):
+    """A non-finite network output is a skipped frame with the constant-velocity guess, as
+    in Odometry, counted in the validation figures instead of making them NaN."""
+    _, seq = setup
+
+    def frame(cloud):
+        return next(i for i in range(len(seq)) if torch.equal(cloud, seq.points[i]))
+
+    class NaNInto2(torch.nn.Module):
+        """Points move +1 m in x a frame (the sensor -1 m); no answer for the pair into 2."""
+
+        def forward(self, sp, sn, tp, tn):
+            b = sp.shape[0]
+            gap = [frame(tp[j]) - frame(sp[j]) for j in range(b)]
+            T = torch.tensor([[float(g), 0.0, 0.0] for g in gap])
+            T[[frame(tp[j]) == 2 for j in range(b)], 0] = float("nan")
+            return type("Out", (), {"R": torch.eye(3).repeat(b, 1, 1), "T": T,
+                                    "eigvals": torch.ones(b, 6)})()
+
+    for batch in (1, 3):
+        poses, skipped = estimate_trajectory(NaNInto2(), seq, batch, torch.device("cpu"),
+                                             with_skipped=True)
+        assert skipped == [2]
+        # frame 2 is the constant-velocity guess; frame 3 is measured against frame 1
+        np.testing.assert_allclose(poses[:, 0, 3], [0, -1, -2, -3], atol=1e-12)

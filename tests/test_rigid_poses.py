@@ -122,7 +122,7 @@ def test_odometry_poses_are_rigid_in_both_modes(street, refine):
     with pytest.warns(UserWarning, match="frame 3 skipped"):
         stepped.append(odo.step(np.zeros((0, 4), np.float32)))
     assert max(rigidity(np.stack(stepped))) < 1e-12
-    assert max(rigidity(odo._velocity)) < 1e-12
+    assert max(rigidity(odo.estimator.velocity)) < 1e-12
 
 
 def test_run_writes_rigid_cam0_poses_whatever_the_calibration(tmp_path):

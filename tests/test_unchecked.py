@@ -74,4 +74,4 @@ def test_odometry_validates_cuda_graphs():
     with pytest.raises(ValueError, match="cuda_graphs"):
         Odometry(TINY, model=UnPWCSVDLO(TINY), device="cpu", cuda_graphs="yes")
     odo = Odometry(TINY, model=UnPWCSVDLO(TINY), device="cpu", cuda_graphs=True)
-    assert not isinstance(odo._forward, GraphedForward)   # CPU: no graphs to capture
+    assert not isinstance(odo.forward, GraphedForward)   # CPU: no graphs to capture

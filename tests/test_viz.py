@@ -73,7 +73,7 @@ def test_colours_follow_intensity_or_else_height():
     np.testing.assert_array_equal(by_height, by_intensity[::-1])
 
 
-def test_watching_gets_every_pose_of_a_run_as_it_is_done(tmp_path):
+def test_the_viewer_gets_every_pose_of_a_run_as_it_is_done(tmp_path):
     scans, _, stamps = simulate_sequence(SimConfig(frames=4, seed=1, scene="legacy-street"))
     scans = [s[::16] for s in scans]
     with warnings.catch_warnings():
@@ -83,12 +83,12 @@ def test_watching_gets_every_pose_of_a_run_as_it_is_done(tmp_path):
     seen = []
     done = view.frame_done
     view.frame_done = lambda k, pose: (seen.append((k, np.array(pose))), done(k, pose))
-    with viz.watching(odo, view):
-        traj = odo.run(view.frames(scans), progress=False)
+    traj = odo.run(view.frames(scans), progress=False,
+                   on_frame=lambda k, pose, info: view.frame_done(k, pose))
     view.close()
     assert [k for k, _ in seen] == [0, 1, 2, 3]
     np.testing.assert_array_equal(np.stack([p for _, p in seen]), traj.poses)
-    assert "_step_timed" not in vars(odo) and view.logged == 4 and not view._pending
+    assert view.logged == 4 and not view._pending
     assert rows(tmp_path / "v.rrd")["/world/scan"] == 4
 
 

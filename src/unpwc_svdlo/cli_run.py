@@ -306,15 +306,14 @@ def run_odometry(odo, frames, timestamps, progress: bool, viewer=None):
 
     total = len(frames) if hasattr(frames, "__len__") else None
     scans = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
-    watch = contextlib.nullcontext()
+    on_frame = None
     if viewer is not None:
-        from unpwc_svdlo.viz import watching
-
-        scans, watch = viewer.frames(scans), watching(odo, viewer)
+        scans = viewer.frames(scans)
+        on_frame = lambda index, pose, info: viewer.frame_done(index, pose)  # noqa: E731
     t0 = time.perf_counter()
-    with echoed_warnings(), watch:
+    with echoed_warnings():
         traj = odo.run(tracked(scans, total, "odometry", progress), progress=False,
-                       timestamps=timestamps)
+                       timestamps=timestamps, on_frame=on_frame)
     return traj, time.perf_counter() - t0
 
 

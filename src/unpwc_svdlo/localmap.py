@@ -8,7 +8,7 @@ precise however far the drive goes), averaged again on the voxel grid, capped to
 ``max_points`` cells nearest the sensor, and given normals by plane fitting. Memory is
 bounded by ``max_frames`` clouds of at most ``max_points`` points each.
 
-The ICP loop is the ICP-po2pl baseline's (:func:`unpwc_svdlo.eval.baselines.icp`, our
+The ICP loop is :func:`unpwc_svdlo.registration.icp` (the ICP-po2pl baseline's, on our
 kernels ``knn`` and ``p2pl_solve``) and runs on the CPU: the clouds are small. Unlike the
 network's input, the scan keeps its ground points, which pin down height, roll and pitch.
 """
@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 from unpwc_svdlo import ops
-from unpwc_svdlo.eval.baselines import IcpConfig, icp
+from unpwc_svdlo.registration import IcpConfig, icp
 
-__all__ = ["LocalMap", "RefineConfig"]
+__all__ = ["LocalMap", "MapRefinement", "RefineConfig"]
 
 
 @dataclass
@@ -129,3 +129,27 @@ class LocalMap:
         if not np.all(np.isfinite(rel)):
             return guess
         return ref @ rel
+
+
+class MapRefinement:
+    """The hybrid mode as a post-step of :class:`~unpwc_svdlo.estimator.Estimator`: each
+    frame's scan downsampled (:meth:`LocalMap.downsample`), its learned pose refined against
+    the map (:meth:`LocalMap.register`), and the frame added to the map once its pose is
+    final."""
+
+    needs_raw = True
+
+    def __init__(self, cfg: RefineConfig | None = None):
+        self.map = LocalMap(cfg)
+
+    def begin(self, raw: torch.Tensor) -> torch.Tensor:
+        return self.map.downsample(raw)
+
+    def refine(self, state: torch.Tensor, pose: np.ndarray) -> np.ndarray:
+        return self.map.register(state, pose)
+
+    def commit(self, state: torch.Tensor, pose: np.ndarray) -> None:
+        self.map.add(state, pose)
+
+    def reset(self) -> None:
+        self.map.clear()

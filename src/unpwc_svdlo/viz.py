@@ -17,8 +17,9 @@ in the newest frame's coordinates only when it registers, and exposes no map to 
 without building it again. The viewer's visible time range (a 3D view's "visible time
 range" setting) shows several scans at once instead.
 
-Poses reach the viewer from each frame's step while :meth:`Odometry.run` goes on, through
-:func:`watching`; the scans from the iterable the run reads (:meth:`RunViewer.frames`). A
+Poses reach the viewer as :meth:`Odometry.run` finishes each frame, through its
+``on_frame`` callback (``on_frame=lambda k, pose, info: viewer.frame_done(k, pose)``); the
+scans from the iterable the run reads (:meth:`RunViewer.frames`). A
 failure of the viewer ends the live view with a warning; it never stops the run.
 """
 
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["INSTALL", "RunViewer", "available", "no_display", "watching"]
+__all__ = ["INSTALL", "RunViewer", "available", "no_display"]
 
 INSTALL = "pip install 'unpwc_svdlo[viz]' (or pip install rerun-sdk)"
 STRIP = 500          # frames a trajectory line strip holds
@@ -164,26 +165,3 @@ class RunViewer:
             self.rec.flush()
         with contextlib.suppress(Exception):
             self.rec.disconnect()
-
-
-@contextlib.contextmanager
-def watching(odo, viewer: RunViewer):
-    """``with watching(odo, viewer): odo.run(viewer.frames(scans))``: every frame's pose goes
-    to ``viewer.frame_done`` as soon as ``odo`` has stepped it. :class:`Odometry` has no
-    public per-frame callback, so this wraps the instance's per-frame step (the one
-    ``step`` and ``run`` share) for the block's duration."""
-    step = getattr(odo, "_step_timed", None)
-    if step is None:
-        raise RuntimeError("the live view cannot follow this Odometry (it has no per-frame "
-                           "step to watch)")
-
-    def stepped(*args, **kwargs):
-        pose = step(*args, **kwargs)
-        viewer.frame_done(odo.info.index, pose)
-        return pose
-
-    odo._step_timed = stepped
-    try:
-        yield viewer
-    finally:
-        vars(odo).pop("_step_timed", None)

@@ -7,27 +7,17 @@ reference, not one of the paper's rows) through kiss-icp: both optional extras."
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from unpwc_svdlo import ops
 from unpwc_svdlo.data.deskew import sweep_times
-from unpwc_svdlo.geometry import kabsch, pose_from_x
+from unpwc_svdlo.registration import METHODS, IcpConfig, icp
 
-METHODS = ("po2po", "po2pl", "gicp")
+__all__ = ["ALL_METHODS", "METHODS", "IcpConfig", "icp", "run_icp_odometry", "run_kiss_icp"]
+
 ALL_METHODS = METHODS + ("kiss_icp",)
-
-
-@dataclass
-class IcpConfig:
-    voxel_size: float = 0.3
-    drop_lowest: float = 0.0          # fraction of points dropped by height (the paper's U)
-    max_correspondence: float = 0.5   # m
-    max_iterations: int = 50
-    tolerance: float = 1e-6           # stop when the update is smaller (rad and m)
-    normal_k: int = 16
 
 
 def _prepare(scan: np.ndarray, cfg: IcpConfig) -> torch.Tensor:
@@ -39,54 +29,6 @@ def _prepare(scan: np.ndarray, cfg: IcpConfig) -> torch.Tensor:
         pts = pts[np.sort(keep)]
     centres, _, _ = ops.voxel_mean(torch.from_numpy(pts), cfg.voxel_size)
     return centres.contiguous()
-
-
-def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:
-    """Generalized ICP through small_gicp (an optional extra: ``pip install small_gicp``)."""
-    try:
-        import small_gicp
-    except ImportError as err:
-        raise ImportError("the gicp baseline needs small_gicp: pip install small_gicp") from err
-    res = small_gicp.align(tgt.double().numpy(), src.double().numpy(),
-                           np.asarray(init, dtype=np.float64), registration_type="GICP",
-                           downsampling_resolution=cfg.voxel_size,
-                           max_correspondence_distance=cfg.max_correspondence,
-                           max_iterations=cfg.max_iterations, num_threads=torch.get_num_threads())
-    return np.asarray(res.T_target_source)
-
-
-def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
-        cfg: IcpConfig, tgt_normals: torch.Tensor | None = None) -> np.ndarray:
-    """The (4, 4) transform mapping src (N, 3) onto tgt (M, 3), refined from ``init``."""
-    if method not in METHODS:
-        raise ValueError(f"icp: method must be one of {METHODS}, got {method!r}")
-    if method == "gicp":
-        return _gicp(src, tgt, init, cfg)
-    if method == "po2pl" and tgt_normals is None:
-        tgt_normals = ops.estimate_normals(tgt[None], min(cfg.normal_k, tgt.shape[0]))[0]
-    pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
-    src64 = src.double()
-    for _ in range(cfg.max_iterations):
-        moved = (src64 @ pose[:3, :3].T + pose[:3, 3]).float()
-        d, nn = ops.knn(moved[None], tgt[None], 1)
-        keep = d[0, :, 0] < cfg.max_correspondence ** 2
-        if int(keep.sum()) < 6:
-            break
-        m, q = moved[keep][None], tgt[nn[0, keep, 0]][None]
-        if method == "po2pl":
-            x, _ = ops.p2pl_solve(m, q, tgt_normals[nn[0, keep, 0]][None])
-            d_rot, d_t = pose_from_x(x.double())
-            step = float(x.abs().max())
-        else:
-            d_rot, d_t = kabsch(m.double(), q.double())
-            step = float((d_rot[0] - torch.eye(3, dtype=torch.float64)).abs().max() +
-                         d_t.abs().max())
-        delta = torch.eye(4, dtype=torch.float64)
-        delta[:3, :3], delta[:3, 3] = d_rot[0], d_t[0]
-        pose = delta @ pose
-        if step < cfg.tolerance:
-            break
-    return pose.numpy()
 
 
 def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None):

@@ -341,8 +341,7 @@ class Trainer:
             best = False
             if self.val_seqs:
                 vb = self.cfg.val_batch_size or self.cfg.batch_size
-                self.metrics = validate(self.eval_model, self.val_seqs, vb, self.device,
-                                        self.amp)
+                self.metrics = validate(self.eval_model, self.val_seqs, vb, self.device)
                 t_rel = self.metrics["t_rel"]
                 best = math.isfinite(t_rel) and t_rel < self.best_t_rel
                 if best:

@@ -1,60 +1,61 @@
-"""Validation: run the network over consecutive pairs, chain the motions, score with KITTI."""
+"""Validation: the trajectory of each validation sequence as :class:`~unpwc_svdlo.Odometry`
+computes it (the network alone), scored with the KITTI metric.
+
+The poses come from the odometry core (:class:`~unpwc_svdlo.estimator.Estimator`, the code
+``Odometry(refine=None)`` runs): the same motions in float64, projected onto SE(3), with
+the same constant-velocity guess for a pair whose network output is not finite. A
+checkpoint's validation figure is therefore the figure a user gets from ``Odometry`` on the
+same preprocessed clouds and batch size.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import math
+import warnings
 
 import numpy as np
 import torch
 
+from unpwc_svdlo.estimator import Estimator, PreparedScan
 from unpwc_svdlo.eval import kitti_metrics
-from unpwc_svdlo.geometry import accumulate, to_matrix
-from unpwc_svdlo.model.passes import network_passes
+from unpwc_svdlo.model.graphed import graphed_or_eager
 from unpwc_svdlo.train.pairs import PreprocessedSequence
 
 __all__ = ["estimate_trajectory", "validate"]
 
 
-@torch.no_grad()
 def estimate_trajectory(model: torch.nn.Module, seq: PreprocessedSequence, batch_size: int,
-                        device: torch.device, amp: bool = False, passes: int = 1
-                        ) -> np.ndarray:
-    """(K, 4, 4) float64 sensor poses in the frame of frame 0 from the network's level-0
-    motions of the K - 1 pairs, run ``batch_size`` pairs at a time (``passes`` network
-    passes a pair: :func:`unpwc_svdlo.model.passes.network_passes`)."""
-    k = len(seq)
-    motions = []
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if amp and device.type == "cuda" \
-        else contextlib.nullcontext()
-    for a in range(0, k - 1, batch_size):
-        b = min(a + batch_size, k - 1)
-        args = [t.to(device, non_blocking=True) for t in
-                (seq.points[a:b], seq.normals[a:b], seq.points[a + 1:b + 1],
-                 seq.normals[a + 1:b + 1])]
-        with autocast:
-            R, T, _ = network_passes(model, *args, passes=passes)
-        motions.append(to_matrix(R.float(), T.float()).cpu())
-    return accumulate(torch.cat(motions)).numpy()
+                        device: torch.device, passes: int = 1, with_skipped: bool = False):
+    """(K, 4, 4) float64 sensor poses in the frame of frame 0 of the preprocessed ``seq``,
+    through the odometry core, ``batch_size`` pairs a network call and ``passes`` network
+    passes a pair. ``with_skipped``: also return the indices of the frames whose pair the
+    network could not estimate (they got the constant-velocity guess)."""
+    est = Estimator(graphed_or_eager(model, device, False), None, device, passes=passes)
+    preps = [PreparedScan(seq.points[i].to(device, non_blocking=True),
+                          seq.normals[i].to(device, non_blocking=True))
+             for i in range(len(seq))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")           # skipped frames are counted instead
+        poses, infos = est.trajectory(preps, batch_size)
+    if with_skipped:
+        return poses, [i.index for i in infos if i.skipped]
+    return poses
 
 
 def validate(model: torch.nn.Module, sequences: list[PreprocessedSequence], batch_size: int,
-             device: torch.device, amp: bool = False) -> dict:
+             device: torch.device) -> dict:
     """KITTI figures of every sequence and their mean: ``{"t_rel", "r_rel", "per_sequence":
-    {name: kitti_metrics(...)}}``. A sequence whose estimate is not finite scores NaN (with
-    an ``error`` entry) instead of raising. The model is put back into training mode."""
+    {name: kitti_metrics(...) with "skipped", the frames the network could not estimate}}``.
+    The network runs in float32 in eval mode, as ``Odometry`` runs it, and is put back into
+    its training mode after."""
     was_training = model.training
     model.eval()
     per = {}
     try:
         for seq in sequences:
-            est = estimate_trajectory(model, seq, batch_size, device, amp)
+            est, skipped = estimate_trajectory(model, seq, batch_size, device, with_skipped=True)
             gt = np.linalg.inv(seq.poses[0]) @ seq.poses
-            if not np.all(np.isfinite(est)):
-                per[seq.name] = {"t_rel": math.nan, "r_rel": math.nan,
-                                 "error": "non-finite estimated poses"}
-                continue
-            per[seq.name] = kitti_metrics(gt, est)
+            per[seq.name] = dict(kitti_metrics(gt, est), skipped=len(skipped))
     finally:
         model.train(was_training)
     t = [m["t_rel"] for m in per.values()]

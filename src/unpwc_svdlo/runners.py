@@ -1,0 +1,295 @@
+"""How :meth:`Odometry.run <unpwc_svdlo.Odometry.run>` feeds scans to the estimator.
+
+A runner reads the scans, has them prepared (:meth:`Estimator.prepare
+<unpwc_svdlo.estimator.Estimator.prepare>`), sends chunks of pairs through the network in
+one batch (:meth:`~unpwc_svdlo.estimator.Estimator.lookahead`) and advances the trajectory
+frame by frame (:meth:`~unpwc_svdlo.estimator.Estimator.advance`). The three differ only in
+where the reading and the preparation happen; the poses are the same with every runner:
+
+- :class:`SerialRunner`: everything on the calling thread, nothing read ahead (for an
+  iterable that must not run ahead, say one that depends on the poses);
+- :class:`PrefetchRunner`: a background thread reads ``depth`` scans ahead; the calling
+  thread prepares them (on the CPU a second preparing thread would compete with the network
+  for the cores);
+- :class:`StagedRunner`: a background thread reads and a second one prepares; on CUDA the
+  preparation runs on a side stream (pinned host memory, a non-blocking copy, the
+  preprocessing, an event the network's stream waits for) while the network works.
+
+Every runner keeps a :attr:`Runner.timeline`: the seconds the last run spent in each stage,
+measured on the calling thread (the stage thread's preparation as it reports it).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from unpwc_svdlo._prefetch import Prefetcher
+from unpwc_svdlo.data.base import UnreadableScan
+from unpwc_svdlo.estimator import Estimator, PreparedScan
+from unpwc_svdlo.frames import BadFrame, as_tensor
+
+__all__ = ["PrefetchRunner", "Runner", "SerialRunner", "StagedRunner", "TIMELINE_STAGES",
+           "make_runner"]
+
+# The preparing stream runs at a higher priority than the network's: its host syncs wait
+# for its own small kernels, which then need not queue behind a batch of the network's.
+_PREP_STREAM_PRIORITY = -1
+
+# The stages of Runner.timeline, in a frame's order.
+TIMELINE_STAGES = ("waiting for frames", "preparation", "stage events", "network batch",
+                   "per-frame steps")
+
+
+class _Frame:
+    """One scan on its way through a run: how to return its pose (``kind``: "numpy" or a
+    torch.device) and either its ``tensor`` or its preparation ``prep`` (a
+    :class:`PreparedScan` or the :class:`BadFrame`), the CUDA event after which ``prep`` is
+    ready (None on the CPU) and the ``seconds`` the preparation took; or the ``error`` that
+    ``as_tensor`` raised for it (wrong type or shape), raised again at its frame."""
+
+    __slots__ = ("kind", "tensor", "prep", "event", "seconds", "error")
+
+    def __init__(self, kind=None, tensor=None, prep=None, event=None, seconds=0.0,
+                 error=None):
+        self.kind, self.tensor, self.prep, self.event, self.seconds, self.error = \
+            kind, tensor, prep, event, seconds, error
+
+
+def unreadable_frame(scan: UnreadableScan, bad_frames: str) -> _Frame:
+    """A scan file its reader refused: a bad frame with the reader's reason, or with
+    ``bad_frames="raise"`` the reader's own error, raised at its frame."""
+    if bad_frames == "raise":
+        return _Frame(error=scan.error)
+    return _Frame("numpy", prep=BadFrame(scan.reason))
+
+
+class Runner:
+    """The interface: :meth:`steps` runs an estimator over scans. Subclasses choose the
+    feed (:meth:`_open`)."""
+
+    #: read-ahead depth; None: twice the chunk, at least 2
+    depth: int | None = None
+
+    def __init__(self):
+        self.timeline: dict[str, float] = {}
+
+    def _open(self, est: Estimator, source, depth: int):
+        """An iterator of scans or :class:`_Frame` s, and a function that closes it."""
+        raise NotImplementedError
+
+    def steps(self, est: Estimator, source, batch_size: int = 1):
+        """Run ``est`` (from its current state) over the scans of ``source``: yields
+        ``(pose (4, 4) float64 numpy, FrameInfo, kind)`` per frame, ``kind`` being "numpy"
+        or the scan's torch.device. What the iterable raises, or a scan of the wrong type or
+        shape, is raised at its frame, after the frames before it."""
+        self.timeline = dict.fromkeys(TIMELINE_STAGES, 0.0)
+        size = 1 if est.sequential else batch_size
+        depth = max(2, 2 * size) if self.depth is None else self.depth
+        feed, close = self._open(est, source, depth)
+        try:
+            for chunk, error in self._chunks(est, feed, size):
+                if chunk:
+                    yield from self._run_chunk(est, chunk)
+                if error is not None:
+                    raise error
+        finally:
+            close()
+
+    def _chunks(self, est: Estimator, it, size: int):
+        """``(frames, error)`` chunks of ``size`` from ``it``. ``error`` is an exception of
+        the iterable, or the wrong type or shape of a scan, at the frame after ``frames``:
+        that chunk is cut there and is the last one."""
+        chunk, error = [], None
+        tl = self.timeline
+        while error is None:
+            t0 = time.perf_counter()
+            try:
+                item = next(it)
+            except StopIteration:
+                break
+            except Exception as err:   # noqa: BLE001  (raised after the frames before)
+                error = err
+                break
+            finally:
+                tl["waiting for frames"] += time.perf_counter() - t0
+            if isinstance(item, UnreadableScan):
+                item = unreadable_frame(item, est.bad_frames)
+            elif not isinstance(item, _Frame):
+                try:
+                    tensor, kind = as_tensor(item)
+                    item = _Frame(kind, tensor=tensor)
+                except (TypeError, ValueError) as err:
+                    item = _Frame(error=err)
+            error = item.error
+            if error is None:
+                chunk.append(item)
+                if len(chunk) == size:
+                    yield chunk, None
+                    chunk = []
+        if chunk or error is not None:
+            yield chunk, error
+
+    def _run_chunk(self, est: Estimator, frames: list):
+        """One chunk: its network pairs in one batch, then the frames in order. Each frame's
+        runtime: its own step, plus its share of the chunk's preparation (done here) and
+        batch, plus the seconds its preparation took in the stage thread."""
+        tl = self.timeline
+        t0 = time.perf_counter()
+        preps, ahead = [f.prep for f in frames], [None] * len(frames)
+        with torch.inference_mode():
+            _adopt(est.device, frames)            # what the stage thread prepared ahead
+            t1 = time.perf_counter()
+            tl["stage events"] += t1 - t0
+            if len(frames) > 1:
+                # Frames not prepared ahead are prepared here (an unreadable file's frame
+                # comes with its bad-frame reason).
+                preps = [est.try_prepare(f.tensor) if p is None else p
+                         for f, p in zip(frames, preps)]
+                t2 = time.perf_counter()
+                tl["preparation"] += t2 - t1
+                ahead = est.lookahead(preps)
+                tl["network batch"] += time.perf_counter() - t2
+        shared = (time.perf_counter() - t0) / len(frames)
+        for f, prep, hit in zip(frames, preps, ahead):
+            tl["preparation"] += f.seconds
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                info = est.advance(est.try_prepare(f.tensor) if prep is None else prep, hit)
+            seconds = time.perf_counter() - t0
+            tl["per-frame steps"] += seconds
+            info.runtime = seconds + shared + f.seconds
+            yield est.pose, info, f.kind
+
+
+def _adopt(device: torch.device, frames) -> None:
+    """Make this thread's stream wait for the stage's work on ``frames`` and mark their
+    tensors as used on it, so that the caching allocator gives their memory back to the
+    side stream only after the network is done with them."""
+    main = None
+    for f in frames:
+        if f.event is None:
+            continue
+        if main is None:
+            main = torch.cuda.current_stream(device)
+        main.wait_event(f.event)
+        if isinstance(f.prep, PreparedScan):
+            for t in (f.prep.raw, f.prep.points, f.prep.normals):
+                if t is not None:
+                    t.record_stream(main)
+
+
+class SerialRunner(Runner):
+    """Reading, preparation and the network on the calling thread, nothing read ahead."""
+
+    def _open(self, est, source, depth):
+        return iter(source), lambda: None
+
+
+class PrefetchRunner(Runner):
+    """A background thread reads ``depth`` scans ahead (None: twice the chunk, at least
+    2); the calling thread prepares them."""
+
+    def __init__(self, depth: int | None = None):
+        super().__init__()
+        self.depth = _check_depth(depth)
+
+    def _open(self, est, source, depth):
+        feed = Prefetcher(source, depth, name="odometry-prefetch")
+        return feed, feed.close
+
+
+class StagedRunner(PrefetchRunner):
+    """A background thread reads, a second one prepares (on CUDA on a side stream, see the
+    module's docstring). A deskewing estimator prepares each scan only once the frame
+    before it is done, so it runs as :class:`PrefetchRunner` does."""
+
+    def _open(self, est, source, depth):
+        if est.deskew:
+            return super()._open(est, source, depth)
+        stream = torch.cuda.Stream(est.device, priority=_PREP_STREAM_PRIORITY) \
+            if est.device.type == "cuda" else None
+        feed = Prefetcher(source, depth, stage=_stage(est, stream), name="odometry-prefetch")
+        return feed, feed.close
+
+
+def _stage(est: Estimator, stream):
+    """The stage function (its own thread): a scan -> a :class:`_Frame` checked and
+    prepared, on CUDA on the side ``stream``."""
+    keep_raw = est.needs_raw
+
+    def load(scan) -> _Frame:
+        if isinstance(scan, UnreadableScan):
+            return unreadable_frame(scan, est.bad_frames)
+        try:
+            tensor, kind = as_tensor(scan)
+        except (TypeError, ValueError) as err:
+            return _Frame(error=err)
+        t0 = time.perf_counter()
+        event = None
+        with torch.inference_mode():          # thread-local: this thread's own
+            if stream is None:
+                prep = est.try_prepare(tensor)
+            else:
+                # A CUDA scan was made on this thread's current stream of its device.
+                made = torch.cuda.current_stream(tensor.device) if tensor.is_cuda else None
+                with torch.cuda.device(stream.device), torch.cuda.stream(stream):
+                    if made is not None:
+                        stream.wait_stream(made)
+                        if tensor.device == stream.device:
+                            tensor.record_stream(stream)
+                    else:
+                        tensor = tensor.pin_memory().to(stream.device, non_blocking=True)
+                    prep = est.try_prepare(tensor)
+                    event = torch.cuda.Event()
+                    event.record(stream)
+        if not keep_raw and isinstance(prep, PreparedScan):
+            prep = prep.without_raw()
+        return _Frame(kind, prep=prep, event=event, seconds=time.perf_counter() - t0)
+
+    return load
+
+
+def _check_depth(depth):
+    if depth is None:
+        return None
+    if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 1:
+        raise ValueError(f"runner: depth must be None or an int >= 1, got {depth!r}")
+    return int(depth)
+
+
+RUNNERS = {"serial": SerialRunner, "prefetch": PrefetchRunner, "staged": StagedRunner}
+
+
+def make_runner(runner, prefetch, device: torch.device) -> Runner:
+    """The runner of ``Odometry.run(runner=..., prefetch=...)``: a :class:`Runner` as given;
+    a name of :data:`RUNNERS`; None: ``prefetch=0`` serial, else staged on CUDA and
+    prefetching on the CPU, ``prefetch`` scans deep."""
+    if isinstance(runner, Runner):
+        if prefetch is not None:
+            raise ValueError("Odometry.run: pass prefetch or a Runner instance, not both "
+                             "(the runner holds its depth)")
+        return runner
+    if prefetch is not None and (isinstance(prefetch, bool) or
+                                 not isinstance(prefetch, (int, np.integer)) or prefetch < 0):
+        raise ValueError(f"Odometry.run: prefetch must be None or an int >= 0, got "
+                         f"{prefetch!r}")
+    if runner is None:
+        if prefetch == 0:
+            return SerialRunner()
+        runner = "staged" if device.type == "cuda" else "prefetch"
+    if runner not in RUNNERS:
+        raise ValueError(f"Odometry.run: runner must be a Runner, None or one of "
+                         f"{sorted(RUNNERS)}, got {runner!r}")
+    if runner == "serial":
+        if prefetch:
+            raise ValueError(f"Odometry.run: the serial runner reads nothing ahead; got "
+                             f"prefetch={prefetch}")
+        return SerialRunner()
+    if prefetch == 0:
+        raise ValueError(f"Odometry.run: the {runner} runner reads ahead; prefetch=0 is the "
+                         f"serial runner")
+    return RUNNERS[runner](None if prefetch is None else int(prefetch))
