@@ -8,7 +8,7 @@
 #   3. bench_cuda.py (every op and every selectable kernel in one run);
 #   4. bench_odometry.py on CUDA (pipelined, with run's CUDA stage thread by default, and
 #      serial in one run, plus --breakdown's timed parts), lite and default, then again with
-#      reading alone ahead (--no-prepare-ahead; AHEAD_S=0 skips it);
+#      reading alone ahead (--runner prefetch; AHEAD_S=0 skips it);
 #   5. with PROF_S > 0, benchmarks/profile_model.py (where the forward's time goes);
 #   6. with HIGH_S > 0, tests/test_cuda_highlevel.py (network, Odometry, trainer on CUDA).
 # TEST_S, BENCH_S, ODO_S, AHEAD_S, PROF_S, HIGH_S, REST_S: each step's time limit in seconds.
@@ -47,9 +47,9 @@ if [ "${ODO_S:-110}" -gt 0 ]; then   # ODO_S=0 skips it (timeout 0 would mean no
 fi
 if [ "${AHEAD_S:-90}" -gt 0 ]; then   # reading alone ahead, the stage thread off
   timeout "${AHEAD_S:-90}" python benchmarks/bench_odometry.py --device cuda --frames 200 \
-    --models lite,default --no-kiss --no-prepare-ahead \
+    --models lite,default --no-kiss --runner prefetch \
     --json "$OUT_DIR/bench_odometry_cuda_reading_only.json" > "$OUT_DIR/bench_odometry_reading.log" 2>&1
-  echo "bench_odometry --no-prepare-ahead exit $?"; tail -n 8 "$OUT_DIR/bench_odometry_reading.log"
+  echo "bench_odometry --runner prefetch exit $?"; tail -n 8 "$OUT_DIR/bench_odometry_reading.log"
   stamp "odometry bench, reading alone ahead"
 fi
 if [ "${PROF_S:-0}" -gt 0 ]; then   # where the forward's time goes (benchmarks/profile_model.py)

@@ -70,8 +70,8 @@ def _legacy() -> dict:
 
 
 # Frames of each test drive: 200 m or more at the family's speeds, with more for the drives
-# whose stops keep them short (tests/test_make_sim_data_script.py checks every test drive's
-# distance with simulate.drive_metres).
+# whose stops keep them short (scripts/tests/test_make_sim_data_script.py checks every test
+# drive's distance with simulate.drive_metres).
 _TEST_FRAMES = {"urban": 420, "suburban": 330, "highway": 140, "rural": 220, "parking": 600,
                 "tunnel": 160}
 _LONGER = {"test-suburban-hdl64-00": 364, "test-urban-hdl32-00": 463,

@@ -1,10 +1,11 @@
-"""Shared by the tests of the research scripts: loading a script as a module, and the tiny
+"""Shared by the tests of the research scripts and of the benchmarks (each beside its
+scripts: scripts/tests, benchmarks/tests): loading a script as a module, and the tiny
 training overrides that give those scripts a checkpoint in seconds."""
 
 import importlib.util
 from pathlib import Path
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+SCRIPTS = Path(__file__).resolve().parents[1]
 BENCHMARKS = SCRIPTS.parent / "benchmarks"
 TINY = {"model": {"num_points": [256, 64, 32, 16], "width": 0.125, "conv_k": 8, "cost_k": 8,
                   "predictor_k": 8, "context_points": 8},
