@@ -12,8 +12,8 @@ Times are medians over CUDA-event-timed repetitions after warm-up.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
-import os
 import statistics
 import sys
 from pathlib import Path
@@ -23,7 +23,18 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _scan import street_scan  # noqa: E402
 
-from unpwc_svdlo import build_info, ops  # noqa: E402
+from unpwc_svdlo import _C, build_info, ops  # noqa: E402
+
+
+@contextlib.contextmanager
+def variant(op: str, name: str):
+    """The kernel variant ``name`` of ``op`` (csrc/variants.h) inside the block."""
+    old = _C._variant(op)
+    _C._set_variant(op, name)
+    try:
+        yield
+    finally:
+        _C._set_variant(op, old)
 
 DEV = "cuda"
 
@@ -186,11 +197,10 @@ def main() -> None:
         # Every kernel by name, the default's included, for the record (pruned2: 8 warps,
         # pruned: 32 warps, block: no pruning, cluster: 8 SMs a cloud).
         for kind in ("pruned2", "pruned", "block", "cluster"):
-            os.environ["UNPWC_FPS_KERNEL"] = kind
-            same = torch.equal(ops.farthest_point_sample(pts, 2048), want)
-            add("farthest_point_sample", f"8192->2048 B={b}", ours, f"ours, {kind} kernel",
-                timed(lambda: ops.farthest_point_sample(pts, 2048), reps), same_indices=same)
-        os.environ.pop("UNPWC_FPS_KERNEL")
+            with variant("fps_cuda", kind):
+                same = torch.equal(ops.farthest_point_sample(pts, 2048), want)
+                add("farthest_point_sample", f"8192->2048 B={b}", ours, f"ours, {kind} kernel",
+                    timed(lambda: ops.farthest_point_sample(pts, 2048), reps), same_indices=same)
         if torch_fps is not None:
             mask = torch.ones(b, 8192, dtype=torch.bool, device=DEV)
             start = torch.zeros(b, dtype=torch.long, device=DEV)
@@ -217,7 +227,7 @@ def main() -> None:
     q1, r1 = q[:1].contiguous(), r[:1].contiguous()
     add("knn", "k=16 8192x8192 B=1", timed(lambda: ops.knn(q1, r1, 16), reps), "cdist+topk",
         timed(lambda: cdist_topk(q1, r1, 16), reps))
-    # The scans (UNPWC_KNN_SCAN; pruned is the default) at the network's sizes, k=16 and 32
+    # The scans (the knn_cuda variants; pruned is the default) at the network's sizes, k=16 and 32
     # over 8192 points, 32 clouds (16 frame pairs), in random order and sorted along x (the
     # network's clouds come in voxel-cell order): each against the plain scan.
     q32 = torch.randn(32, 8192, 3, device=DEV) * torch.tensor([30.0, 30.0, 2.0], device=DEV)
@@ -227,12 +237,9 @@ def main() -> None:
         for k in (16, 32):
             times, results = {}, {}
             for mode in ("plain", "pruned", "buffered", "nearfirst"):
-                os.environ["UNPWC_KNN_SCAN"] = mode
-                try:
+                with variant("knn_cuda", mode):
                     times[mode] = timed(lambda: ops.knn(cloud, cloud, k), reps)
                     results[mode] = ops.knn(cloud, cloud, k)
-                finally:
-                    os.environ.pop("UNPWC_KNN_SCAN")
             for mode in ("pruned", "buffered", "nearfirst"):
                 same = all(torch.equal(a, b) for a, b in zip(results[mode], results["plain"]))
                 add("knn", f"k={k} 8192x8192 B=32, {label}", times[mode], f"ours, {mode} vs plain",
@@ -279,16 +286,12 @@ def main() -> None:
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
 
-    def p2pl_other(case, ours_ms, fn):  # every forward by name (UNPWC_P2PL_KERNEL), same run,
-        for kind in ("split", "fused", "twopass"):  # with each warp reduction (UNPWC_P2PL_REDUCE)
+    def p2pl_other(case, ours_ms, fn):  # every forward by name (p2pl_cuda), same run, with
+        for kind in ("split", "fused", "twopass"):  # each warp reduction (p2pl_cuda_reduce)
             for reduce in ("tree", "scatter"):
-                os.environ["UNPWC_P2PL_KERNEL"], os.environ["UNPWC_P2PL_REDUCE"] = kind, reduce
-                try:
+                with variant("p2pl_cuda", kind), variant("p2pl_cuda_reduce", reduce):
                     add("p2pl_solve", case, ours_ms, f"ours, {kind} kernel, {reduce}",
                         timed(fn, reps))
-                finally:
-                    os.environ.pop("UNPWC_P2PL_KERNEL")
-                    os.environ.pop("UNPWC_P2PL_REDUCE")
 
     p2pl_other("1000 x 8192 rows", ours, lambda: ops.p2pl_solve(src, tgt, nrm))
     w = torch.rand(B, N, device=DEV) + 0.1

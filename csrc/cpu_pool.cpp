@@ -72,21 +72,13 @@ BlockPool& pool() {
   return *p;
 }
 
-bool pool_enabled() {
-  static const bool on = [] {
-    const char* env = std::getenv("UNPWC_SVDLO_CPU_POOL");
-    return env == nullptr || std::strcmp(env, "0") != 0;
-  }();
-  return on;
-}
-
 }  // namespace
 
 at::Tensor pooled_empty(at::IntArrayRef sizes, const at::TensorOptions& options) {
   int64_t numel = 1;
   for (int64_t s : sizes) numel *= s;
   const size_t nbytes = static_cast<size_t>(numel) * options.dtype().itemsize();
-  if (!pool_enabled() || nbytes < kMinBytes || !options.device().is_cpu()) {
+  if (nbytes < kMinBytes || !options.device().is_cpu()) {
     return at::empty(sizes, options);
   }
   void* p = pool().take(nbytes);

@@ -8,6 +8,7 @@
 #include <nanoflann.hpp>
 #include "common.h"
 #include "cpu_pool.h"
+#include "variants.h"
 
 TORCH_LIBRARY(unpwc_svdlo, m) {
   // points (B, N, 3) -> idx (B, m) int64, starting at point 0, ties to the lowest index.
@@ -71,6 +72,10 @@ PYBIND11_MODULE(_C, m) {
   m.def("build_info", &build_info, "What this extension was compiled with.");
   m.def("_cpu_pool_bytes", &unpwc_svdlo::pooled_cached_bytes,
         "Bytes the CPU output-block cache holds now (cpu_pool.h; for the tests).");
+  m.def("_set_variant", &unpwc_svdlo::set_variant, pybind11::arg("op"), pybind11::arg("name"),
+        "Name the kernel variant an op runs (variants.h; for the tests and benchmarks).");
+  m.def("_variant", &unpwc_svdlo::variant_named, pybind11::arg("op"),
+        "The kernel variant named for an op (auto: the op's own choice; variants.h).");
   m.def("_data_checks", &unpwc_svdlo::data_checks,
         "Whether this thread's CUDA kernels check their inputs' values (common.h).");
   m.def("_set_data_checks", &unpwc_svdlo::set_data_checks, pybind11::arg("on"),

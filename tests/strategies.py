@@ -82,28 +82,27 @@ def bad_clouds():
 
 
 @contextlib.contextmanager
-def scoped_env(name: str, value: str):
-    """The environment variable ``name`` set to ``value`` inside the block, restored after
-    (also inside hypothesis tests, where the function-scoped monkeypatch fixture is refused)."""
-    old = os.environ.get(name)
-    os.environ[name] = value
+def scoped_variant(op: str, name: str):
+    """The kernel variant ``name`` of ``op`` (csrc/variants.h) inside the block, the op's own
+    choice restored after (also inside hypothesis tests, where function-scoped fixtures are
+    refused)."""
+    from unpwc_svdlo import _C
+    old = _C._variant(op)
+    _C._set_variant(op, name)
     try:
         yield
     finally:
-        if old is None:
-            os.environ.pop(name, None)
-        else:
-            os.environ[name] = old
+        _C._set_variant(op, old)
 
 
 def knn_paths() -> list[str]:
-    """The CPU knn paths this machine runs (UNPWC_SVDLO_KNN): nanoflann always, the AVX2 and
-    AVX-512 searches where the CPU has them (the op raises ValueError for the others)."""
+    """The CPU knn paths this machine runs (the knn_cpu variants): nanoflann always, the AVX2
+    and AVX-512 searches where the CPU has them (the op raises ValueError for the others)."""
     from unpwc_svdlo import ops
     found = []
     pts = torch.randn(1, 40, 3)
     for path in ("kdtree", "avx2", "avx512"):
-        with scoped_env("UNPWC_SVDLO_KNN", path):
+        with scoped_variant("knn_cpu", path):
             try:
                 ops.knn(pts, pts, 4)
                 found.append(path)

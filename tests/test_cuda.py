@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from strategies import bad_clouds, clouds, dtypes, make_cloud, p2pl_problem, scoped_env
+from strategies import bad_clouds, clouds, dtypes, make_cloud, p2pl_problem, scoped_variant
 from unpwc_svdlo import ops
 from unpwc_svdlo.ops import _reference as ref
 
@@ -38,7 +38,7 @@ def test_fps_cuda_equals_cpu_and_naive_loop(pts, data, dtype):
     assert torch.equal(got.cpu(), ref.farthest_point_sample(pts, m))
 
 
-# UNPWC_FPS_KERNEL values: the 8-warp and 32-warp pruned kernels (float32, 1025..8192 points;
+# The fps_cuda variants: the 8-warp and 32-warp pruned kernels (float32, 1025..8192 points;
 # pruned2 is the default), the plain register kernel and the cluster kernel.
 FPS_KERNELS = ["pruned2", "pruned", "block", "cluster"]
 
@@ -46,11 +46,11 @@ FPS_KERNELS = ["pruned2", "pruned", "block", "cluster"]
 @pytest.mark.parametrize("kernel", FPS_KERNELS)
 @pytest.mark.parametrize("n", [1000, 1500, 3000, 5000, 8192, 9000])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_fps_cuda_every_kernel(kernel, n, dtype, monkeypatch):
+def test_fps_cuda_every_kernel(kernel, n, dtype, variant):
     # The pruned2 and pruned (float32), plain-register (1, 2, 4, 8 points per thread) and
     # cluster kernels, and the beyond-8192 kernel; lidar-like anisotropy, and a grid with exact
     # ties.
-    monkeypatch.setenv("UNPWC_FPS_KERNEL", kernel)
+    variant("fps_cuda", kernel)
     pts = (torch.randn(2, n, 3, dtype=torch.float64) * torch.tensor([30.0, 30.0, 2.0])).to(dtype)
     grid = make_cloud("grid", 1, n, n, dtype)
     for cloud in (pts, grid):
@@ -61,10 +61,10 @@ def test_fps_cuda_every_kernel(kernel, n, dtype, monkeypatch):
 
 @pytest.mark.parametrize("kernel", FPS_KERNELS)
 @pytest.mark.parametrize("n", [1025, 2048, 4097, 8192])
-def test_fps_cuda_every_kernel_edges(kernel, n, monkeypatch):
+def test_fps_cuda_every_kernel_edges(kernel, n, variant):
     # Every kernel at the edges of its range (1025: just past one point per thread, 4097, 8192:
     # full), m = 1 and m = N, batch 1 and 10, exact ties, duplicates, one repeated point.
-    monkeypatch.setenv("UNPWC_FPS_KERNEL", kernel)
+    variant("fps_cuda", kernel)
     g = torch.Generator().manual_seed(n)
     lidar = (torch.randn(10, n, 3, generator=g, dtype=torch.float64)
              * torch.tensor([30.0, 30.0, 2.0])).float()
@@ -81,10 +81,10 @@ def test_fps_cuda_every_kernel_edges(kernel, n, monkeypatch):
                                ref.farthest_point_sample(cloud, n))
 
 
-def test_fps_cuda_unknown_kernel_name(monkeypatch):
-    monkeypatch.setenv("UNPWC_FPS_KERNEL", "nope")
-    with pytest.raises(ValueError, match="UNPWC_FPS_KERNEL must be"):
-        ops.farthest_point_sample(cu(torch.randn(1, 2000, 3)), 4)
+def test_fps_cuda_unknown_kernel_name():
+    from unpwc_svdlo import _C
+    with pytest.raises(ValueError, match="fps_cuda takes auto, pruned2, pruned, block, cluster"):
+        _C._set_variant("fps_cuda", "nope")
 
 
 def test_fps_cuda_exact_ties_and_duplicates():
@@ -129,7 +129,7 @@ def test_knn_cuda_every_k_bucket_and_large_k(k):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_knn_and_normals_scans_give_the_same_bits(monkeypatch, dtype):
+def test_knn_and_normals_scans_give_the_same_bits(variant, dtype):
     """The pruned scan (the default) and the buffered one (k >= 16) return the plain scan's
     bits (knn/knn_core.cuh): many tiles, exact ties (an integer grid, in cell order so that
     tiles are pruned), duplicates, random order (little pruning), every k bucket, partial
@@ -145,22 +145,21 @@ def test_knn_and_normals_scans_give_the_same_bits(monkeypatch, dtype):
         pts = cu(pts.to(dtype).contiguous())
         query = pts[:, ::3].contiguous()
         for k in (1, 8, 16, 17, 32, 33, 64):
-            monkeypatch.setenv("UNPWC_KNN_SCAN", "plain")
+            variant("knn_cuda", "plain")
             want = ops.knn(query, pts, k)
             want_n = ops.estimate_normals(pts, k) if k >= 3 else None   # a plane needs 3
-            for mode in ("pruned", "", "buffered", "nearfirst"):    # "": the unset default
-                monkeypatch.setenv("UNPWC_KNN_SCAN", mode)
+            for mode in ("pruned", "auto", "buffered", "nearfirst"):    # auto: the default
+                variant("knn_cuda", mode)
                 got = ops.knn(query, pts, k)
                 assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (mode, k)
                 if want_n is not None:
                     assert torch.equal(ops.estimate_normals(pts, k), want_n), (mode, k)
-        monkeypatch.delenv("UNPWC_KNN_SCAN")
+        variant("knn_cuda", "auto")
         rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
         dist, idx = ops.knn(query, pts, 32)
         assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
-    monkeypatch.setenv("UNPWC_KNN_SCAN", "nope")
-    with pytest.raises(ValueError, match="UNPWC_KNN_SCAN must be"):
-        ops.knn(cu(torch.randn(1, 50, 3)), cu(torch.randn(1, 50, 3)), 16)
+    with pytest.raises(ValueError, match="knn_cuda takes auto, pruned, plain, buffered"):
+        variant("knn_cuda", "nope")
 
 
 def test_knn_cuda_no_range_cap_and_float64():
@@ -297,12 +296,12 @@ def test_normals_cuda_every_k_bucket(k):
 
 
 # ---------------------------------------------------------------- p2pl_solve
-P2PL_KERNELS = ["split", "fused", "twopass"]  # UNPWC_P2PL_KERNEL values, the default first
+P2PL_KERNELS = ["split", "fused", "twopass"]  # the p2pl_cuda variants, the default first
 
 
 def p2pl_kernel(kernel):
-    """UNPWC_P2PL_KERNEL=kernel inside the block."""
-    return scoped_env("UNPWC_P2PL_KERNEL", kernel)
+    """The p2pl_cuda variant ``kernel`` inside the block."""
+    return scoped_variant("p2pl_cuda", kernel)
 
 
 @pytest.mark.parametrize("kernel", P2PL_KERNELS)
@@ -474,14 +473,14 @@ def test_p2pl_cuda_bad_input_both_kernels(kernel):
 def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weighted, dtype):
     # The scatter reduction (the default) sums a warp's 27 entries by a
     # reduce-scatter that pairs the same lanes in the same order as the 27 shfl_down trees
-    # (UNPWC_P2PL_REDUCE=tree): the same bits everywhere, with blocks that are full, partial
+    # (the p2pl_cuda_reduce variant tree): the same bits everywhere, with blocks that are full, partial
     # (n not a multiple of 2048) and nearly empty; and unset means scatter.
     src, tgt, nrm, w = cu(*p2pl_problem(b, n, seed, dtype))
     w = w if weighted else None
     with p2pl_kernel(kernel):
-        with scoped_env("UNPWC_P2PL_REDUCE", "tree"):
+        with scoped_variant("p2pl_cuda_reduce", "tree"):
             want = _ops.p2pl_solve(src, tgt, nrm, w, None)
-        with scoped_env("UNPWC_P2PL_REDUCE", "scatter"):
+        with scoped_variant("p2pl_cuda_reduce", "scatter"):
             got = _ops.p2pl_solve(src, tgt, nrm, w, None)
         default = _ops.p2pl_solve(src, tgt, nrm, w, None)
     for g, d in zip(got, default):
@@ -490,16 +489,14 @@ def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weight
         assert torch.equal(g, e)
 
 
-def test_p2pl_cuda_unknown_reduce_name(monkeypatch):
-    monkeypatch.setenv("UNPWC_P2PL_REDUCE", "nope")
-    with pytest.raises(ValueError, match="UNPWC_P2PL_REDUCE must be tree or scatter"):
-        ops.p2pl_solve(*cu(*p2pl_problem(1, 10, 0, torch.float32)[:3]))
+def test_p2pl_cuda_unknown_reduce_name(variant):
+    with pytest.raises(ValueError, match="p2pl_cuda_reduce takes auto, scatter, tree; got nope"):
+        variant("p2pl_cuda_reduce", "nope")
 
 
-def test_p2pl_cuda_unknown_kernel_name(monkeypatch):
-    monkeypatch.setenv("UNPWC_P2PL_KERNEL", "nope")
-    with pytest.raises(ValueError, match="UNPWC_P2PL_KERNEL must be fused, split or twopass"):
-        ops.p2pl_solve(*cu(*p2pl_problem(1, 10, 0, torch.float32)[:3]))
+def test_p2pl_cuda_unknown_kernel_name(variant):
+    with pytest.raises(ValueError, match="p2pl_cuda takes auto, split, fused, twopass; got nope"):
+        variant("p2pl_cuda", "nope")
 
 
 @pytest.mark.parametrize("weighted", [False, True])
@@ -537,8 +534,8 @@ def test_gradcheck_group_cuda():
 
 @pytest.mark.parametrize("kernel", P2PL_KERNELS)
 @pytest.mark.parametrize("weighted", [False, True])
-def test_gradcheck_p2pl_cuda(weighted, kernel, monkeypatch):
-    monkeypatch.setenv("UNPWC_P2PL_KERNEL", kernel)
+def test_gradcheck_p2pl_cuda(weighted, kernel, variant):
+    variant("p2pl_cuda", kernel)
     src, tgt, nrm, w = p2pl_problem(2, 30, 2, torch.float64, noise=0.3)
     args = [t.to(DEV).requires_grad_() for t in (src, tgt, nrm, w)]
     if weighted:

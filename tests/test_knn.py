@@ -2,7 +2,7 @@ import pytest
 import torch
 from hypothesis import given, strategies as st
 
-from strategies import clouds, dtypes, knn_paths, make_cloud, scoped_env
+from strategies import clouds, dtypes, knn_paths, make_cloud, scoped_variant
 from unpwc_svdlo import ops
 from unpwc_svdlo.ops import _reference as ref
 
@@ -97,7 +97,7 @@ def check_exact(query, refpts, k):
 @pytest.mark.parametrize("path", PATHS)
 @given(data=st.data())
 def test_knn_every_path_matches_brute_force(path, data):
-    with scoped_env("UNPWC_SVDLO_KNN", path):
+    with scoped_variant("knn_cpu", path):
         _every_path_case(path, data)
 
 
@@ -117,10 +117,10 @@ def _every_path_case(path, data):
 
 @pytest.mark.parametrize("path", [p for p in PATHS if p != "kdtree"])
 @pytest.mark.parametrize("k", [1, 8, 16, 17, 32, 40, 64])
-def test_knn_simd_exact_at_lidar_scale(path, k, monkeypatch):
+def test_knn_simd_exact_at_lidar_scale(path, k, variant):
     """Many leaves, every top-K width, self queries and a far-off query cloud (a large
     bound R), exact against the reference including ties (a grid cloud)."""
-    monkeypatch.setenv("UNPWC_SVDLO_KNN", path)
+    variant("knn_cpu", path)
     g = torch.Generator().manual_seed(k)
     pts = torch.randn(2, 3000, 3, generator=g) * torch.tensor([30.0, 30.0, 2.0])
     check_exact(pts, pts, k)
@@ -142,8 +142,10 @@ def test_knn_above_the_simd_size_limit_uses_the_tree():
     check_knn(small, small, 65)
 
 
-def test_knn_path_variable_is_checked(monkeypatch):
-    monkeypatch.setenv("UNPWC_SVDLO_KNN", "fastest")
-    pts = torch.randn(1, 10, 3)
-    with pytest.raises(ValueError, match="UNPWC_SVDLO_KNN must be auto, avx512, avx2 or kdtree"):
-        ops.knn(pts, pts, 2)
+def test_kernel_variant_names_are_checked():
+    from unpwc_svdlo import _C
+    with pytest.raises(ValueError, match="knn_cpu takes auto, avx512, avx2, kdtree; got fastest"):
+        _C._set_variant("knn_cpu", "fastest")
+    with pytest.raises(ValueError, match="unknown op"):
+        _C._set_variant("knn_gpu", "auto")
+    assert _C._variant("knn_cpu") == "auto"

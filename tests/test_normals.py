@@ -93,10 +93,10 @@ def test_normals_at_bad_input():
 
 
 @pytest.mark.parametrize("path", knn_paths())
-def test_normals_every_knn_path_agrees(path, monkeypatch):
-    """estimate_normals and estimate_normals_at on each CPU knn path (UNPWC_SVDLO_KNN) match
+def test_normals_every_knn_path_agrees(path, variant):
+    """estimate_normals and estimate_normals_at on each CPU knn path (the knn_cpu variants) match
     the eigh reference on a lidar-like cloud."""
-    monkeypatch.setenv("UNPWC_SVDLO_KNN", path)
+    variant("knn_cpu", path)
     g = torch.Generator().manual_seed(5)
     pts = torch.randn(2, 2500, 3, generator=g) * torch.tensor([20.0, 20.0, 1.0])
     got = ops.estimate_normals(pts, 16)

@@ -122,35 +122,22 @@ def test_euler_convention_is_rz_ry_rx():
     torch.testing.assert_close(euler_to_matrix(r), axis(2, 0.5) @ axis(1, -0.2) @ axis(0, 0.3))
 
 
-def test_p2pl_simd_and_baseline_paths_agree_bit_for_bit(tmp_path):
-    """The float32 row passes have an AVX2 variant and a baseline one (UNPWC_SVDLO_NO_AVX2
-    forces the latter); both must compute the same function, to the last bit."""
-    import os
-    import subprocess
-    import sys
+def test_p2pl_simd_and_baseline_paths_agree_bit_for_bit(variant):
+    """The float32 row passes have an AVX2 variant and a baseline one (the p2pl_cpu variant
+    "baseline" forces the latter); both must compute the same function, to the last bit."""
+    def solve():
+        g = torch.Generator().manual_seed(7)
+        s = torch.randn(3, 1003, 3, generator=g) * 10
+        t = s + 0.01 * torch.randn(3, 1003, 3, generator=g)
+        n = torch.nn.functional.normalize(torch.randn(3, 1003, 3, generator=g), dim=-1)
+        w = torch.rand(3, 1003, generator=g)
+        args = [a.requires_grad_() for a in (s, t, n, w)]
+        x, ev = ops.p2pl_solve(*args)
+        return [x.detach(), ev, *torch.autograd.grad(x.square().sum(), args)]
 
-    script = (
-        "import sys, torch, unpwc_svdlo\n"
-        "from unpwc_svdlo import ops\n"
-        "g = torch.Generator().manual_seed(7)\n"
-        "s = torch.randn(3, 1003, 3, generator=g) * 10\n"
-        "t = s + 0.01 * torch.randn(3, 1003, 3, generator=g)\n"
-        "n = torch.nn.functional.normalize(torch.randn(3, 1003, 3, generator=g), dim=-1)\n"
-        "w = torch.rand(3, 1003, generator=g)\n"
-        "args = [a.requires_grad_() for a in (s, t, n, w)]\n"
-        "x, ev = ops.p2pl_solve(*args)\n"
-        "grads = torch.autograd.grad(x.square().sum(), args)\n"
-        "torch.save([x.detach(), ev, *grads], sys.argv[1])\n")
-    outs = []
-    for flag in (None, "1"):
-        env = dict(os.environ)
-        env.pop("UNPWC_SVDLO_NO_AVX2", None)
-        if flag:
-            env["UNPWC_SVDLO_NO_AVX2"] = flag
-        path = tmp_path / f"out{flag}.pt"
-        subprocess.run([sys.executable, "-c", script, str(path)], check=True, env=env)
-        outs.append(torch.load(path, weights_only=True))
-    for a, b in zip(*outs):
+    simd = solve()
+    variant("p2pl_cpu", "baseline")
+    for a, b in zip(simd, solve()):
         assert torch.equal(a, b)
 
 
@@ -188,28 +175,6 @@ def test_p2pl_backward_reuses_large_blocks_without_sharing_live_ones():
     assert {g.data_ptr() for g in third} & (live | freed)  # reused, not fresh memory
     for ours, theirs in zip(third, third_ref):
         torch.testing.assert_close(ours, theirs, rtol=1e-7, atol=1e-9)
-
-
-def test_cpu_pool_can_be_turned_off():
-    import os
-    import subprocess
-    import sys
-
-    script = (
-        "import torch\n"
-        "from unpwc_svdlo import _C, ops\n"
-        "a = [torch.randn(4, 16384, 3, dtype=torch.float64).requires_grad_() for _ in range(3)]\n"
-        "x, _ = ops.p2pl_solve(*a)\n"
-        "g = torch.autograd.grad(x.sum(), a)\n"
-        "del g\n"
-        "print(_C._cpu_pool_bytes())\n")
-    held = []
-    for flag in ("0", "1"):
-        env = dict(os.environ, UNPWC_SVDLO_CPU_POOL=flag)
-        out = subprocess.run([sys.executable, "-c", script], check=True, env=env,
-                             capture_output=True, text=True).stdout
-        held.append(int(out.split()[-1]))
-    assert held[0] == 0 and held[1] >= 3 * 4 * 16384 * 3 * 8
 
 
 def test_p2pl_opcheck_at_pooled_sizes():

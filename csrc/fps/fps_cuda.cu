@@ -27,6 +27,7 @@
 #include "cuda_common.cuh"
 #include "op_args.h"
 #include "warp_argmax.cuh"
+#include "variants.h"
 
 namespace unpwc_svdlo {
 namespace {
@@ -738,19 +739,16 @@ void launch_pruned2(const Tensor& pts, int64_t B, int64_t N, int64_t m, Tensor& 
 
 // Which kernel serves float32 clouds of 1025..8192 points: the 8-warp pruned kernel (pruned2)
 // by default, the 32-warp pruned kernel where the device lacks pruned2's shared memory;
-// UNPWC_FPS_KERNEL=pruned2, =pruned, =block or =cluster picks one (for benchmarks and tests;
-// float64 and clouds outside 1025..8192 keep their own kernels whatever it says).
+// the fps_cuda variant pruned2, pruned, block or cluster picks one (variants.h: for benchmarks
+// and tests; float64 and clouds outside 1025..8192 keep their own kernels whatever it says).
 enum class FpsKernel { kPruned2, kPruned, kBlock, kCluster };
 
 FpsKernel fps_kernel_choice() {
-  const char* env = std::getenv("UNPWC_FPS_KERNEL");
   // pruned2 by default (the fastest where timed: docs/cuda.md); the others by name.
-  if (env == nullptr || *env == 0 || std::strcmp(env, "pruned2") == 0) return FpsKernel::kPruned2;
-  if (std::strcmp(env, "pruned") == 0) return FpsKernel::kPruned;
-  if (std::strcmp(env, "block") == 0) return FpsKernel::kBlock;
-  if (std::strcmp(env, "cluster") == 0) return FpsKernel::kCluster;
-  TORCH_CHECK_VALUE(false, "UNPWC_FPS_KERNEL must be pruned2, pruned, block or cluster, got ",
-                    env);
+  const char* name = variant(VariantOp::kFpsCuda);
+  if (std::strcmp(name, "pruned") == 0) return FpsKernel::kPruned;
+  if (std::strcmp(name, "block") == 0) return FpsKernel::kBlock;
+  if (std::strcmp(name, "cluster") == 0) return FpsKernel::kCluster;
   return FpsKernel::kPruned2;
 }
 

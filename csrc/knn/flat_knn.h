@@ -50,10 +50,10 @@ struct FlatScratch {
   std::vector<std::pair<float, uint32_t>> leaves;
 };
 
-// Which vector code the CPU runs: the widest the CPU has (AVX-512, else AVX2), unless the
-// environment variable UNPWC_SVDLO_KNN says "avx2" or "kdtree" (nanoflann everywhere); the
-// tests use it to check that every path returns the same neighbours.
-// Read once per op call (outside parallel regions): a bad value raises ValueError.
+// Which vector code the CPU runs: the widest the CPU has (AVX-512, else AVX2), unless a test
+// or benchmark named the knn_cpu variant "avx2" or "kdtree" (nanoflann everywhere; see
+// variants.h) to check that every path returns the same neighbours. Read once per op call:
+// a variant this CPU cannot run raises ValueError.
 enum class FlatIsa { kNone, kAvx2, kAvx512 };
 FlatIsa flat_isa();
 

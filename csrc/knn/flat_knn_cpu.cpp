@@ -13,6 +13,8 @@
 #include <limits>
 #include <string>
 
+#include "variants.h"
+
 namespace unpwc_svdlo {
 
 namespace {
@@ -194,10 +196,7 @@ namespace avx2 {
 }  // namespace
 
 FlatIsa flat_isa() {
-  const char* env = std::getenv("UNPWC_SVDLO_KNN");
-  const std::string want = env == nullptr ? "auto" : env;
-  TORCH_CHECK_VALUE(want == "auto" || want == "avx512" || want == "avx2" || want == "kdtree",
-                    "UNPWC_SVDLO_KNN must be auto, avx512, avx2 or kdtree, got ", want);
+  const std::string want = variant(VariantOp::kKnnCpu);
 #if UNPWC_FLAT_X86
   __builtin_cpu_init();
   const bool avx512 = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
@@ -208,11 +207,12 @@ FlatIsa flat_isa() {
 #endif
   if (want == "kdtree") return FlatIsa::kNone;
   if (want == "avx512") {
-    TORCH_CHECK_VALUE(avx512, "UNPWC_SVDLO_KNN=avx512, but this CPU has no AVX-512");
+    TORCH_CHECK_VALUE(avx512, "the knn_cpu variant avx512 was named, but this CPU has no "
+                              "AVX-512");
     return FlatIsa::kAvx512;
   }
   if (want == "avx2") {
-    TORCH_CHECK_VALUE(avx2, "UNPWC_SVDLO_KNN=avx2, but this CPU has no AVX2");
+    TORCH_CHECK_VALUE(avx2, "the knn_cpu variant avx2 was named, but this CPU has no AVX2");
     return FlatIsa::kAvx2;
   }
   return avx512 ? FlatIsa::kAvx512 : avx2 ? FlatIsa::kAvx2 : FlatIsa::kNone;

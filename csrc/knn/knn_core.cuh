@@ -9,7 +9,7 @@
 // after all equal distances, so ties go to the lower index exactly as a stable sort of all
 // distances would give. Distances are ((dx*dx + dy*dy) + dz*dz), correctly rounded.
 //
-// The buffered scan (opt-in with UNPWC_KNN_SCAN=buffered, K >= 16)
+// The buffered scan (opt-in: the knn_cuda variant buffered, K >= 16)
 // gives the same list with less work where the queries of a warp are far apart: inserting
 // into a K-long register list costs about 2K instructions, and in the plain scan nearly
 // every candidate pays it, because some lane of the warp is inserting at almost every step
@@ -23,13 +23,14 @@
 // warp's queries are spatial neighbours (the network's clouds) they insert at the same steps
 // and the plain scan wastes little; there the buffer's vote and merges cost more than they
 // save, so it is not the default (docs/decisions.md, "knn on CUDA has four scans").
-// UNPWC_KNN_SCAN selects the scan for knn and estimate_normals.
+// The knn_cuda variant (variants.h) selects the scan for knn and estimate_normals.
 #pragma once
 
 #include <cstdlib>
 #include <cstring>
 
 #include "cuda_common.cuh"
+#include "variants.h"
 
 namespace unpwc_svdlo {
 
@@ -105,8 +106,8 @@ struct TopK {
   }
 };
 
-// The scans (UNPWC_KNN_SCAN): plain, pruned (the default) and buffered, all giving the same
-// bits. The pruned scan is the plain one that skips a tile when the block's queries cannot
+// The scans (the knn_cuda variants): plain, pruned (the default) and buffered, all giving the
+// same bits. The pruned scan is the plain one that skips a tile when the block's queries cannot
 // use it: while the tile loads, the block reduces its bounding box; each live query bounds
 // its distance to every point of the tile from below by its distance to the box (the same
 // correctly rounded operations on per-axis gaps no larger than its offsets to any tile point,
@@ -116,8 +117,8 @@ struct TopK {
 // lie close together and most tiles are skipped; on random-order clouds nearly none is and
 // the box costs a few instructions per point of the tile.
 //
-// The nearfirst scan (opt-in, UNPWC_KNN_SCAN=nearfirst; the same bits again) is the pruned one
-// visiting the tiles nearest first: it starts at the tile where the block's own queries would
+// The nearfirst scan (opt-in, the knn_cuda variant nearfirst; the same bits again) is the pruned
+// one visiting the tiles nearest first: it starts at the tile where the block's own queries would
 // sit if the reference cloud were laid out like the query cloud (the same tile when both are
 // one cloud) and wraps around. Candidates then arrive out of index order, so they enter by
 // (distance, index) (TopK::push_any), which gives the list the ascending scan builds, and a
@@ -131,21 +132,18 @@ constexpr int kScanPlain = 0, kScanPruned = 1, kScanBuffered = 2, kScanNearFirst
 template <int K>
 constexpr int kKnnBuffer = K >= 64 ? 4 : (K >= 16 ? 8 : 0);
 
-// The scan UNPWC_KNN_SCAN selects: "pruned" (the default), "plain", "buffered" or
-// "nearfirst".
+// The scan the knn_cuda variant names (variants.h): "pruned" (the default, also for "auto"),
+// "plain", "buffered" or "nearfirst".
 inline int knn_scan_mode() {
-  const char* env = std::getenv("UNPWC_KNN_SCAN");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "pruned") == 0) return kScanPruned;
-  if (std::strcmp(env, "plain") == 0) return kScanPlain;
-  if (std::strcmp(env, "buffered") == 0) return kScanBuffered;
-  if (std::strcmp(env, "nearfirst") == 0) return kScanNearFirst;
-  TORCH_CHECK_VALUE(false, "UNPWC_KNN_SCAN must be pruned, plain, buffered or nearfirst, got ",
-                    env);
+  const char* name = variant(VariantOp::kKnnCuda);
+  if (std::strcmp(name, "plain") == 0) return kScanPlain;
+  if (std::strcmp(name, "buffered") == 0) return kScanBuffered;
+  if (std::strcmp(name, "nearfirst") == 0) return kScanNearFirst;
   return kScanPruned;
 }
 
 // The kernel instance of the selected scan, given the four (buffered: pass the plain one
-// where K is below the buffered scan's 16); UNPWC_KNN_SCAN is read once.
+// where K is below the buffered scan's 16); the variant is read once a call.
 template <typename Kernel>
 Kernel knn_scan_kernel(Kernel plain, Kernel pruned, Kernel buffered, Kernel nearfirst) {
   switch (knn_scan_mode()) {

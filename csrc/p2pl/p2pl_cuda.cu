@@ -39,6 +39,7 @@
 #include "p2pl/eigh6.h"
 #include "p2pl/eigh6_lanes.cuh"
 #include "p2pl/p2pl_math.h"
+#include "variants.h"
 
 namespace unpwc_svdlo {
 namespace {
@@ -306,28 +307,23 @@ __global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
 }
 
 // Which forward: by default the row kernel + the warp-per-4-systems finish kernel (=split,
-// the fastest of the three where timed: docs/cuda.md); UNPWC_P2PL_KERNEL=fused runs the same finish in the row
-// pass's last block, =twopass the earlier one-thread-per-system eigh6 kernel.
+// the fastest of the three where timed: docs/cuda.md); the p2pl_cuda variant fused
+// (variants.h) runs the same finish in the row pass's last block, twopass the earlier
+// one-thread-per-system eigh6 kernel.
 enum class P2plKernel { kFused, kSplit, kTwoPass };
 
 P2plKernel p2pl_kernel_choice() {
-  const char* env = std::getenv("UNPWC_P2PL_KERNEL");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "split") == 0) return P2plKernel::kSplit;
-  if (std::strcmp(env, "fused") == 0) return P2plKernel::kFused;
-  if (std::strcmp(env, "twopass") == 0) return P2plKernel::kTwoPass;
-  TORCH_CHECK_VALUE(false, "UNPWC_P2PL_KERNEL must be fused, split or twopass, got ", env);
+  const char* name = variant(VariantOp::kP2plCuda);
+  if (std::strcmp(name, "fused") == 0) return P2plKernel::kFused;
+  if (std::strcmp(name, "twopass") == 0) return P2plKernel::kTwoPass;
   return P2plKernel::kSplit;
 }
 
 // How the row pass sums a warp's 27 entries: by default a reduce-scatter with a sixth of the
 // shuffles and the same bits as the trees (tests/test_cuda.py checks it for every forward);
-// UNPWC_P2PL_REDUCE=tree, 27 shfl_down trees.
+// the p2pl_cuda_reduce variant tree (variants.h), 27 shfl_down trees.
 bool p2pl_scatter_choice() {
-  const char* env = std::getenv("UNPWC_P2PL_REDUCE");
-  if (env == nullptr || *env == 0 || std::strcmp(env, "scatter") == 0) return true;
-  if (std::strcmp(env, "tree") == 0) return false;
-  TORCH_CHECK_VALUE(false, "UNPWC_P2PL_REDUCE must be tree or scatter, got ", env);
-  return false;
+  return std::strcmp(variant(VariantOp::kP2plCudaReduce), "tree") != 0;
 }
 
 // The check slots of a fused or split call (ws: the device workspace, slots 0 and 1).

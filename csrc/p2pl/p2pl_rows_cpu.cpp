@@ -14,6 +14,7 @@
 
 #include "p2pl/eigh6.h"
 #include "p2pl/p2pl_math.h"
+#include "variants.h"
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define UNPWC_X86 1
@@ -65,12 +66,11 @@ __attribute__((target("avx2"))) inline void interleave8(const float* x, const fl
 #endif
 
 #if UNPWC_X86
-// The AVX2 variants run where the CPU has AVX2, unless UNPWC_SVDLO_NO_AVX2 is set (the tests
-// use it to check that both variants agree bit for bit).
+// The AVX2 variants run where the CPU has AVX2, unless a test named the p2pl_cpu variant
+// "baseline" (variants.h) to check that both agree bit for bit.
 bool use_avx2() {
-  static const bool yes =
-      __builtin_cpu_supports("avx2") && std::getenv("UNPWC_SVDLO_NO_AVX2") == nullptr;
-  return yes;
+  static const bool cpu = __builtin_cpu_supports("avx2");
+  return cpu && variant(VariantOp::kP2plCpu)[0] == 'a';
 }
 #endif
 
