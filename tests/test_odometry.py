@@ -732,3 +732,41 @@ def test_trajectory_files_and_sequences(tmp_path):
             traj.save_kitti(tmp_path / "bad.txt", **kw)
     assert not (tmp_path / "bad.txt").exists()
     assert folder.is_dir()
+
+
+# -- runners ---------------------------------------------------------------------------------
+
+def test_every_runner_gives_the_same_trajectory_and_a_timeline(street):
+    """The serial, prefetching and staged runners (by name or instance) give the same poses
+    bit for bit; each keeps the seconds of its last run per stage; bad choices are refused
+    by name."""
+    from unpwc_svdlo.runners import (TIMELINE_STAGES, PrefetchRunner, SerialRunner,
+                                     StagedRunner)
+    scans = street[0][:5]
+    odo = make_odo(batch_size=2)
+    ref = odo.run(scans, progress=False, runner="serial")
+    assert isinstance(odo.runner, SerialRunner)
+    for runner in ("prefetch", "staged", PrefetchRunner(1), StagedRunner(3), SerialRunner()):
+        same_trajectory(odo.run(scans, progress=False, runner=runner), ref)
+        tl = odo.runner.timeline
+        assert tuple(tl) == TIMELINE_STAGES and all(v >= 0 for v in tl.values())
+        assert tl["per-frame steps"] > 0 and tl["network batch"] > 0   # batches of 2 pairs
+    assert odo.run(scans, progress=False, runner="staged").poses.shape == (5, 4, 4)
+    assert odo.runner.timeline["preparation"] > 0
+    with pytest.raises(ValueError, match="runner must be"):
+        odo.run(scans, progress=False, runner="threads")
+    with pytest.raises(ValueError, match="pass prefetch or a Runner instance, not both"):
+        odo.run(scans, progress=False, runner=StagedRunner(), prefetch=2)
+    with pytest.raises(ValueError, match="serial runner reads nothing ahead"):
+        odo.run(scans, progress=False, runner="serial", prefetch=2)
+    with pytest.raises(ValueError, match="depth must be None or an int >= 1"):
+        PrefetchRunner(0)
+
+
+def test_on_frame_sees_every_frame_as_it_is_done(street):
+    scans = street[0][:4]
+    seen = []
+    traj = make_odo().run(scans, progress=False,
+                          on_frame=lambda k, pose, info: seen.append((k, pose, info.index)))
+    assert [k for k, _, _ in seen] == [0, 1, 2, 3] == [i for _, _, i in seen]
+    np.testing.assert_array_equal(np.stack([p for _, p, _ in seen]), traj.poses)
