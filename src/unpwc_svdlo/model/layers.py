@@ -24,7 +24,7 @@ def mlp(channels: list[int], last_act: bool = True) -> nn.Sequential:
     for i, (a, b) in enumerate(zip(channels, channels[1:])):
         layers.append(nn.Linear(a, b))
         if last_act or i < len(channels) - 2:
-            layers.append(nn.LeakyReLU(LEAK))
+            layers.append(nn.LeakyReLU(LEAK, inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -89,7 +89,7 @@ class PointConv(nn.Module):
         self.k = k
         self.weightnet = WeightNet(weights)
         self.linear = nn.Linear((in_ch + 3) * weights, out)
-        self.act = nn.LeakyReLU(LEAK)
+        self.act = nn.LeakyReLU(LEAK, inplace=True)
 
     def forward(self, points, features, query, idx=None, rel=None):
         if idx is None:
