@@ -770,3 +770,18 @@ def test_on_frame_sees_every_frame_as_it_is_done(street):
                           on_frame=lambda k, pose, info: seen.append((k, pose, info.index)))
     assert [k for k, _, _ in seen] == [0, 1, 2, 3] == [i for _, _, i in seen]
     np.testing.assert_array_equal(np.stack([p for _, p, _ in seen]), traj.poses)
+
+
+def test_the_estimator_directly_gives_steps_poses(street):
+    """docs/odometry.md: odo.estimator's estimate of a pair is the pose step gives frame 1,
+    and it changes no state."""
+    scans = street[0][:3]
+    odo = make_odo()
+    est = odo.estimator
+    with torch.inference_mode():
+        a, b = (est.prepare(torch.from_numpy(s)) for s in scans[:2])
+        got = est.estimate([a], [b])[0]
+    assert est.index == 0 and got.reason is None and np.isfinite(got.score)
+    odo.step(scans[0])
+    # the pose is the motion projected onto SE(3) once more: equal to float64 precision
+    np.testing.assert_allclose(odo.step(scans[1]), got.motion, rtol=0, atol=1e-12)
