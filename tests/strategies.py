@@ -5,7 +5,6 @@ duplicates, collinear and coplanar clouds, integer grids (exact ties) and coordi
 from __future__ import annotations
 
 import contextlib
-import os
 
 import numpy as np
 import torch

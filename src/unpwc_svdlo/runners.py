@@ -22,7 +22,6 @@ measured on the calling thread (the stage thread's preparation as it reports it)
 from __future__ import annotations
 
 import time
-from collections import defaultdict
 
 import numpy as np
 import torch
