@@ -1,5 +1,7 @@
-"""Shared test configuration: hypothesis profiles and the `cuda` marker."""
+"""Shared test configuration: hypothesis profiles, the `cuda` marker and the `variant`
+fixture (kernel variants)."""
 
+import contextlib
 import os
 
 import pytest
@@ -21,17 +23,11 @@ HAS_CUDA = torch.cuda.is_available() and unpwc_svdlo.build_info()["cuda"]
 
 @pytest.fixture
 def variant():
-    """``variant(op, name)`` names the kernel variant ``op`` runs for the test (csrc/variants.h,
-    through the private ``_C._set_variant``); every op named goes back to its choice after."""
-    from unpwc_svdlo import _C
-    saved = {}
-
-    def use(op: str, name: str) -> None:
-        saved.setdefault(op, _C._variant(op))
-        _C._set_variant(op, name)
-    yield use
-    for op, name in saved.items():
-        _C._set_variant(op, name)
+    """``variant(op, name)`` names the kernel variant ``op`` runs for the rest of the test
+    (``ops.kernel_variant``); every op named goes back to its choice after."""
+    from unpwc_svdlo import ops
+    with contextlib.ExitStack() as stack:
+        yield lambda op, name: stack.enter_context(ops.kernel_variant(op, name))
 
 
 def pytest_collection_modifyitems(config, items):

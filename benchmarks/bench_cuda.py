@@ -12,7 +12,6 @@ Times are medians over CUDA-event-timed repetitions after warm-up.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import sys
@@ -23,18 +22,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _scan import street_scan  # noqa: E402
 
-from unpwc_svdlo import _C, build_info, ops  # noqa: E402
-
-
-@contextlib.contextmanager
-def variant(op: str, name: str):
-    """The kernel variant ``name`` of ``op`` (csrc/variants.h) inside the block."""
-    old = _C._variant(op)
-    _C._set_variant(op, name)
-    try:
-        yield
-    finally:
-        _C._set_variant(op, old)
+from unpwc_svdlo import build_info, ops  # noqa: E402
+from unpwc_svdlo.ops import kernel_variant as variant  # noqa: E402
 
 DEV = "cuda"
 

@@ -4,8 +4,6 @@ duplicates, collinear and coplanar clouds, integer grids (exact ties) and coordi
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import torch
 from hypothesis import strategies as st
@@ -80,18 +78,11 @@ def bad_clouds():
     return p, nrm, nan, inf
 
 
-@contextlib.contextmanager
 def scoped_variant(op: str, name: str):
-    """The kernel variant ``name`` of ``op`` (csrc/variants.h) inside the block, the op's own
-    choice restored after (also inside hypothesis tests, where function-scoped fixtures are
-    refused)."""
-    from unpwc_svdlo import _C
-    old = _C._variant(op)
-    _C._set_variant(op, name)
-    try:
-        yield
-    finally:
-        _C._set_variant(op, old)
+    """The kernel variant ``name`` of ``op`` inside the block (``ops.kernel_variant``; also
+    inside hypothesis tests, where function-scoped fixtures are refused)."""
+    from unpwc_svdlo import ops
+    return ops.kernel_variant(op, name)
 
 
 def knn_paths() -> list[str]:

@@ -142,10 +142,19 @@ def test_knn_above_the_simd_size_limit_uses_the_tree():
     check_knn(small, small, 65)
 
 
-def test_kernel_variant_names_are_checked():
+def test_kernel_variant_names_are_checked_and_the_choice_comes_back():
     from unpwc_svdlo import _C
     with pytest.raises(ValueError, match="knn_cpu takes auto, avx512, avx2, kdtree; got fastest"):
-        _C._set_variant("knn_cpu", "fastest")
+        with ops.kernel_variant("knn_cpu", "fastest"):
+            pass
     with pytest.raises(ValueError, match="unknown op"):
-        _C._set_variant("knn_gpu", "auto")
+        with ops.kernel_variant("knn_gpu", "auto"):
+            pass
+    pts = torch.randn(1, 300, 3)
+    want = ops.knn(pts, pts, 5)
+    with ops.kernel_variant("knn_cpu", "kdtree"):
+        assert _C._variant("knn_cpu") == "kdtree"
+        with ops.kernel_variant("knn_cpu", "auto"):
+            assert _C._variant("knn_cpu") == "auto"
+        assert torch.equal(ops.knn(pts, pts, 5)[0], want[0])
     assert _C._variant("knn_cpu") == "auto"

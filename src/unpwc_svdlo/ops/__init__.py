@@ -19,8 +19,8 @@ from unpwc_svdlo.ops import _registrations  # noqa: F401  (fake kernels, autogra
 
 _ops = torch.ops.unpwc_svdlo
 
-__all__ = ["drop_lowest", "estimate_normals", "estimate_normals_at", "farthest_point_sample", "group", "knn", "p2pl_solve",
-           "unchecked", "voxel_mean"]
+__all__ = ["drop_lowest", "estimate_normals", "estimate_normals_at", "farthest_point_sample", "group", "knn",
+           "kernel_variant", "p2pl_solve", "unchecked", "voxel_mean"]
 
 
 @contextlib.contextmanager
@@ -45,6 +45,29 @@ def unchecked() -> Iterator[None]:
         yield
     finally:
         unpwc_svdlo._ext._C._set_data_checks(before)
+
+
+@contextlib.contextmanager
+def kernel_variant(op: str, name: str) -> Iterator[None]:
+    """Run another kernel variant of an op inside the block, to compare variants (the tests
+    and ``benchmarks/bench_cuda.py`` do; it is not a tuning setting).
+
+    Each op picks its variant in code from the input and the device, and every variant
+    computes the same function. ``op`` and its names (csrc/variants.h): ``"knn_cpu"``
+    (``auto``, ``avx512``, ``avx2``, ``kdtree``), ``"p2pl_cpu"`` (``auto``, ``baseline``),
+    ``"knn_cuda"`` (``auto``, ``pruned``, ``plain``, ``buffered``, ``nearfirst``),
+    ``"fps_cuda"`` (``auto``, ``pruned2``, ``pruned``, ``block``, ``cluster``),
+    ``"p2pl_cuda"`` (``auto``, ``split``, ``fused``, ``twopass``), ``"p2pl_cuda_reduce"``
+    (``auto``, ``scatter``, ``tree``); ValueError for another. The setting is the whole
+    process's, not the thread's; the previous one comes back on exit. A variant the machine
+    cannot run (``avx512`` on a CPU without AVX-512) raises ValueError at the op's call.
+    """
+    before = unpwc_svdlo._ext._C._variant(op)
+    unpwc_svdlo._ext._C._set_variant(op, name)
+    try:
+        yield
+    finally:
+        unpwc_svdlo._ext._C._set_variant(op, before)
 
 
 def farthest_point_sample(points: torch.Tensor, m: int) -> torch.Tensor:
