@@ -65,7 +65,7 @@ from bench_kernels import cpu_model  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
 from unpwc_svdlo import odometry as odo_mod  # noqa: E402
-from unpwc_svdlo.runners import StagedRunner  # noqa: E402
+from unpwc_svdlo.runners import StagedRunner, make_runner  # noqa: E402
 from unpwc_svdlo.data import SimConfig, open_sequence, simulate, simulate_sequence  # noqa
 from unpwc_svdlo.model import ModelConfig  # noqa: E402
 
@@ -156,8 +156,8 @@ def throughput(args, device: str) -> list[dict]:
                                       args.cuda_graphs, passes, args.deskew)
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
                 (f", {passes} passes" if passes != 1 else "") + (", deskew" if args.deskew else "")
-            depth = args.prefetch or max(2, 2 * (1 if odo.estimator.sequential
-                                                 else odo.batch_size))
+            depth = make_runner(args.runner, args.prefetch, odo.device).read_ahead(
+                odo.estimator, odo.batch_size)
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
             # the side stream, the allocator's blocks) on CUDA; three frames on the CPU.
             warm = [seq[i] for i in range(min(len(seq), 3 if device == "cpu"

@@ -22,6 +22,7 @@ measured on the calling thread (the stage thread's preparation as it reports it)
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 
 import numpy as np
 import torch
@@ -66,7 +67,7 @@ def unreadable_frame(scan: UnreadableScan, bad_frames: str) -> _Frame:
     return _Frame("numpy", prep=BadFrame(scan.reason))
 
 
-class Runner:
+class Runner(ABC):
     """The interface: :meth:`steps` runs an estimator over scans. Subclasses choose the
     feed (:meth:`_open`)."""
 
@@ -76,9 +77,18 @@ class Runner:
     def __init__(self):
         self.timeline: dict[str, float] = {}
 
+    @abstractmethod
     def _open(self, est: Estimator, source, depth: int):
         """An iterator of scans or :class:`_Frame` s, and a function that closes it."""
-        raise NotImplementedError
+
+    def chunk_size(self, est: Estimator, batch_size: int) -> int:
+        """Frames a network batch takes: ``batch_size``, or 1 for a sequential estimator."""
+        return 1 if est.sequential else batch_size
+
+    def read_ahead(self, est: Estimator, batch_size: int) -> int:
+        """How many scans a run reads ahead: :attr:`depth`, else twice the chunk, at least 2."""
+        return max(2, 2 * self.chunk_size(est, batch_size)) if self.depth is None \
+            else self.depth
 
     def steps(self, est: Estimator, source, batch_size: int = 1):
         """Run ``est`` (from its current state) over the scans of ``source``: yields
@@ -86,9 +96,8 @@ class Runner:
         or the scan's torch.device. What the iterable raises, or a scan of the wrong type or
         shape, is raised at its frame, after the frames before it."""
         self.timeline = dict.fromkeys(TIMELINE_STAGES, 0.0)
-        size = 1 if est.sequential else batch_size
-        depth = max(2, 2 * size) if self.depth is None else self.depth
-        feed, close = self._open(est, source, depth)
+        size = self.chunk_size(est, batch_size)
+        feed, close = self._open(est, source, self.read_ahead(est, batch_size))
         try:
             for chunk, error in self._chunks(est, feed, size):
                 if chunk:
