@@ -22,7 +22,9 @@
 # lite"; DATA=/tmp/xd; WORKERS=14 simulation processes; DEVICE=cuda (cpu runs either stage
 # on the CPU, the extension as installed); STEPS=400 steps an epoch; EPOCHS=60 at most;
 # TEST_METHODS (default: each chosen model alone, with two passes and adapted: "D,L,D@2,L@2,
-# D+adapt,L+adapt", D and L standing for the chosen default and lite).
+# D+adapt,L+adapt", D and L standing for the chosen default and lite); TRAIN_SEQS and
+# VAL_SEQS (comma-separated names, default the split's train and val roles) train or choose
+# on a subset of them, for a shorter stage.
 set -uo pipefail
 OUT_DIR=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
 mkdir -p "$OUT_DIR" runs
@@ -33,7 +35,7 @@ STEPS=${STEPS:-400}; EPOCHS=${EPOCHS:-60}; TEST_METHODS=${TEST_METHODS:-D,L,D@2,
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT_DIR" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
-TRAIN=$(role train); VAL=$(role val); TEST=$(role test)
+TRAIN=${TRAIN_SEQS:-$(role train)}; VAL=${VAL_SEQS:-$(role val)}; TEST=$(role test)
 simulate() {
   python scripts/make_sim_data.py "$DATA" --split cross-domain --workers "$WORKERS" --only "$1" \
     >> "$OUT_DIR/sim.log" 2>&1 || { tail "$OUT_DIR/sim.log"; exit 1; }
