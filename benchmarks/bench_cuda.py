@@ -183,9 +183,9 @@ def main() -> None:
         naive = timed(lambda: naive_fps(pts, 2048), 3, warmup=1)
         add("farthest_point_sample", f"8192->2048 B={b}", ours, "naive loop", naive, "20x")
         want = ops.farthest_point_sample(pts, 2048)
-        # Every kernel by name, the default's included, for the record (pruned2: 8 warps,
-        # pruned: 32 warps, block: no pruning, cluster: 8 SMs a cloud).
-        for kind in ("pruned2", "pruned", "block", "cluster"):
+        # Both float32 kernels by name, the default's included, for the record (pruned2: 8
+        # warps; pruned: 32 warps, what devices without pruned2's shared memory run).
+        for kind in ("pruned2", "pruned"):
             with variant("fps_cuda", kind):
                 same = torch.equal(ops.farthest_point_sample(pts, 2048), want)
                 add("farthest_point_sample", f"8192->2048 B={b}", ours, f"ours, {kind} kernel",
@@ -216,23 +216,20 @@ def main() -> None:
     q1, r1 = q[:1].contiguous(), r[:1].contiguous()
     add("knn", "k=16 8192x8192 B=1", timed(lambda: ops.knn(q1, r1, 16), reps), "cdist+topk",
         timed(lambda: cdist_topk(q1, r1, 16), reps))
-    # The scans (the knn_cuda variants; pruned is the default) at the network's sizes, k=16 and 32
-    # over 8192 points, 32 clouds (16 frame pairs), in random order and sorted along x (the
-    # network's clouds come in voxel-cell order): each against the plain scan.
+    # At the network's sizes, k=16 and 32 over 8192 points, 32 clouds (16 frame pairs), in
+    # random order and sorted along x (the order decides how many tiles the scan skips),
+    # against cdist+topk.
     q32 = torch.randn(32, 8192, 3, device=DEV) * torch.tensor([30.0, 30.0, 2.0], device=DEV)
     order = q32[..., 0].argsort(-1)
     sorted32 = torch.gather(q32, 1, order[..., None].expand(-1, -1, 3)).contiguous()
     for label, cloud in (("random order", q32), ("sorted along x", sorted32)):
         for k in (16, 32):
-            times, results = {}, {}
-            for mode in ("plain", "pruned", "buffered", "nearfirst"):
-                with variant("knn_cuda", mode):
-                    times[mode] = timed(lambda: ops.knn(cloud, cloud, k), reps)
-                    results[mode] = ops.knn(cloud, cloud, k)
-            for mode in ("pruned", "buffered", "nearfirst"):
-                same = all(torch.equal(a, b) for a, b in zip(results[mode], results["plain"]))
-                add("knn", f"k={k} 8192x8192 B=32, {label}", times[mode], f"ours, {mode} vs plain",
-                    times["plain"], same_bits=same)
+            ours = timed(lambda: ops.knn(cloud, cloud, k), reps)
+            peer = timed(lambda: cdist_topk(cloud, cloud, k), reps)
+            same = float((ops.knn(cloud, cloud, k)[1] == cdist_topk(cloud, cloud, k).indices)
+                         .float().mean())
+            add("knn", f"k={k} 8192x8192 B=32, {label}", ours, "cdist+topk", peer,
+                idx_agreement=same)
     # group at the network's largest gathers (16 pairs, 8192 points, k=32 neighbourhoods):
     # 131 channels (element path), 32 (16-byte packs), 3 (positions), against advanced
     # indexing, with the bytes it moves per ms (output written plus output-sized reads).
@@ -275,30 +272,19 @@ def main() -> None:
         timed(lambda: torch_pinv(src, tgt, nrm), 3, warmup=1))
     add("p2pl_solve", "1000 x 8192 rows", ours, "bandwidth floor", floor_ms)
 
-    def p2pl_other(case, ours_ms, fn):  # every forward by name (p2pl_cuda), same run, with
-        for kind in ("split", "fused", "twopass"):  # each warp reduction (p2pl_cuda_reduce)
-            for reduce in ("tree", "scatter"):
-                with variant("p2pl_cuda", kind), variant("p2pl_cuda_reduce", reduce):
-                    add("p2pl_solve", case, ours_ms, f"ours, {kind} kernel, {reduce}",
-                        timed(fn, reps))
-
-    p2pl_other("1000 x 8192 rows", ours, lambda: ops.p2pl_solve(src, tgt, nrm))
     w = torch.rand(B, N, device=DEV) + 0.1
     ours_w = timed(lambda: ops.p2pl_solve(src, tgt, nrm, w), reps)
     add("p2pl_solve", "weighted 1000 x 8192", ours_w, "bandwidth floor",
         floor_ms * 10 / 9)
-    p2pl_other("weighted 1000 x 8192", ours_w, lambda: ops.p2pl_solve(src, tgt, nrm, w))
     for rows_n in (64, 2048):  # few rows: the per-system eigen-solve and launch latency
         sn, tn, nn = (t[:, :rows_n].contiguous() for t in (src, tgt, nrm))
         ours_n = timed(lambda: ops.p2pl_solve(sn, tn, nn), reps)
         add("p2pl_solve", f"1000 x {rows_n} rows", ours_n, "bandwidth floor",
             floor_ms * rows_n / N)
-        p2pl_other(f"1000 x {rows_n} rows", ours_n, lambda: ops.p2pl_solve(sn, tn, nn))
     s1, t1, n1 = (t[:1].contiguous() for t in (src, tgt, nrm))
     ours_1 = timed(lambda: ops.p2pl_solve(s1, t1, n1), reps)
     add("p2pl_solve", "1 x 8192 rows", ours_1, "torch.linalg.lstsq",
         timed(lambda: torch_lstsq(s1, t1, n1), reps))
-    p2pl_other("1 x 8192 rows", ours_1, lambda: ops.p2pl_solve(s1, t1, n1))
     sg, tg, ng = (t.clone().requires_grad_() for t in (src, tgt, nrm))
     x, _ = ops.p2pl_solve(sg, tg, ng)
     gx = torch.randn_like(x)

@@ -8,17 +8,14 @@ namespace {
 
 struct OpVariants {
   const char* op;
-  const char* names[6];  // "auto" first, then the variants by name; nullptr ends the list
+  const char* names[5];  // "auto" first, then the variants by name; nullptr ends the list
 };
 
 // In VariantOp's order.
 constexpr OpVariants kOps[] = {
     {"knn_cpu", {"auto", "avx512", "avx2", "kdtree", nullptr}},
     {"p2pl_cpu", {"auto", "baseline", nullptr}},
-    {"knn_cuda", {"auto", "pruned", "plain", "buffered", "nearfirst", nullptr}},
-    {"fps_cuda", {"auto", "pruned2", "pruned", "block", "cluster", nullptr}},
-    {"p2pl_cuda", {"auto", "split", "fused", "twopass", nullptr}},
-    {"p2pl_cuda_reduce", {"auto", "scatter", "tree", nullptr}},
+    {"fps_cuda", {"auto", "pruned2", "pruned", nullptr}},
 };
 constexpr int kNumOps = sizeof(kOps) / sizeof(kOps[0]);
 

@@ -11,7 +11,7 @@
 
 namespace unpwc_svdlo {
 
-enum class VariantOp { kKnnCpu, kP2plCpu, kKnnCuda, kFpsCuda, kP2plCuda, kP2plCudaReduce };
+enum class VariantOp { kKnnCpu, kP2plCpu, kFpsCuda };
 
 // The name of the variant named for ``op``: "auto" unless a test or benchmark named one.
 // Cheap (one relaxed atomic load), callable inside parallel regions.

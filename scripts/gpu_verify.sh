@@ -2,8 +2,8 @@
 # Check and time the CUDA kernels on a GPU machine (no simulation, no training), in order of
 # what matters most, so that a run cut short still leaves the first steps' logs in OUT_DIR:
 #   1. build the CUDA extension (scripts/gpu_build.sh) and copy it to OUT_DIR/_C.so;
-#   2. the kernel-level CUDA tests (tests/test_cuda.py: every kernel variant, including the
-#      selectable FPS kernels and p2pl forwards); with TEST_K only those that match it first
+#   2. the kernel-level CUDA tests (tests/test_cuda.py: every kernel, both float32 FPS
+#      kernels by name); with TEST_K only those that match it first
 #      (pytest -k), the others after the benchmarks;
 #   3. bench_cuda.py (every op and every selectable kernel in one run);
 #   4. bench_odometry.py on CUDA (pipelined, with run's CUDA stage thread by default, and

@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from strategies import bad_clouds, clouds, dtypes, make_cloud, p2pl_problem, scoped_variant
+from strategies import bad_clouds, clouds, dtypes, make_cloud, p2pl_problem
 from unpwc_svdlo import ops
 from unpwc_svdlo.ops import _reference as ref
 
@@ -39,17 +39,17 @@ def test_fps_cuda_equals_cpu_and_naive_loop(pts, data, dtype):
 
 
 # The fps_cuda variants: the 8-warp and 32-warp pruned kernels (float32, 1025..8192 points;
-# pruned2 is the default), the plain register kernel and the cluster kernel.
-FPS_KERNELS = ["pruned2", "pruned", "block", "cluster"]
+# pruned2 where the device has its shared memory, pruned elsewhere).
+FPS_KERNELS = ["pruned2", "pruned"]
 
 
 @pytest.mark.parametrize("kernel", FPS_KERNELS)
 @pytest.mark.parametrize("n", [1000, 1500, 3000, 5000, 8192, 9000])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fps_cuda_every_kernel(kernel, n, dtype, variant):
-    # The pruned2 and pruned (float32), plain-register (1, 2, 4, 8 points per thread) and
-    # cluster kernels, and the beyond-8192 kernel; lidar-like anisotropy, and a grid with exact
-    # ties.
+    # The pruned2 and pruned kernels (float32), the register kernel (1, 2, 4, 8 points per
+    # thread: float64, and float32 up to 1024 points) and the beyond-8192 kernel; lidar-like
+    # anisotropy, and a grid with exact ties.
     variant("fps_cuda", kernel)
     pts = (torch.randn(2, n, 3, dtype=torch.float64) * torch.tensor([30.0, 30.0, 2.0])).to(dtype)
     grid = make_cloud("grid", 1, n, n, dtype)
@@ -59,19 +59,21 @@ def test_fps_cuda_every_kernel(kernel, n, dtype, variant):
         assert torch.equal(got, ops.farthest_point_sample(cloud, m))
 
 
-@pytest.mark.parametrize("kernel", FPS_KERNELS)
+# float64 clouds of these sizes take the register kernel whatever the variant.
+@pytest.mark.parametrize("kernel, dtype", [("pruned2", torch.float32), ("pruned", torch.float32),
+                                           ("auto", torch.float64)])
 @pytest.mark.parametrize("n", [1025, 2048, 4097, 8192])
-def test_fps_cuda_every_kernel_edges(kernel, n, variant):
+def test_fps_cuda_every_kernel_edges(kernel, dtype, n, variant):
     # Every kernel at the edges of its range (1025: just past one point per thread, 4097, 8192:
     # full), m = 1 and m = N, batch 1 and 10, exact ties, duplicates, one repeated point.
     variant("fps_cuda", kernel)
     g = torch.Generator().manual_seed(n)
     lidar = (torch.randn(10, n, 3, generator=g, dtype=torch.float64)
-             * torch.tensor([30.0, 30.0, 2.0])).float()
-    same = torch.randn(1, 1, 3, generator=g).expand(1, n, 3).contiguous()
+             * torch.tensor([30.0, 30.0, 2.0])).to(dtype)
+    same = torch.randn(1, 1, 3, generator=g).to(dtype).expand(1, n, 3)
     cases = [(lidar, min(n, 2048)), (lidar[:1], min(n, 2048)), (lidar[:1], 1), (lidar[:1], n),
-             (make_cloud("grid", 2, n, n), n), (make_cloud("duplicates", 2, n, n + 1), n),
-             (same, n)]
+             (make_cloud("grid", 2, n, n, dtype), n),
+             (make_cloud("duplicates", 2, n, n + 1, dtype), n), (same.contiguous(), n)]
     for cloud, m in cases:
         got = ops.farthest_point_sample(cu(cloud), m).cpu()
         assert torch.equal(got, ops.farthest_point_sample(cloud, m)), (cloud.shape, m)
@@ -79,12 +81,6 @@ def test_fps_cuda_every_kernel_edges(kernel, n, variant):
         for cloud in (lidar[:1], make_cloud("grid", 1, n, 3), make_cloud("duplicates", 1, n, 4)):
             assert torch.equal(ops.farthest_point_sample(cu(cloud), n).cpu(),
                                ref.farthest_point_sample(cloud, n))
-
-
-def test_fps_cuda_unknown_kernel_name():
-    from unpwc_svdlo import _C
-    with pytest.raises(ValueError, match="fps_cuda takes auto, pruned2, pruned, block, cluster"):
-        _C._set_variant("fps_cuda", "nope")
 
 
 def test_fps_cuda_exact_ties_and_duplicates():
@@ -128,12 +124,29 @@ def test_knn_cuda_every_k_bucket_and_large_k(k):
     assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
 
 
+def _clear_normals(pts, d, order, normals, k):
+    """Where ``normals`` (B, N, 3) of ``pts`` (CPU) are determined: the k-th neighbour strictly
+    closer than the (k+1)-th (no tie decides the neighbourhood), a smallest covariance
+    eigenvalue well separated from the next, and the sign decided (as in
+    test_normals_cuda_equal_cpu). ``d``, ``order``: every point's sorted squared distances to
+    the cloud's points and their stable order."""
+    n = pts.shape[1]
+    well = d[..., k - 1] < d[..., k] if k < n else torch.ones(pts.shape[:2], dtype=torch.bool)
+    nb = ref.group(pts.double(), order[..., :k])
+    c = nb - nb.mean(2, keepdim=True)
+    ev = torch.linalg.eigvalsh(c.transpose(-1, -2) @ c)
+    well &= (ev[..., 1] - ev[..., 0]) > 1e-3 * ev[..., 2].clamp(min=1e-30)
+    well &= (normals.double() * pts.double()).sum(-1).abs() > 1e-3 * pts.double().norm(dim=-1)
+    return well
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_knn_and_normals_scans_give_the_same_bits(variant, dtype):
-    """The pruned scan (the default) and the buffered one (k >= 16) return the plain scan's
-    bits (knn/knn_core.cuh): many tiles, exact ties (an integer grid, in cell order so that
-    tiles are pruned), duplicates, random order (little pruning), every k bucket, partial
-    blocks and tiles, float32 and float64; and the reference's."""
+def test_knn_and_normals_scan_on_pruned_and_unpruned_clouds(dtype):
+    """The scan (knn/knn_core.cuh, which skips tiles no query of a block can use) returns the
+    reference's bits: many tiles, exact ties (an integer grid, in cell order so that tiles are
+    pruned), duplicates, random order (little pruning), sorted along x, every k bucket,
+    partial blocks and tiles, float32 and float64. estimate_normals, on the same scan, as the
+    CPU's wherever the normal is determined."""
     g = torch.Generator().manual_seed(7)
     grid = torch.stack(torch.meshgrid(*[torch.arange(17.0)] * 3, indexing="ij"), -1)
     street = torch.randn(2, 2777, 3, generator=g) * torch.tensor([30.0, 30.0, 2.0])
@@ -141,25 +154,21 @@ def test_knn_and_normals_scans_give_the_same_bits(variant, dtype):
                (torch.randn(2, 3000, 3, generator=g) * 20).round(),           # duplicates
                street,                                                        # random order
                street[:, street[0, :, 0].argsort()]]                          # sorted along x
-    for pts in clouds_:
-        pts = cu(pts.to(dtype).contiguous())
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    for host in clouds_:
+        host = host.to(dtype).contiguous()
+        pts = cu(host)
         query = pts[:, ::3].contiguous()
+        d, order = ref._sqdist(host[:, :, None], host[:, None]).sort(dim=-1, stable=True)
         for k in (1, 8, 16, 17, 32, 33, 64):
-            variant("knn_cuda", "plain")
-            want = ops.knn(query, pts, k)
-            want_n = ops.estimate_normals(pts, k) if k >= 3 else None   # a plane needs 3
-            for mode in ("pruned", "auto", "buffered", "nearfirst"):    # auto: the default
-                variant("knn_cuda", mode)
-                got = ops.knn(query, pts, k)
-                assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (mode, k)
-                if want_n is not None:
-                    assert torch.equal(ops.estimate_normals(pts, k), want_n), (mode, k)
-        variant("knn_cuda", "auto")
-        rdist, ridx = ref.knn(query.cpu(), pts.cpu(), 32)
-        dist, idx = ops.knn(query, pts, 32)
-        assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx)
-    with pytest.raises(ValueError, match="knn_cuda takes auto, pruned, plain, buffered"):
-        variant("knn_cuda", "nope")
+            rdist, ridx = ref.knn(query.cpu(), host, k)
+            dist, idx = ops.knn(query, pts, k)
+            assert torch.equal(dist.cpu(), rdist) and torch.equal(idx.cpu(), ridx), k
+            if k >= 3:                                              # a plane needs 3
+                got = ops.estimate_normals(pts, k).cpu()
+                want = ops.estimate_normals(host, k)
+                well = _clear_normals(host, d, order, want, k)
+                assert torch.all((got - want).abs().amax(-1)[well] <= tol), k
 
 
 def test_knn_cuda_no_range_cap_and_float64():
@@ -296,23 +305,13 @@ def test_normals_cuda_every_k_bucket(k):
 
 
 # ---------------------------------------------------------------- p2pl_solve
-P2PL_KERNELS = ["split", "fused", "twopass"]  # the p2pl_cuda variants, the default first
-
-
-def p2pl_kernel(kernel):
-    """The p2pl_cuda variant ``kernel`` inside the block."""
-    return scoped_variant("p2pl_cuda", kernel)
-
-
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
 @given(b=st.integers(1, 4), n=st.integers(1, 5000), seed=st.integers(0, 10**6),
        weighted=st.booleans(), dtype=dtypes)
 @settings(max_examples=30)
-def test_p2pl_cuda_matches_cpu_and_svd(kernel, b, n, seed, weighted, dtype):
+def test_p2pl_cuda_matches_cpu_and_svd(b, n, seed, weighted, dtype):
     src, tgt, nrm, w = p2pl_problem(b, n, seed, dtype)
     w = w if weighted else None
-    with p2pl_kernel(kernel):
-        x, ev, ne = _ops.p2pl_solve(*cu(src, tgt, nrm, w), None)
+    x, ev, ne = _ops.p2pl_solve(*cu(src, tgt, nrm, w), None)
     cx, cev, cne = _ops.p2pl_solve(src, tgt, nrm, w, None)
     rx, rev = ref.p2pl_solve(src, tgt, nrm, w)
     tol = 1e-9 if dtype == torch.float64 else 1e-4    # as test_p2pl.py
@@ -331,14 +330,12 @@ def test_p2pl_cuda_matches_cpu_and_svd(kernel, b, n, seed, weighted, dtype):
         assert torch.all(err[good] <= 50 * tol * cond[good].clamp(min=1))
 
 
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
-def test_p2pl_cuda_degenerate_and_large_batch(kernel):
+def test_p2pl_cuda_degenerate_and_large_batch():
     # A plane: three eigenvalues vanish and x stays finite; 1000 systems at once.
     src, tgt, nrm, w = p2pl_problem(1000, 300, 1, torch.float32)
     nrm[:10] = torch.tensor([0.0, 0.0, 1.0])
     src[:10, :, 2] = 0.0
-    with p2pl_kernel(kernel):
-        x, ev = ops.p2pl_solve(*cu(src, tgt, nrm, w))
+    x, ev = ops.p2pl_solve(*cu(src, tgt, nrm, w))
     cx, cev = ops.p2pl_solve(src, tgt, nrm, w)
     assert torch.isfinite(x).all()
     assert torch.all(ev[:10, :3].cpu().abs() <= 1e-5 * ev[:10, -1:].cpu())
@@ -384,15 +381,13 @@ def _p2pl_degenerate_cases(dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
-def test_p2pl_cuda_rank_deficient_matches_cpu(kernel, dtype):
+def test_p2pl_cuda_rank_deficient_matches_cpu(dtype):
     # Eigenvalues to tol of the largest; where the pinv's kept set is clear-cut (the dropped
     # eigenvalues far under rtol * the largest, the kept ones far above), x as the CPU's.
     tol = 1e-9 if dtype == torch.float64 else 1e-4
     rtol = 1e-12 if dtype == torch.float64 else 1e-6
     for name, src, tgt, nrm, w in _p2pl_degenerate_cases(dtype):
-        with p2pl_kernel(kernel):
-            x, ev, ne = _ops.p2pl_solve(*cu(src, tgt, nrm, w), None)
+        x, ev, ne = _ops.p2pl_solve(*cu(src, tgt, nrm, w), None)
         cx, cev, cne = _ops.p2pl_solve(src, tgt, nrm, w, None)
         x, ev, ne = cpu(x, ev, ne)
         assert torch.isfinite(x).all() and torch.isfinite(ev).all(), name
@@ -412,32 +407,22 @@ def test_p2pl_cuda_rank_deficient_matches_cpu(kernel, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_p2pl_cuda_fused_equals_twopass_and_is_deterministic(dtype):
-    # The forwards share the row pass and add the partials in the same order: identical
-    # normal equations; fused and split share the finish: identical outputs; eigenvalues and
-    # x of twopass differ by the eigen-solvers' rounding only. The fused finish is
-    # deterministic whichever block of a system arrives last.
+def test_p2pl_cuda_is_deterministic_and_per_system(dtype):
+    # The partials are added in block order whatever finishes first: the same bits on every
+    # run. Each system is finished by its own segment of 8 lanes, so its outputs do not depend
+    # on the call's other systems or on which segment of a warp it lands in.
     src, tgt, nrm, w = cu(*p2pl_problem(64, 9000, 11, dtype))
-    with p2pl_kernel("fused"):
-        runs = [_ops.p2pl_solve(src, tgt, nrm, w, None) for _ in range(3)]
-    with p2pl_kernel("split"):
-        runs.append(_ops.p2pl_solve(src, tgt, nrm, w, None))
-    with p2pl_kernel("twopass"):
-        x2, ev2, ne2 = _ops.p2pl_solve(src, tgt, nrm, w, None)
-    for x, ev, ne in runs[1:]:
-        assert torch.equal(x, runs[0][0]) and torch.equal(ev, runs[0][1])
-        assert torch.equal(ne, runs[0][2])
-    x, ev, ne = runs[0]
-    assert torch.equal(ne, ne2)
-    tol = 1e-12 if dtype == torch.float64 else 1e-5
-    torch.testing.assert_close(ev, ev2, rtol=0, atol=tol * float(ev2.abs().max()))
-    err = (x - x2).norm(dim=1) / x2.norm(dim=1)
-    cond = ev2[:, -1] / ev2[:, 0]
-    assert torch.all(err <= 50 * tol * cond.clamp(min=1))
+    runs = [_ops.p2pl_solve(src, tgt, nrm, w, None) for _ in range(3)]
+    for run in runs[1:]:
+        for got, want in zip(run, runs[0]):
+            assert torch.equal(got, want)
+    for lo, hi in ((1, 2), (3, 10), (5, 64)):
+        part = _ops.p2pl_solve(src[lo:hi], tgt[lo:hi], nrm[lo:hi], w[lo:hi], None)
+        for got, want in zip(part, runs[0]):
+            assert torch.equal(got, want[lo:hi]), (lo, hi)
 
 
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
-def test_p2pl_cuda_bad_input_both_kernels(kernel):
+def test_p2pl_cuda_bad_input():
     P, NRM, NAN, INF = bad_clouds()
     big = p2pl_problem(3, 5000, 4, torch.float32)             # several blocks per system
     bad_w = big[3].clone()
@@ -455,48 +440,14 @@ def test_p2pl_cuda_bad_input_both_kernels(kernel):
         (cu(big[0], big[1], big[2], nan_w) + (None,), "got nan (system 1, row 17)"),
         (cu(nan_src, big[1], big[2], None) + (None,), "system 2 has non-finite"),
     ]
-    with p2pl_kernel(kernel):
-        for args, words in cases:
-            with pytest.raises(ValueError) as info:
-                _ops.p2pl_solve(*args)
-            assert words in str(info.value)
-            torch.cuda.synchronize()  # the device is still healthy
-        x, _, _ = _ops.p2pl_solve(*cu(*big), None)                 # and the next call works
+    for args, words in cases:
+        with pytest.raises(ValueError) as info:
+            _ops.p2pl_solve(*args)
+        assert words in str(info.value)
+        torch.cuda.synchronize()  # the device is still healthy
+    x, _, _ = _ops.p2pl_solve(*cu(*big), None)                     # and the next call works
     cx, _, _ = _ops.p2pl_solve(*big, None)
     torch.testing.assert_close(x.cpu(), cx, rtol=1e-3, atol=1e-3 * float(cx.abs().max()))
-
-
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
-@given(b=st.integers(1, 5), n=st.integers(1, 9000), seed=st.integers(0, 10**6),
-       weighted=st.booleans(), dtype=dtypes)
-@settings(max_examples=15)
-def test_p2pl_cuda_scatter_reduce_gives_the_tree_bits(kernel, b, n, seed, weighted, dtype):
-    # The scatter reduction (the default) sums a warp's 27 entries by a
-    # reduce-scatter that pairs the same lanes in the same order as the 27 shfl_down trees
-    # (the p2pl_cuda_reduce variant tree): the same bits everywhere, with blocks that are full, partial
-    # (n not a multiple of 2048) and nearly empty; and unset means scatter.
-    src, tgt, nrm, w = cu(*p2pl_problem(b, n, seed, dtype))
-    w = w if weighted else None
-    with p2pl_kernel(kernel):
-        with scoped_variant("p2pl_cuda_reduce", "tree"):
-            want = _ops.p2pl_solve(src, tgt, nrm, w, None)
-        with scoped_variant("p2pl_cuda_reduce", "scatter"):
-            got = _ops.p2pl_solve(src, tgt, nrm, w, None)
-        default = _ops.p2pl_solve(src, tgt, nrm, w, None)
-    for g, d in zip(got, default):
-        assert torch.equal(g, d)
-    for g, e in zip(got, want):
-        assert torch.equal(g, e)
-
-
-def test_p2pl_cuda_unknown_reduce_name(variant):
-    with pytest.raises(ValueError, match="p2pl_cuda_reduce takes auto, scatter, tree; got nope"):
-        variant("p2pl_cuda_reduce", "nope")
-
-
-def test_p2pl_cuda_unknown_kernel_name(variant):
-    with pytest.raises(ValueError, match="p2pl_cuda takes auto, split, fused, twopass; got nope"):
-        variant("p2pl_cuda", "nope")
 
 
 @pytest.mark.parametrize("weighted", [False, True])
@@ -532,10 +483,8 @@ def test_gradcheck_group_cuda():
     assert torch.autograd.gradcheck(lambda a: ops.group(a, idx), (f,))
 
 
-@pytest.mark.parametrize("kernel", P2PL_KERNELS)
 @pytest.mark.parametrize("weighted", [False, True])
-def test_gradcheck_p2pl_cuda(weighted, kernel, variant):
-    variant("p2pl_cuda", kernel)
+def test_gradcheck_p2pl_cuda(weighted):
     src, tgt, nrm, w = p2pl_problem(2, 30, 2, torch.float64, noise=0.3)
     args = [t.to(DEV).requires_grad_() for t in (src, tgt, nrm, w)]
     if weighted:

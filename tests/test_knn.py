@@ -158,3 +158,16 @@ def test_kernel_variant_names_are_checked_and_the_choice_comes_back():
             assert _C._variant("knn_cpu") == "auto"
         assert torch.equal(ops.knn(pts, pts, 5)[0], want[0])
     assert _C._variant("knn_cpu") == "auto"
+
+
+def test_the_cuda_variants_left_are_the_fps_kernels():
+    # Only fps_cuda keeps CUDA variants (the kernel for devices without pruned2's shared
+    # memory); knn_cuda, p2pl_cuda and p2pl_cuda_reduce were single-kernel ops once their
+    # losing variants went, so they are unknown ops. The table is there in CPU builds too.
+    with pytest.raises(ValueError, match="fps_cuda takes auto, pruned2, pruned; got block"):
+        with ops.kernel_variant("fps_cuda", "block"):
+            pass
+    for op in ("knn_cuda", "p2pl_cuda", "p2pl_cuda_reduce"):
+        with pytest.raises(ValueError, match="unknown op"):
+            with ops.kernel_variant(op, "auto"):
+                pass

@@ -10,17 +10,16 @@
 // are double-buffered). Distances are ((dx*dx + dy*dy) + dz*dz) with explicit round-to-
 // nearest operations, so the indices equal the CPU twin's and the naive loop's exactly.
 // float32 clouds of 1025..8192 points take pruned kernels (Morton-sorted buckets whose box
-// test skips, exactly, the points a sample cannot reach): pruned2 (8 warps, the default) or
-// pruned (32 warps). Larger clouds take a kernel that keeps the distances in global memory.
+// test skips, exactly, the points a sample cannot reach): pruned2 (8 warps) where the device
+// has its shared memory, else pruned (32 warps). Larger clouds take a kernel that keeps the
+// distances in global memory.
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
-#include <cooperative_groups.h>
 #include <torch/library.h>
 
 #include <cub/block/block_radix_sort.cuh>
 
 #include <atomic>
-#include <cstdlib>
 #include <cstring>
 #include <type_traits>
 
@@ -579,128 +578,6 @@ __global__ void __launch_bounds__(kMaxThreads)
   }
 }
 
-// sm_90: one thread-block cluster of kCl blocks per cloud (up to 8192 points), each block
-// holding 1/kCl of the points in registers, so eight SMs share a cloud's arithmetic. One
-// cluster barrier per iteration: every warp publishes its winner in its block's shared memory,
-// then every warp reads all kCl * kClWarps winners through distributed shared memory and
-// reduces them itself.
-constexpr int kCl = 8;
-constexpr int kClThreads = 128;
-constexpr int kClWarps = kClThreads / 32;
-
-template <typename T>
-struct ClusterSlot {
-  typename KeyOf<T>::type key;
-  uint32_t idx;
-  T xyz[3];
-};
-
-template <typename T, int P>
-__global__ void __launch_bounds__(kClThreads)
-    fps_cluster_kernel(const T* __restrict__ points, int64_t n, int64_t m, int64_t chunk,
-                       int64_t* __restrict__ out) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  namespace cg = cooperative_groups;
-  using K = typename KeyOf<T>::type;
-  cg::cluster_group cluster = cg::this_cluster();
-  const unsigned rank = cluster.block_rank();
-  const int64_t cloud = blockIdx.x / kCl;
-  const T* pts = points + 3 * n * cloud;
-  const int64_t lo = rank * chunk;
-  const int64_t hi = lo + chunk < n ? lo + chunk : n;
-  const int count = static_cast<int>(hi > lo ? hi - lo : 0);
-  __shared__ ClusterSlot<T> slots[2][kClWarps];
-  __shared__ T local[kClThreads * P][3];  // this block's points, for the winner's coordinates
-  const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
-  T x[P], y[P], z[P], md[P];
-#pragma unroll
-  for (int j = 0; j < P; ++j) {
-    const int li = tid + j * kClThreads;
-    const bool live = li < count;
-    x[j] = live ? pts[3 * (lo + li)] : T(0);
-    y[j] = live ? pts[3 * (lo + li) + 1] : T(0);
-    z[j] = live ? pts[3 * (lo + li) + 2] : T(0);
-    // Padding starts (and stays) at distance 0; it is never picked (see below).
-    md[j] = live ? dev_inf<T>() : T(0);
-    local[li][0] = x[j];
-    local[li][1] = y[j];
-    local[li][2] = z[j];
-  }
-  T q[3] = {pts[0], pts[1], pts[2]};
-  if (rank == 0 && tid == 0) out[m * cloud] = 0;
-  __syncthreads();
-  for (int64_t s = 1; s < m; ++s) {
-    const int buf = static_cast<int>(s & 1);
-    T best = T(0);
-#pragma unroll
-    for (int j = 0; j < P; ++j) {
-      const T d = sqdist3_dev(x[j], y[j], z[j], q[0], q[1], q[2]);
-      md[j] = d < md[j] ? d : md[j];
-      best = md[j] > best ? md[j] : best;
-    }
-    // The lowest j attaining the maximum: the lowest index (indices ascend with j). Padding
-    // (distance 0, highest j) can tie only when all of this thread's points are at 0, and
-    // then a live j below it wins; a thread of padding alone offers nothing.
-    int bj = 0;
-#pragma unroll
-    for (int j = P - 1; j >= 0; --j) bj = md[j] == best ? j : bj;
-    const int li = tid + bj * kClThreads;
-    const uint32_t idx = li < count ? static_cast<uint32_t>(lo + li) : kNoIndex;
-    K wk;
-    uint32_t wi;
-    warp_argmax(idx == kNoIndex ? K::zero() : K::of(best), idx, wk, wi);
-    if (idx == wi || (wi == kNoIndex && lane == 0)) {
-      ClusterSlot<T>& slot = slots[buf][warp];
-      slot.key = wk;
-      slot.idx = wi;
-      for (int a = 0; a < 3; ++a) slot.xyz[a] = wi == kNoIndex ? T(0) : local[li][a];
-    }
-    cluster.sync();
-    const ClusterSlot<T>* remote =
-        cluster.map_shared_rank(&slots[buf][lane % kClWarps], lane / kClWarps);
-    const K ck = remote->key;
-    const uint32_t ci = remote->idx;
-    const T cx = remote->xyz[0], cy = remote->xyz[1], cz = remote->xyz[2];
-    K gk;
-    uint32_t gi;
-    warp_argmax(ck, ci, gk, gi);
-    const int src = __ffs(__ballot_sync(kFullMask, ci == gi)) - 1;
-    q[0] = __shfl_sync(kFullMask, cx, src);
-    q[1] = __shfl_sync(kFullMask, cy, src);
-    q[2] = __shfl_sync(kFullMask, cz, src);
-    if (rank == 0 && tid == 0) out[m * cloud + s] = gi;
-  }
-  cluster.sync();  // no block leaves while others may still read its slots
-#endif
-}
-
-template <typename T, int P>
-void launch_cluster(const Tensor& pts, int64_t B, int64_t N, int64_t m, Tensor& idx) {
-  cudaLaunchConfig_t cfg = {};
-  cfg.gridDim = dim3(static_cast<unsigned>(B * kCl));
-  cfg.blockDim = dim3(kClThreads);
-  cfg.dynamicSmemBytes = 0;
-  cfg.stream = current_stream();
-  cudaLaunchAttribute attr[1];
-  attr[0].id = cudaLaunchAttributeClusterDimension;
-  attr[0].val.clusterDim.x = kCl;
-  attr[0].val.clusterDim.y = 1;
-  attr[0].val.clusterDim.z = 1;
-  cfg.attrs = attr;
-  cfg.numAttrs = 1;
-  C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, fps_cluster_kernel<T, P>, pts.const_data_ptr<T>(), N,
-                                    m, ceil_div(N, kCl), idx.data_ptr<int64_t>()));
-}
-
-// Thread-block clusters need sm_90 (and the kernels built for it).
-bool clusters_available() {
-  int dev = 0, major = 0, cluster = 0;
-  C10_CUDA_CHECK(cudaGetDevice(&dev));
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, dev));
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&cluster, cudaDevAttrClusterLaunch, dev));
-  return major >= 9 && cluster != 0;
-}
-
 template <typename T, int P>
 void launch_reg(const Tensor& pts, int64_t B, int64_t N, int64_t m, Tensor& idx) {
   const int threads = static_cast<int>(ceil_div(ceil_div(N, P), 32) * 32);
@@ -738,17 +615,15 @@ void launch_pruned2(const Tensor& pts, int64_t B, int64_t N, int64_t m, Tensor& 
 }
 
 // Which kernel serves float32 clouds of 1025..8192 points: the 8-warp pruned kernel (pruned2)
-// by default, the 32-warp pruned kernel where the device lacks pruned2's shared memory;
-// the fps_cuda variant pruned2, pruned, block or cluster picks one (variants.h: for benchmarks
-// and tests; float64 and clouds outside 1025..8192 keep their own kernels whatever it says).
-enum class FpsKernel { kPruned2, kPruned, kBlock, kCluster };
+// where the device has its shared memory, else the 32-warp pruned kernel. The fps_cuda
+// variant pruned (variants.h) runs the 32-warp kernel on any device, so that the tests and
+// benchmarks check on one card the kernel that other cards run; float64 and clouds outside
+// 1025..8192 keep their own kernels whatever it says.
+enum class FpsKernel { kPruned2, kPruned };
 
 FpsKernel fps_kernel_choice() {
-  // pruned2 by default (the fastest where timed: docs/cuda.md); the others by name.
   const char* name = variant(VariantOp::kFpsCuda);
   if (std::strcmp(name, "pruned") == 0) return FpsKernel::kPruned;
-  if (std::strcmp(name, "block") == 0) return FpsKernel::kBlock;
-  if (std::strcmp(name, "cluster") == 0) return FpsKernel::kCluster;
   return FpsKernel::kPruned2;
 }
 
@@ -763,26 +638,15 @@ Tensor farthest_point_sample_cuda(const Tensor& points, int64_t m) {
   DeviceFlags flags(pts, 1);
   AT_DISPATCH_FLOATING_TYPES(pts.scalar_type(), "farthest_point_sample_cuda", [&] {
     flags.first_nonfinite<scalar_t>(0, pts, 1);
-    static const bool clusters = clusters_available();
-    const FpsKernel kind = fps_kernel_choice();
-    const bool fits = N > kMaxThreads && N <= kMaxPerThread * kMaxThreads;
-    const bool pruned = kind == FpsKernel::kPruned || kind == FpsKernel::kPruned2;
-    if (fits && std::is_same_v<scalar_t, float> && kind == FpsKernel::kPruned2 &&
-        pruned2_ready()) {
+    const bool pruned = std::is_same_v<scalar_t, float> && N > kMaxThreads &&
+                        N <= kMaxPerThread * kMaxThreads;
+    if (pruned && fps_kernel_choice() == FpsKernel::kPruned2 && pruned2_ready()) {
       launch_pruned2(pts, B, N, m, idx);
-    } else if (fits && std::is_same_v<scalar_t, float> && pruned) {
+    } else if (pruned) {
       fps_pruned_kernel<<<static_cast<unsigned>(B), kMaxThreads, 0, current_stream()>>>(
           reinterpret_cast<const float*>(pts.const_data_ptr<scalar_t>()), N, m,
           idx.data_ptr<int64_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-    } else if (fits && clusters && kind == FpsKernel::kCluster) {
-      if (N <= kCl * kClThreads * 2) {
-        launch_cluster<scalar_t, 2>(pts, B, N, m, idx);
-      } else if (N <= kCl * kClThreads * 4) {
-        launch_cluster<scalar_t, 4>(pts, B, N, m, idx);
-      } else {
-        launch_cluster<scalar_t, kMaxPerThread>(pts, B, N, m, idx);
-      }
     } else if (N <= kMaxThreads) {
       launch_reg<scalar_t, 1>(pts, B, N, m, idx);
     } else if (N <= 2 * kMaxThreads) {

@@ -22,7 +22,7 @@ namespace {
 
 constexpr const char* kOp = "knn";
 
-template <typename T, int K, int MODE>
+template <typename T, int K>
 __global__ void __launch_bounds__(kKnnThreads)
     knn_kernel(const T* __restrict__ query, const T* __restrict__ ref, int64_t M, int64_t N,
                int64_t blocks_per_cloud, int k, T* __restrict__ dist, int64_t* __restrict__ idx) {
@@ -33,10 +33,7 @@ __global__ void __launch_bounds__(kKnnThreads)
   const T* qp = query + 3 * (b * M + (live ? qi : 0));
   TopK<T, K> top;
   top.init();
-  // The nearfirst scan starts where this block's queries would sit in the reference cloud.
-  const int64_t q0 = (blockIdx.x % blocks_per_cloud) * int64_t(blockDim.x);
-  const int64_t start = M > 0 ? (q0 * N / M) / kKnnTile : 0;
-  knn_scan<T, K, MODE>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top, start);
+  knn_scan<T, K>(ref + 3 * N * b, N, live, qp[0], qp[1], qp[2], tile, top);
   if (!live) return;
   const int64_t o = (b * M + qi) * k;
 #pragma unroll
@@ -105,11 +102,7 @@ template <typename T, int K>
 void launch_knn(const Tensor& q, const Tensor& r, int64_t B, int64_t M, int64_t N, int64_t k,
                 Tensor& dist, Tensor& idx) {
   const int64_t per = ceil_div(M, kKnnThreads);
-  auto kernel = knn_scan_kernel(knn_kernel<T, K, kScanPlain>, knn_kernel<T, K, kScanPruned>,
-                                (kKnnBuffer<K> > 0 ? knn_kernel<T, K, kScanBuffered>
-                                                   : knn_kernel<T, K, kScanPlain>),
-                                knn_kernel<T, K, kScanNearFirst>);
-  kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
+  knn_kernel<T, K><<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       q.const_data_ptr<T>(), r.const_data_ptr<T>(), M, N, per, static_cast<int>(k),
       dist.data_ptr<T>(), idx.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -19,7 +19,7 @@ namespace {
 
 constexpr const char* kOp = "estimate_normals";
 
-template <typename T, int K, int MODE>
+template <typename T, int K>
 __global__ void __launch_bounds__(kKnnThreads)
     normals_kernel(const T* __restrict__ points, int64_t N, int64_t blocks_per_cloud, int k,
                    T* __restrict__ out) {
@@ -31,8 +31,7 @@ __global__ void __launch_bounds__(kKnnThreads)
   const T* p = cloud + 3 * (live ? i : 0);
   TopK<T, K> top;
   top.init();
-  const int64_t start = (blockIdx.x % blocks_per_cloud) * int64_t(blockDim.x) / kKnnTile;
-  knn_scan<T, K, MODE>(cloud, N, live, p[0], p[1], p[2], tile, top, start);   // nearfirst: own tile
+  knn_scan<T, K>(cloud, N, live, p[0], p[1], p[2], tile, top);
   if (!live) return;
   // The list is indexed with compile-time positions only (it stays in registers).
   // A non-finite cloud (reported after the kernel) can leave slots unfilled: use the point.
@@ -77,11 +76,7 @@ __global__ void normals_from_idx_kernel(const T* __restrict__ points, const int6
 template <typename T, int K>
 void launch_normals(const Tensor& pts, int64_t B, int64_t N, int64_t k, Tensor& out) {
   const int64_t per = ceil_div(N, kKnnThreads);
-  auto kernel = knn_scan_kernel(normals_kernel<T, K, kScanPlain>, normals_kernel<T, K, kScanPruned>,
-                                (kKnnBuffer<K> > 0 ? normals_kernel<T, K, kScanBuffered>
-                                                   : normals_kernel<T, K, kScanPlain>),
-                                normals_kernel<T, K, kScanNearFirst>);
-  kernel<<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
+  normals_kernel<T, K><<<static_cast<unsigned>(B * per), kKnnThreads, 0, current_stream()>>>(
       pts.const_data_ptr<T>(), N, per, static_cast<int>(k), out.data_ptr<T>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }

@@ -1,6 +1,6 @@
 // Symmetric 6x6 eigen-decomposition (parallel-order cyclic Jacobi, double) and the
 // pseudo-inverse solve of one point-to-plane system on 8 lanes of a warp: the finish of the
-// fused p2pl_solve kernel. Lane k < 6 holds row k of the matrix and row k of the eigenvectors
+// p2pl_solve forward. Lane k < 6 holds row k of the matrix and row k of the eigenvectors
 // in registers; lanes 6 and 7 hold zero padding, so that the butterfly sums run over a power
 // of two. Device code, written against a one-call exchange interface (`lanes.shfl(v, src)`:
 // the value v of lane src, every lane calling it together) so that a host test can run the

@@ -1,26 +1,20 @@
 // Batched linearised point-to-plane solve on CUDA and its backward.
 //
-// Forward, by default two kernels ("split": the row pass, then the finish as its own kernel,
-// 4 systems per finishing warp):
+// Forward, two kernels:
 //  rows: blocks of 256 threads own 2048 consecutive rows of one system; each thread
 //     accumulates the 27 sums (A^T W A upper triangle, A^T W b) of its 8 rows in the input
 //     precision (float32 partial sums over 8 rows, like the CPU twin's 8-row lane sums),
 //     then the block reduces them in double in a fixed order (each warp's 27 sums by a
-//     reduce-scatter, by default, or 27 shfl_down trees: the same bits) and writes one
-//     partial per block.
+//     reduce-scatter, then the warps in order) and writes one partial per block.
 //     Negative or NaN weights are recorded (lowest row) for the error.
-//  finish: a system's partials added in order (deterministic), kept as normal_eqs, non-finite
-//     sums flagged, and the eigen-decomposition and pinv solve on 8 lanes of a warp
-//     (p2pl/eigh6_lanes.cuh: the same function as eigh6 + pinv_solve6 to rounding).
-// UNPWC_P2PL_KERNEL=fused runs the same finish in the row pass's last block of each system
-// (a per-system arrival counter, fences on both sides; the solves of early systems overlap
-// the row pass of later ones, no second launch); =twopass keeps the earliest forward: the row
-// kernel, then a second kernel where one thread per system adds its partials in order and
-// runs eigh6 + pinv_solve6 (p2pl/eigh6.h, the same host/device code as the CPU).
+//  finish: 4 systems per warp, one per segment of 8 lanes: a system's partials added in order
+//     (deterministic), kept as normal_eqs, non-finite sums flagged, and the
+//     eigen-decomposition and pinv solve on the segment's lanes (p2pl/eigh6_lanes.cuh: the
+//     same function as eigh6 + pinv_solve6 to rounding).
 // Backward: one thread per system runs eigh6 again on the saved sums and
 // pinv_solve6_backward; then one thread per row applies p2pl_row_backward (p2pl_math.h).
-// The data-dependent checks are read back once per call: fused and split, through pinned
-// host memory that the last finishing warp writes (wait_flags); twopass, with one copy.
+// The data-dependent checks are read back once per call, through pinned host memory that the
+// last finishing warp writes (wait_flags).
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/empty_like.h>
@@ -29,8 +23,6 @@
 #include <c10/cuda/CUDAFunctions.h>
 
 #include <atomic>
-#include <cstdlib>
-#include <cstring>
 #include <optional>
 #include <tuple>
 
@@ -39,7 +31,6 @@
 #include "p2pl/eigh6.h"
 #include "p2pl/eigh6_lanes.cuh"
 #include "p2pl/p2pl_math.h"
-#include "variants.h"
 
 namespace unpwc_svdlo {
 namespace {
@@ -49,10 +40,6 @@ constexpr int kRowThreads = 256;
 constexpr int kRowsPerThread = 8;
 constexpr int64_t kRowsPerBlock = int64_t(kRowThreads) * kRowsPerThread;
 constexpr int kSolveThreads = 32;
-
-__device__ __forceinline__ double shfl_down_d(double v, int o) {
-  return __shfl_down_sync(0xffffffffu, v, o);
-}
 
 // Half of a warp reduce-scatter step: lanes hold H entries; entry i of the lanes whose bit
 // H/2 is clear pairs with entry i of the partner (lane ^ H/2), entry i + H/2 for the others;
@@ -71,8 +58,8 @@ __device__ __forceinline__ void scatter_step(double* v, int lane) {
 // The warp's sum of entry `lane` of acc (0 for lanes >= kAcc), by a reduce-scatter: 16 + 8 +
 // 4 + 2 + 1 exchanges (the first in T: a float shuffled, then widened, is the same double)
 // instead of 5 per entry (135 double shuffles for 27 entries). Every sum pairs the same
-// lanes in the same order as the shfl_down tree (lane j with j + 16, then + 8, ...; addition
-// is commutative), so the results are the tree's bits.
+// lanes in the same order as a per-entry shfl_down tree (lane j with j + 16, then + 8, ...;
+// addition is commutative), so each result is that tree's bits.
 template <typename T>
 __device__ __forceinline__ double warp_scatter_sum(const T* acc, int lane) {
   const bool up = (lane & 16) != 0;
@@ -92,13 +79,11 @@ __device__ __forceinline__ double warp_scatter_sum(const T* acc, int lane) {
 
 // The row pass of block blockIdx.x (system blockIdx.x / S, segment blockIdx.x % S): its 27
 // sums in partial[blockIdx.x], written by threads 0..26 (every thread reaches the barrier).
-// kScatter: the warp sums by warp_scatter_sum (the default; the same bits), else
-// (UNPWC_P2PL_REDUCE=tree) by 27 shfl_down trees.
-template <typename T, bool kScatter>
-__device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* __restrict__ t,
-                                              const T* __restrict__ n, const T* __restrict__ w,
-                                              int64_t N, int64_t S, double* __restrict__ partial,
-                                              int64_t* bad_weight) {
+template <typename T>
+__global__ void __launch_bounds__(kRowThreads)
+    p2pl_rows_kernel(const T* __restrict__ s, const T* __restrict__ t, const T* __restrict__ n,
+                     const T* __restrict__ w, int64_t N, int64_t S, double* __restrict__ partial,
+                     int64_t* bad_weight) {
   const int64_t b = blockIdx.x / S, seg = blockIdx.x % S;
   const int64_t r0 = b * N + seg * kRowsPerBlock;
   const int64_t r1 = min(r0 + kRowsPerBlock, (b + 1) * N);
@@ -125,20 +110,11 @@ __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* 
 #pragma unroll
     for (int i = 0; i < 6; ++i) acc[21 + i] += wa[i] * rb;
   }
-  // Block reduction in double, fixed order: warp trees, then the warps in order.
+  // Block reduction in double, fixed order: each warp's sums, then the warps in order.
   __shared__ double red[kRowThreads / 32][kAcc];
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
-  if constexpr (kScatter) {
-    const double v = warp_scatter_sum(acc, lane);
-    if (lane < kAcc) red[warp][lane] = v;
-  } else {
-#pragma unroll
-    for (int e = 0; e < kAcc; ++e) {
-      double v = static_cast<double>(acc[e]);
-      for (int o = 16; o > 0; o >>= 1) v += shfl_down_d(v, o);
-      if (lane == 0) red[warp][e] = v;
-    }
-  }
+  const double warp_sum = warp_scatter_sum(acc, lane);
+  if (lane < kAcc) red[warp][lane] = warp_sum;
   __syncthreads();
   if (threadIdx.x < kAcc) {
     double v = 0.0;
@@ -147,48 +123,13 @@ __device__ __forceinline__ void block_partial(const T* __restrict__ s, const T* 
   }
 }
 
-template <typename T, bool kScatter>
-__global__ void __launch_bounds__(kRowThreads)
-    p2pl_rows_kernel(const T* __restrict__ s, const T* __restrict__ t, const T* __restrict__ n,
-                     const T* __restrict__ w, int64_t N, int64_t S, double* __restrict__ partial,
-                     int64_t* bad_weight) {
-  block_partial<T, kScatter>(s, t, n, w, N, S, partial, bad_weight);
-}
-
 __device__ __forceinline__ void unpack_dev(const double* acc, double h[6][6], double* g) {
   for (int i = 0; i < 6; ++i)
     for (int j = i; j < 6; ++j) h[i][j] = h[j][i] = acc[tri_index(i, j)];
   for (int i = 0; i < 6; ++i) g[i] = acc[21 + i];
 }
 
-template <typename T>
-__global__ void __launch_bounds__(kSolveThreads)
-    p2pl_solve_kernel(const double* __restrict__ partial, int64_t B, int64_t S, double rtol,
-                      T* __restrict__ x, T* __restrict__ eigvals, double* __restrict__ normal_eqs,
-                      int64_t* bad_system) {
-  const int64_t b = blockIdx.x * int64_t(blockDim.x) + threadIdx.x;
-  if (b >= B) return;
-  double acc[kAcc];
-  for (int e = 0; e < kAcc; ++e) acc[e] = 0.0;
-  for (int64_t c = 0; c < S; ++c)
-    for (int e = 0; e < kAcc; ++e) acc[e] += partial[(b * S + c) * kAcc + e];
-  bool finite = true;
-  for (int e = 0; e < kAcc; ++e) {
-    normal_eqs[b * kAcc + e] = acc[e];
-    finite &= isfinite(acc[e]);
-  }
-  if (!finite) flag_min(bad_system, b);
-  double h[6][6], g[6], wv[6], v[6][6], xs[6];
-  unpack_dev(acc, h, g);
-  eigh6(h, wv, v);
-  pinv_solve6(wv, v, g, rtol, xs);
-  for (int i = 0; i < 6; ++i) {
-    x[b * 6 + i] = static_cast<T>(xs[i]);
-    eigvals[b * 6 + i] = static_cast<T>(wv[i]);
-  }
-}
-
-// ---------------------------------------------------------------- fused forward
+// ---------------------------------------------------------------- finish
 // eigh6_lanes.cuh's exchange within one of the 4 segments of 8 lanes of a warp (the mask
 // names the segment: segments may take different branches, e.g. stop after different sweep
 // counts, when they solve different systems).
@@ -199,20 +140,19 @@ struct WarpLanes8 {
 };
 
 // One warp, all 32 lanes: segment g (lanes 8g..8g+7) finishes system b (its own value per
-// segment; `active` false: a padding segment, which solves zeros and writes nothing;
-// `writer` false: a copy of another segment's system, which writes nothing). Sums of the
-// partials, checks, eigen-decomposition and solve.
+// segment; `active` false: a padding segment, which solves zeros and writes nothing). Sums
+// of the partials, checks, eigen-decomposition and solve.
 template <typename T>
 __device__ __forceinline__ void finish_segment(const double* __restrict__ partial, int64_t b,
-                                               bool active, bool writer, int64_t S, double rtol,
+                                               bool active, int64_t S, double rtol,
                                                T* __restrict__ x, T* __restrict__ eigvals,
                                                double* __restrict__ normal_eqs,
                                                int64_t* bad_system) {
   __shared__ double sums[4][kAcc];
   const int lane = threadIdx.x & 31, seg = lane >> 3, k = lane & (lanes6::kLanes - 1);
   // Lane k adds entries k, k + 8, k + 16, k + 24 of its system's partials, each in block
-  // order as the two-pass kernel does (so normal_eqs are the same bits). L2 loads (__ldcg):
-  // other blocks wrote them.
+  // order (deterministic: the same bits on every run). L2 loads (__ldcg): each partial is
+  // read once.
   bool bad = false;
 #pragma unroll
   for (int e = k; e < kAcc; e += lanes6::kLanes) {
@@ -220,14 +160,14 @@ __device__ __forceinline__ void finish_segment(const double* __restrict__ partia
     if (active) {
       const double* p = partial + b * S * kAcc + e;
       for (int64_t c = 0; c < S; ++c) acc += __ldcg(p + c * kAcc);
-      if (writer) normal_eqs[b * kAcc + e] = acc;
+      normal_eqs[b * kAcc + e] = acc;
     }
     sums[seg][e] = acc;
     bad |= !isfinite(acc);
   }
   const unsigned bad_lanes = __ballot_sync(0xffffffffu, bad);
   __syncwarp();
-  if (writer && k == 0 && ((bad_lanes >> (8 * seg)) & 0xffu) != 0) flag_min(bad_system, b);
+  if (active && k == 0 && ((bad_lanes >> (8 * seg)) & 0xffu) != 0) flag_min(bad_system, b);
   // Lane k < 6 takes row k of H and g[k]; padding lanes (k = 6, 7) take zeros.
   double a[6];
 #pragma unroll
@@ -238,7 +178,7 @@ __device__ __forceinline__ void finish_segment(const double* __restrict__ partia
   int rank;
   lanes6::eigh6_lanes(lanes, k, a, v);
   const double xk = lanes6::pinv_solve6_lanes(lanes, k, a, v, g, rtol, wv, rank);
-  if (writer && k < 6) {
+  if (active && k < 6) {
     x[b * 6 + k] = static_cast<T>(xk);
     eigvals[b * 6 + rank] = static_cast<T>(wv);
   }
@@ -246,14 +186,15 @@ __device__ __forceinline__ void finish_segment(const double* __restrict__ partia
 
 // After a finishing warp (all lanes): the last of the call's `count` finishing warps copies
 // the two check slots into pinned host memory, then writes the call's token there; the host
-// waits for the token (see wait_flags). Release/acquire through the arrival counter as for
-// the partials: every flag_min of the call precedes some finishing warp's arrival.
+// waits for the token (see wait_flags). Release/acquire through the arrival counter `done`:
+// every flag_min of the call precedes some finishing warp's arrival (the row kernel's flags
+// precede the finish kernel; a finishing warp flags before it arrives).
 __device__ __forceinline__ void report_done(const int64_t* flags, unsigned* done, int64_t count,
                                             volatile int64_t* host, int64_t token) {
   __syncwarp();
   if ((threadIdx.x & 31) != 0 || host == nullptr) return;
   __threadfence();
-  const unsigned before = atomicAdd(done, 1u);  // starts at 0xffffffff, as the counters
+  const unsigned before = atomicAdd(done, 1u);  // starts at 0xffffffff (memset to 0xff)
   if (before + 1u != static_cast<unsigned>(count - 1)) return;
   __threadfence();
   host[0] = __ldcg(reinterpret_cast<const long long*>(flags));
@@ -262,8 +203,7 @@ __device__ __forceinline__ void report_done(const int64_t* flags, unsigned* done
   host[2] = token;
 }
 
-// UNPWC_P2PL_KERNEL=split: the finish as its own kernel after p2pl_rows_kernel, one warp per
-// 4 systems (a system per segment).
+// The finish, after p2pl_rows_kernel: one warp per 4 systems (a system per segment).
 template <typename T>
 __global__ void __launch_bounds__(32)
     p2pl_finish_kernel(const double* __restrict__ partial, int64_t B, int64_t S, double rtol,
@@ -271,62 +211,11 @@ __global__ void __launch_bounds__(32)
                        double* __restrict__ normal_eqs, int64_t* flags, unsigned* done,
                        volatile int64_t* host, int64_t token) {
   const int64_t b = 4 * int64_t(blockIdx.x) + (threadIdx.x >> 3);
-  finish_segment(partial, b, b < B, b < B, S, rtol, x, eigvals, normal_eqs, flags + 1);
+  finish_segment(partial, b, b < B, S, rtol, x, eigvals, normal_eqs, flags + 1);
   report_done(flags, done, gridDim.x, host, token);
 }
 
-// The row pass (block_partial), then the finish in the last block of each system. The
-// per-system counters start at 0xffffffff (the workspace is memset to 0xff): the block that
-// sees S - 2 (mod 2^32) before its increment is the S-th to arrive. The register cap keeps the
-// row pass's occupancy of the two-pass row kernel (4 blocks per SM in float32, 2 in float64).
-template <typename T, bool kScatter>
-__global__ void __launch_bounds__(kRowThreads, sizeof(T) == 4 ? 4 : 2)
-    p2pl_fused_kernel(const T* __restrict__ s, const T* __restrict__ t, const T* __restrict__ n,
-                      const T* __restrict__ w, int64_t N, int64_t S, double rtol,
-                      double* __restrict__ partial, unsigned* counters, T* __restrict__ x,
-                      T* __restrict__ eigvals, double* __restrict__ normal_eqs, int64_t* flags,
-                      volatile int64_t* host, int64_t token) {
-  // flags: the two check slots, then the finished-systems counter (report_done).
-  block_partial<T, kScatter>(s, t, n, w, N, S, partial, flags);
-  // Release: each writer's partial is visible device-wide before the block's arrival.
-  if (threadIdx.x < kAcc) __threadfence();
-  __syncthreads();
-  __shared__ bool last;
-  const int64_t b = blockIdx.x / S;
-  if (threadIdx.x == 0) {
-    __threadfence();
-    const unsigned before = atomicAdd(counters + b, 1u);
-    last = before + 1u == static_cast<unsigned>(S - 1);
-  }
-  __syncthreads();
-  if (!last || threadIdx.x >= 32) return;
-  __threadfence();  // acquire: the other blocks' partials are read after their arrivals
-  // Every segment solves system b (the same bits: branches stay uniform); segment 0 writes.
-  finish_segment(partial, b, true, threadIdx.x < 8, S, rtol, x, eigvals, normal_eqs, flags + 1);
-  report_done(flags, reinterpret_cast<unsigned*>(flags + 2), gridDim.x / S, host, token);
-}
-
-// Which forward: by default the row kernel + the warp-per-4-systems finish kernel (=split,
-// the fastest of the three where timed: docs/cuda.md); the p2pl_cuda variant fused
-// (variants.h) runs the same finish in the row pass's last block, twopass the earlier
-// one-thread-per-system eigh6 kernel.
-enum class P2plKernel { kFused, kSplit, kTwoPass };
-
-P2plKernel p2pl_kernel_choice() {
-  const char* name = variant(VariantOp::kP2plCuda);
-  if (std::strcmp(name, "fused") == 0) return P2plKernel::kFused;
-  if (std::strcmp(name, "twopass") == 0) return P2plKernel::kTwoPass;
-  return P2plKernel::kSplit;
-}
-
-// How the row pass sums a warp's 27 entries: by default a reduce-scatter with a sixth of the
-// shuffles and the same bits as the trees (tests/test_cuda.py checks it for every forward);
-// the p2pl_cuda_reduce variant tree (variants.h), 27 shfl_down trees.
-bool p2pl_scatter_choice() {
-  return std::strcmp(variant(VariantOp::kP2plCudaReduce), "tree") != 0;
-}
-
-// The check slots of a fused or split call (ws: the device workspace, slots 0 and 1).
+// The check slots of a call (ws: the device workspace, slots 0 and 1).
 // Waits for the token that report_done writes into pinned host memory (`host`, whose device
 // address the kernel got; a spin on the host, with a stream query now and then so that a
 // failed kernel raises instead of hanging); where no device address exists, or the stream
@@ -377,83 +266,48 @@ std::tuple<Tensor, Tensor, Tensor> p2pl_solve_cuda(const Tensor& src, const Tens
   if (B == 0) return {x, eigvals, normal_eqs};
   const int64_t S = ceil_div(N, kRowsPerBlock);
   Tensor partial = at::empty({B * S, kAcc}, s.options().dtype(at::kDouble));
+  // Device workspace, one memset to 0xff: the two check slots (all ones: "none", above any
+  // row or system index for atomicMin), then the finished-warps counter (32-bit, starting at
+  // 0xffffffff: see report_done).
+  Tensor ws = at::empty({3}, s.options().dtype(at::kLong));
+  int64_t* wp = ws.data_ptr<int64_t>();
+  unsigned* done = reinterpret_cast<unsigned*>(wp + 2);
+  C10_CUDA_CHECK(cudaMemsetAsync(wp, 0xff, ws.numel() * sizeof(int64_t), current_stream()));
+  // Pinned host slots for the check values and the token (see wait_flags); none when this
+  // thread's data checks are off (the kernels then report nothing and nothing waits).
+  static std::atomic<int64_t> next_token{1};
+  const bool checking = data_checks();
+  const int64_t token = checking ? next_token.fetch_add(1) : 0;
+  Tensor hb;
+  volatile int64_t* host = nullptr;
+  void* dev_host = nullptr;
+  if (checking) {
+    hb = at::empty({3}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
+    host = hb.data_ptr<int64_t>();
+    host[2] = 0;
+    if (cudaHostGetDevicePointer(&dev_host, hb.data_ptr(), 0) != cudaSuccess) {
+      (void)cudaGetLastError();  // not mapped: the copy fallback
+      dev_host = nullptr;
+    }
+  }
+  volatile int64_t* kh = static_cast<volatile int64_t*>(dev_host);
+  AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {
+    using T = scalar_t;
+    const T* wt = weights.has_value() ? w.const_data_ptr<T>() : nullptr;
+    p2pl_rows_kernel<T><<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
+        s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(), wt, N, S,
+        partial.data_ptr<double>(), wp);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    p2pl_finish_kernel<T><<<static_cast<unsigned>(ceil_div(B, 4)), 32, 0, current_stream()>>>(
+        partial.const_data_ptr<double>(), B, S, tol, x.data_ptr<T>(), eigvals.data_ptr<T>(),
+        normal_eqs.data_ptr<double>(), wp, done, kh, token);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
   int64_t bad[2];
-  const P2plKernel kernel = p2pl_kernel_choice();
-  const bool scatter = p2pl_scatter_choice();
-  if (kernel != P2plKernel::kTwoPass) {
-    // Device workspace, one memset to 0xff: the two check slots (all ones: "none", above any
-    // row or system index for atomicMin), the finished-systems counter, then B arrival
-    // counters (32-bit, starting at 0xffffffff: see p2pl_fused_kernel).
-    Tensor ws = at::empty({3 + ceil_div(B, 2)}, s.options().dtype(at::kLong));
-    int64_t* wp = ws.data_ptr<int64_t>();
-    unsigned* done = reinterpret_cast<unsigned*>(wp + 2);
-    unsigned* counters = reinterpret_cast<unsigned*>(wp + 3);
-    C10_CUDA_CHECK(cudaMemsetAsync(wp, 0xff, ws.numel() * sizeof(int64_t), current_stream()));
-    // Pinned host slots for the check values and the token (see wait_flags); none when this
-    // thread's data checks are off (the kernels then report nothing and nothing waits).
-    static std::atomic<int64_t> next_token{1};
-    const bool checking = data_checks();
-    const int64_t token = checking ? next_token.fetch_add(1) : 0;
-    Tensor hb;
-    volatile int64_t* host = nullptr;
-    void* dev_host = nullptr;
-    if (checking) {
-      hb = at::empty({3}, at::TensorOptions().dtype(at::kLong).pinned_memory(true));
-      host = hb.data_ptr<int64_t>();
-      host[2] = 0;
-      if (cudaHostGetDevicePointer(&dev_host, hb.data_ptr(), 0) != cudaSuccess) {
-        (void)cudaGetLastError();  // not mapped: the copy fallback
-        dev_host = nullptr;
-      }
-    }
-    volatile int64_t* kh = static_cast<volatile int64_t*>(dev_host);
-    AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {
-      using T = scalar_t;
-      const T* wt = weights.has_value() ? w.const_data_ptr<T>() : nullptr;
-      if (kernel == P2plKernel::kFused) {
-        auto* fused = scatter ? p2pl_fused_kernel<T, true> : p2pl_fused_kernel<T, false>;
-        fused<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
-            s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(), wt, N, S, tol,
-            partial.data_ptr<double>(), counters, x.data_ptr<T>(), eigvals.data_ptr<T>(),
-            normal_eqs.data_ptr<double>(), wp, kh, token);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      } else {
-        auto* rows = scatter ? p2pl_rows_kernel<T, true> : p2pl_rows_kernel<T, false>;
-        rows<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
-            s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(), wt, N, S,
-            partial.data_ptr<double>(), wp);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-        p2pl_finish_kernel<T><<<static_cast<unsigned>(ceil_div(B, 4)), 32, 0,
-                                current_stream()>>>(
-            partial.const_data_ptr<double>(), B, S, tol, x.data_ptr<T>(), eigvals.data_ptr<T>(),
-            normal_eqs.data_ptr<double>(), wp, done, kh, token);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
-    });
-    if (checking) {
-      wait_flags(wp, host, kh != nullptr, token, bad);
-    } else {
-      bad[0] = bad[1] = kNoBad;
-    }
+  if (checking) {
+    wait_flags(wp, host, kh != nullptr, token, bad);
   } else {
-    DeviceFlags flags(s, 2);
-    AT_DISPATCH_FLOATING_TYPES(s.scalar_type(), "p2pl_solve_cuda", [&] {
-      using T = scalar_t;
-      auto* rows = scatter ? p2pl_rows_kernel<T, true> : p2pl_rows_kernel<T, false>;
-      rows<<<static_cast<unsigned>(B * S), kRowThreads, 0, current_stream()>>>(
-          s.const_data_ptr<T>(), t.const_data_ptr<T>(), n.const_data_ptr<T>(),
-          weights.has_value() ? w.const_data_ptr<T>() : nullptr, N, S,
-          partial.data_ptr<double>(), flags.slot(0));
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      p2pl_solve_kernel<T><<<static_cast<unsigned>(ceil_div(B, kSolveThreads)), kSolveThreads,
-                             0, current_stream()>>>(
-          partial.const_data_ptr<double>(), B, S, tol, x.data_ptr<T>(), eigvals.data_ptr<T>(),
-          normal_eqs.data_ptr<double>(), flags.slot(1));
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-    const std::vector<int64_t> read = flags.read();
-    bad[0] = read[0];
-    bad[1] = read[1];
+    bad[0] = bad[1] = kNoBad;
   }
   if (bad[0] != kNoBad) {
     const double v = w.view({-1})[bad[0]].item<double>();

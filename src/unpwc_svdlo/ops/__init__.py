@@ -55,12 +55,11 @@ def kernel_variant(op: str, name: str) -> Iterator[None]:
     Each op picks its variant in code from the input and the device, and every variant
     computes the same function. ``op`` and its names (csrc/variants.h): ``"knn_cpu"``
     (``auto``, ``avx512``, ``avx2``, ``kdtree``), ``"p2pl_cpu"`` (``auto``, ``baseline``),
-    ``"knn_cuda"`` (``auto``, ``pruned``, ``plain``, ``buffered``, ``nearfirst``),
-    ``"fps_cuda"`` (``auto``, ``pruned2``, ``pruned``, ``block``, ``cluster``),
-    ``"p2pl_cuda"`` (``auto``, ``split``, ``fused``, ``twopass``), ``"p2pl_cuda_reduce"``
-    (``auto``, ``scatter``, ``tree``); ValueError for another. The setting is the whole
-    process's, not the thread's; the previous one comes back on exit. A variant the machine
-    cannot run (``avx512`` on a CPU without AVX-512) raises ValueError at the op's call.
+    ``"fps_cuda"`` (``auto``, ``pruned2``, ``pruned``: the float32 kernels for 1025..8192
+    points; ``pruned`` is the one devices without ``pruned2``'s shared memory run);
+    ValueError for another. The setting is the whole process's, not the thread's; the
+    previous one comes back on exit. A variant the machine cannot run (``avx512`` on a CPU
+    without AVX-512) raises ValueError at the op's call.
     """
     before = unpwc_svdlo._ext._C._variant(op)
     unpwc_svdlo._ext._C._set_variant(op, name)
