@@ -24,7 +24,10 @@
 # TEST_METHODS (default: each chosen model alone, with two passes and adapted: "D,L,D@2,L@2,
 # D+adapt,L+adapt", D and L standing for the chosen default and lite); TRAIN_SEQS and
 # VAL_SEQS (comma-separated names, default the split's train and val roles) train or choose
-# on a subset of them, for a shorter stage.
+# on a subset of them, for a shorter stage; LEGACY_TRAIN and LEGACY_VAL (names of the legacy
+# split, e.g. 00,01,02 and 11,13) add legacy streets to the train stage's training and
+# validation streets, so that the fine-tune does not forget them (decision 106): simulated
+# into LEGACY_DATA (default /tmp/legacy) and linked into DATA.
 set -uo pipefail
 OUT_DIR=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
 mkdir -p "$OUT_DIR" runs
@@ -36,6 +39,20 @@ t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT_DIR" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
 TRAIN=${TRAIN_SEQS:-$(role train)}; VAL=${VAL_SEQS:-$(role val)}; TEST=$(role test)
+# The legacy streets named in $1 simulated into LEGACY_DATA and linked into DATA (the two
+# splits' sequence names do not overlap).
+add_legacy() {
+  [ -n "$1" ] || return 0
+  local root=${LEGACY_DATA:-/tmp/legacy} n
+  python scripts/make_sim_data.py "$root" --split legacy --workers "$WORKERS" --only "$1" \
+    >> "$OUT_DIR/sim.log" 2>&1 || { tail "$OUT_DIR/sim.log"; exit 1; }
+  mkdir -p "$DATA/sequences" "$DATA/poses"
+  for n in ${1//,/ }; do
+    ln -sfn "$(realpath "$root/sequences/$n")" "$DATA/sequences/$n"
+    ln -sf "$(realpath "$root/poses/$n.txt")" "$DATA/poses/$n.txt"
+  done
+  stamp "legacy streets $1 linked"
+}
 simulate() {
   python scripts/make_sim_data.py "$DATA" --split cross-domain --workers "$WORKERS" --only "$1" \
     >> "$OUT_DIR/sim.log" 2>&1 || { tail "$OUT_DIR/sim.log"; exit 1; }
@@ -54,6 +71,9 @@ if [ "$STAGE" = train ]; then
     tests=$!
   fi
   simulate "$TRAIN,$VAL"
+  LT=${LEGACY_TRAIN:-}; LV=${LEGACY_VAL:-}
+  add_legacy "$LT${LT:+${LV:+,}}$LV"
+  TRAIN=$TRAIN${LT:+,$LT}; VAL=$VAL${LV:+,$LV}
   budget=$(( DEADLINE - ($(date +%s) - t0) )); [ "$budget" -lt 30 ] && budget=30
   stamp "training budget $budget s"
   pids=()
