@@ -226,10 +226,10 @@ def main() -> None:
         for k in (16, 32):
             ours = timed(lambda: ops.knn(cloud, cloud, k), reps)
             peer = timed(lambda: cdist_topk(cloud, cloud, k), reps)
-            same = float((ops.knn(cloud, cloud, k)[1] == cdist_topk(cloud, cloud, k).indices)
-                         .float().mean())
+            agree = float((ops.knn(cloud, cloud, k)[1] == cdist_topk(cloud, cloud, k).indices)
+                          .float().mean())
             add("knn", f"k={k} 8192x8192 B=32, {label}", ours, "cdist+topk", peer,
-                idx_agreement=same)
+                idx_agreement=agree)
     # group at the network's largest gathers (16 pairs, 8192 points, k=32 neighbourhoods):
     # 131 channels (element path), 32 (16-byte packs), 3 (positions), against advanced
     # indexing, with the bytes it moves per ms (output written plus output-sized reads).

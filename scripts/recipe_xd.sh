@@ -72,7 +72,7 @@ if [ "$STAGE" = train ]; then
   fi
   simulate "$TRAIN,$VAL"
   LT=${LEGACY_TRAIN:-}; LV=${LEGACY_VAL:-}
-  add_legacy "$LT${LT:+${LV:+,}}$LV"
+  add_legacy "$(echo "$LT,$LV" | sed 's/^,//; s/,$//')"   # one simulation for both lists
   TRAIN=$TRAIN${LT:+,$LT}; VAL=$VAL${LV:+,$LV}
   budget=$(( DEADLINE - ($(date +%s) - t0) )); [ "$budget" -lt 30 ] && budget=30
   stamp "training budget $budget s"
