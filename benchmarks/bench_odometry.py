@@ -18,7 +18,8 @@ pipelined run (``prefetch`` from ``--prefetch``, else run's default: background 
 read, and on CUDA copy and preprocess, the next scans while the network runs) and its peer
 with ``prefetch=0`` (everything on the calling thread, one frame after the other). "vs
 prefetch 0" is the ratio of their frames/s, and says whether both gave the same poses bit
-for bit. ``--repeat R`` alternates the two R times and keeps the faster of each. KISS-ICP
+for bit. ``--repeat R`` alternates the two R times and keeps the faster of each
+(``fps_runs`` lists every run). KISS-ICP
 (``pip install kiss-icp``) runs on the same sequence, on the CPU, with its own threads.
 ``--threads`` sets torch's CPU threads. On a machine whose cores other processes share,
 OpenMP's spinning barriers can make a 2-thread run 20x slower (measured on the 2-core VM);
@@ -167,13 +168,14 @@ def throughput(args, device: str) -> list[dict]:
                 for pf in (args.prefetch, 0):
                     odo.run(warm, progress=False, prefetch=pf,
                             runner=args.runner if pf != 0 else None)
-                best = {}
+                best, walls = {}, defaultdict(list)
                 for _ in range(args.repeat):       # alternating, the faster of each kept
                     for pf in (args.prefetch, 0):
                         t0 = time.perf_counter()
                         traj = odo.run(seq, progress=False, prefetch=pf,
                                        runner=args.runner if pf != 0 else None)
                         wall = time.perf_counter() - t0
+                        walls[pf].append(wall)
                         if pf not in best or wall < best[pf][0]:
                             best[pf] = (wall, traj)
             (wall, traj), (wall0, traj0) = best[args.prefetch], best[0]
@@ -187,6 +189,8 @@ def throughput(args, device: str) -> list[dict]:
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
+                                 fps_runs=[round(len(seq) / x, 2)
+                                           for x in walls[args.prefetch if pf else 0]],
                                  step_ms=round(float(np.median(t.runtime[1:])) * 1e3, 1)))
                 if pf:
                     rows[-1].update(vs_prefetch_0=round(wall0 / wall, 3), same_as_prefetch_0=same,

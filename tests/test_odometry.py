@@ -583,6 +583,21 @@ def test_hybrid_refine_beats_a_poor_guess(street):
     assert len(hybrid.local_map) == 3           # bounded: the last max_frames frames
 
 
+def test_hybrid_run_batches_the_network_and_equals_stepping(street):
+    """The refinement goes frame by frame, the network does not have to: run() sends the
+    hybrid mode's pairs through the network in batches, and the poses are those of
+    stepping one frame at a time."""
+    scans = street[0]
+    sizes = []
+    model = tiny_model()
+    model.register_forward_hook(lambda mod, args, out: sizes.append(args[0].shape[0]))
+    batched = make_odo(model=model, refine="p2pl", batch_size=4).run(scans, progress=False)
+    assert max(sizes) == 4
+    stepper = make_odo(refine="p2pl")
+    stepped = np.stack([stepper.step(s) for s in scans])
+    np.testing.assert_allclose(batched.poses, stepped, atol=1e-5)
+
+
 def test_local_map_recovers_a_known_motion(street):
     scans, poses, _ = street
     lmap = LocalMap()

@@ -144,9 +144,11 @@ class Estimator:
 
     @property
     def sequential(self) -> bool:
-        """Whether each frame needs the one before it done before it can be prepared or
-        refined (deskewing, a post-step): then pairs go through the network one at a time."""
-        return self.deskew or bool(self.post_steps)
+        """Whether each frame needs the one before it done before it can be prepared
+        (deskewing, which moves a scan's points by the last motion): then pairs go through
+        the network one at a time. Post-steps do not make it so: they refine each pose in
+        order in :meth:`advance`, after the network's motions of a batch."""
+        return self.deskew
 
     @property
     def index(self) -> int:

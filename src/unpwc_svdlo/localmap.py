@@ -9,8 +9,10 @@ precise however far the drive goes), averaged again on the voxel grid, capped to
 bounded by ``max_frames`` clouds of at most ``max_points`` points each.
 
 The ICP loop is :func:`unpwc_svdlo.registration.icp` (the ICP-po2pl baseline's, on our
-kernels ``knn`` and ``p2pl_solve``) and runs on the CPU: the clouds are small. Unlike the
-network's input, the scan keeps its ground points, which pin down height, roll and pitch.
+kernels ``knn`` and ``p2pl_solve``). The map and the ICP stay on the device of the scans
+(the network's: on CUDA the refinement runs there, its correspondences from a
+:class:`~unpwc_svdlo.registration.RadiusIndex`). Unlike the network's input, the scan keeps
+its ground points, which pin down height, roll and pitch.
 """
 
 from __future__ import annotations
@@ -69,9 +71,9 @@ class LocalMap:
         self._frames.clear()
 
     def downsample(self, points: torch.Tensor) -> torch.Tensor:
-        """A scan's finite points (N, >=3) -> voxel means (V, 3) float32 on the CPU within
-        ``max_range``, at most ``max_points`` (the nearest)."""
-        pts = points[:, :3].detach().to("cpu", torch.float32)
+        """A scan's finite points (N, >=3) -> voxel means (V, 3) float32 on the scan's device
+        within ``max_range``, at most ``max_points`` (the nearest)."""
+        pts = points[:, :3].detach().to(torch.float32)
         pts = pts[torch.isfinite(pts).all(1)]
         pts = pts[pts.norm(dim=1) <= self.cfg.max_range].contiguous()
         if pts.shape[0] == 0:
@@ -99,7 +101,7 @@ class LocalMap:
         ref_inv = np.linalg.inv(self._frames[-1][0])
         clouds = []
         for pose, pts in self._frames:
-            rel = torch.from_numpy(ref_inv @ pose).float()
+            rel = torch.from_numpy(ref_inv @ pose).float().to(pts.device)
             clouds.append(pts @ rel[:3, :3].T + rel[:3, 3])
         centres, _, _ = ops.voxel_mean(torch.cat(clouds).contiguous(), self.cfg.voxel_size)
         centres = self._nearest(centres)

@@ -13,7 +13,7 @@ import torch
 from unpwc_svdlo import ops
 from unpwc_svdlo.geometry import kabsch, pose_from_x
 
-__all__ = ["METHODS", "IcpConfig", "icp"]
+__all__ = ["METHODS", "IcpConfig", "RadiusIndex", "icp"]
 
 METHODS = ("po2po", "po2pl", "gicp")
 
@@ -29,6 +29,69 @@ class IcpConfig:
     max_iterations: int = 50
     tolerance: float = 1e-6           # stop when the update is smaller (rad and m)
     normal_k: int = 16
+
+
+class RadiusIndex:
+    """The nearest point of a fixed cloud within a radius, on a grid of cells as wide as the
+    radius: a point within ``radius`` of a query lies in the query's cell or one of its 26
+    neighbours, so the answer is exact (the same as ``knn`` with k=1 and the distance test).
+
+    Built from the cloud's points sorted by cell (one sort, one sync for the cell count); a
+    query is a few tensor operations on the cloud's device with no host synchronisation, so
+    ICP on CUDA runs its iterations without the brute-force scan of ``knn``, whose cost grows
+    with both clouds. Memory of a query: ``27 * densest cell`` candidates a query point,
+    taken in chunks of queries.
+    """
+
+    OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"),
+                          -1).reshape(27, 3)
+    CHUNK = 1 << 23      # candidates at a time (query points x 27 x densest cell)
+
+    def __init__(self, points: torch.Tensor, radius: float):
+        if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
+            raise ValueError(f"RadiusIndex: points must be (M, 3) with M > 0, got "
+                             f"{tuple(points.shape)}")
+        if not radius > 0:
+            raise ValueError(f"RadiusIndex: radius must be positive, got {radius}")
+        self.points, self.radius = points, float(radius)
+        self.origin = points.min(0).values
+        cells = torch.floor((points - self.origin) / self.radius).long() + 1   # >= 1
+        self.dims = cells.max(0).values + 2       # a margin cell on either side
+        key, self.order = torch.sort(self._key(cells))
+        self.keys, counts = torch.unique_consecutive(key, return_counts=True)
+        self.starts = torch.cumsum(counts, 0) - counts
+        self.counts = counts
+        self.densest = int(counts.max())
+        self.offsets = self.OFFSETS.to(points.device)
+        self.slots = torch.arange(self.densest, device=points.device)
+
+    def _key(self, cells: torch.Tensor) -> torch.Tensor:
+        return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
+
+    def nearest(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For queries (N, 3): the squared distance (N,) to the nearest point closer than the
+        radius (inf where there is none) and its index (N,) into the cloud (0 there)."""
+        size = max(1, self.CHUNK // (27 * self.densest))
+        parts = [self._nearest(query[a:a + size]) for a in range(0, query.shape[0], size)]
+        if not parts:
+            return (query.new_zeros(0), torch.zeros(0, dtype=torch.long, device=query.device))
+        return torch.cat([d for d, _ in parts]), torch.cat([i for _, i in parts])
+
+    def _nearest(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        cell = torch.floor((query - self.origin) / self.radius).long() + 1
+        near = cell[:, None, :] + self.offsets                          # (n, 27, 3)
+        inside = ((near >= 0) & (near < self.dims)).all(-1)
+        key = self._key(near)
+        pos = torch.searchsorted(self.keys, key).clamp_(max=self.keys.shape[0] - 1)
+        found = inside & (self.keys[pos] == key)
+        count = torch.where(found, self.counts[pos], 0)
+        cand = self.starts[pos][..., None] + self.slots                 # (n, 27, densest)
+        valid = self.slots < count[..., None]
+        idx = self.order[torch.where(valid, cand, 0)]
+        d2 = (self.points[idx] - query[:, None, None, :]).square().sum(-1)
+        d2 = torch.where(valid & (d2 < self.radius ** 2), d2, torch.inf).flatten(1)
+        best, arg = d2.min(1)
+        return best, torch.where(torch.isfinite(best), idx.flatten(1).gather(1, arg[:, None])[:, 0], 0)
 
 
 def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:
@@ -47,33 +110,47 @@ def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig
 
 def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
         cfg: IcpConfig, tgt_normals: torch.Tensor | None = None) -> np.ndarray:
-    """The (4, 4) transform mapping src (N, 3) onto tgt (M, 3), refined from ``init``."""
+    """The (4, 4) transform mapping src (N, 3) onto tgt (M, 3), refined from ``init``.
+
+    Runs on the clouds' device. Correspondences are each moved source point's nearest
+    target point closer than ``cfg.max_correspondence``: from ``ops.knn`` on the CPU, from a
+    :class:`RadiusIndex` of the target on CUDA (the same neighbours, without a scan of the
+    whole target per point)."""
     if method not in METHODS:
         raise ValueError(f"icp: method must be one of {METHODS}, got {method!r}")
     if method == "gicp":
         return _gicp(src, tgt, init, cfg)
+    if src.device != tgt.device:
+        raise ValueError(f"icp: src and tgt must be on one device, got {src.device} and "
+                         f"{tgt.device}")
     if method == "po2pl" and tgt_normals is None:
         tgt_normals = ops.estimate_normals(tgt[None], min(cfg.normal_k, tgt.shape[0]))[0]
-    pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
+    dev = src.device
+    pose = torch.from_numpy(np.asarray(init, dtype=np.float64)).to(dev)
     src64 = src.double()
+    index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
     for _ in range(cfg.max_iterations):
         moved = (src64 @ pose[:3, :3].T + pose[:3, 3]).float()
-        d, nn = ops.knn(moved[None], tgt[None], 1)
-        keep = d[0, :, 0] < cfg.max_correspondence ** 2
+        if index is None:
+            d, nn = ops.knn(moved[None], tgt[None], 1)
+            d, nn = d[0, :, 0], nn[0, :, 0]
+        else:
+            d, nn = index.nearest(moved)
+        keep = d < cfg.max_correspondence ** 2
         if int(keep.sum()) < 6:
             break
-        m, q = moved[keep][None], tgt[nn[0, keep, 0]][None]
+        m, q = moved[keep][None], tgt[nn[keep]][None]
         if method == "po2pl":
-            x, _ = ops.p2pl_solve(m, q, tgt_normals[nn[0, keep, 0]][None])
+            x, _ = ops.p2pl_solve(m, q, tgt_normals[nn[keep]][None])
             d_rot, d_t = pose_from_x(x.double())
             step = float(x.abs().max())
         else:
             d_rot, d_t = kabsch(m.double(), q.double())
-            step = float((d_rot[0] - torch.eye(3, dtype=torch.float64)).abs().max() +
-                         d_t.abs().max())
-        delta = torch.eye(4, dtype=torch.float64)
+            step = float((d_rot[0] - torch.eye(3, dtype=torch.float64, device=dev)).abs().max()
+                         + d_t.abs().max())
+        delta = torch.eye(4, dtype=torch.float64, device=dev)
         delta[:3, :3], delta[:3, 3] = d_rot[0], d_t[0]
         pose = delta @ pose
         if step < cfg.tolerance:
             break
-    return pose.numpy()
+    return pose.cpu().numpy()

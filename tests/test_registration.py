@@ -1,0 +1,111 @@
+"""Scan registration: the radius index against a brute-force search, and ICP recovering a
+known motion on the CPU and on CUDA."""
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from unpwc_svdlo import build_info, ops
+from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
+from unpwc_svdlo.geometry import euler_to_matrix
+from unpwc_svdlo.registration import IcpConfig, RadiusIndex, icp
+
+
+def brute_nearest(query, cloud, radius):
+    """The naive reference: every pair's squared distance, the smallest under radius**2."""
+    d2 = (query[:, None, :].double() - cloud[None].double()).square().sum(-1)
+    best, idx = d2.min(1)
+    inside = best < radius ** 2
+    return torch.where(inside, best, torch.inf), inside, idx
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 60), m=st.integers(1, 80), seed=st.integers(0, 2**31 - 1),
+       radius=st.sampled_from([0.05, 0.3, 1.0, 2.5]), spread=st.sampled_from([0.5, 3.0, 40.0]),
+       grid=st.booleans())
+def test_radius_index_finds_the_brute_force_nearest(n, m, seed, radius, spread, grid):
+    """Exact: the same nearest point wherever one lies within the radius (ties: the same
+    distance), inf and index 0 elsewhere; integer grids put points on cell borders and make
+    exact ties."""
+    g = torch.Generator().manual_seed(seed)
+    cloud = (torch.rand(m, 3, generator=g) * 2 - 1) * spread
+    query = (torch.rand(n, 3, generator=g) * 2 - 1) * spread * 1.2
+    if grid:
+        cloud, query = cloud.round() * radius, query.round() * radius / 2
+    d2, idx = RadiusIndex(cloud, radius).nearest(query)
+    ref, inside, ref_idx = brute_nearest(query, cloud, radius)
+    assert d2.shape == (n,) and idx.dtype == torch.long
+    # A point at the radius to float rounding may land on either side of the test.
+    edge = (ref - radius ** 2).abs() < 1e-5 * max(1.0, radius ** 2)
+    np.testing.assert_array_equal(torch.isfinite(d2)[~edge], inside[~edge])
+    found = torch.isfinite(d2) & inside
+    torch.testing.assert_close(d2[found].double(), ref[found], rtol=1e-5, atol=1e-6)
+    picked = (query[found].double() - cloud[idx[found]].double()).square().sum(-1)
+    torch.testing.assert_close(picked, ref[found], rtol=1e-5, atol=1e-6)
+    assert (idx[~torch.isfinite(d2)] == 0).all()
+
+
+def test_radius_index_chunks_and_bad_input():
+    cloud = torch.zeros(50, 3)                    # one cell holding every point
+    index = RadiusIndex(cloud, 1.0)
+    index.CHUNK = 27 * 50 * 3                      # three queries a chunk
+    d2, idx = index.nearest(torch.full((10, 3), 0.5))
+    torch.testing.assert_close(d2, torch.full((10,), 0.75))
+    assert index.nearest(torch.zeros(0, 3))[0].shape == (0,)
+    with pytest.raises(ValueError, match="points must be"):
+        RadiusIndex(torch.zeros(0, 3), 1.0)
+    with pytest.raises(ValueError, match="radius"):
+        RadiusIndex(cloud, 0.0)
+
+
+@functools.lru_cache(maxsize=1)
+def moved_pair():
+    scans, _, _ = simulate_sequence(SimConfig(frames=2, seed=3, scene="legacy-street"))
+    tgt = ops.voxel_mean(torch.from_numpy(scans[0][:, :3]).contiguous(), 0.3)[0]
+    truth = np.eye(4)
+    truth[:3, :3] = euler_to_matrix(torch.tensor([0.01, -0.005, 0.03],
+                                                 dtype=torch.float64)).numpy()
+    truth[:3, 3] = [0.0, -0.2, 0.05]      # along the street point-to-plane is blind
+    inv = np.linalg.inv(truth)
+    src = (tgt.double() @ torch.from_numpy(inv[:3, :3]).T + torch.from_numpy(inv[:3, 3]))
+    return src.float(), tgt, truth
+
+
+def close_to_truth(got, truth):
+    """Rotation to 5e-4; translation to 1.5 cm (a street leaves point-to-plane nearly blind
+    along its axis)."""
+    np.testing.assert_allclose(got[:3, :3], truth[:3, :3], atol=5e-4)
+    np.testing.assert_allclose(got[:3, 3], truth[:3, 3], atol=1.5e-2)
+
+
+def test_icp_recovers_a_known_motion_on_the_cpu():
+    src, tgt, truth = moved_pair()
+    got = icp(src, tgt, np.eye(4), "po2pl", IcpConfig(max_correspondence=1.0))
+    close_to_truth(got, truth)
+    method = "po2pl"
+    with pytest.raises(ValueError, match="one device"):
+        icp(src, tgt.double().float().to("meta"), np.eye(4), method, IcpConfig())
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not (torch.cuda.is_available() and build_info()["cuda"]),
+                    reason="needs a CUDA GPU and a build with CUDA kernels")
+@pytest.mark.parametrize("method", ["po2pl", "po2po"])
+def test_icp_on_cuda_uses_the_radius_index_and_matches_the_cpu(method):
+    src, tgt, truth = moved_pair()
+    cfg = IcpConfig(max_correspondence=1.0, max_iterations=20)
+    cpu = icp(src, tgt, np.eye(4), method, cfg)
+    gpu = icp(src.cuda(), tgt.cuda(), np.eye(4), method, cfg)
+    if method == "po2pl":      # point-to-point converges slowly in yaw: the CPU's answer
+        close_to_truth(gpu, truth)
+    np.testing.assert_allclose(gpu, cpu, atol=1e-4)
+    d2, idx = RadiusIndex(tgt.cuda(), 1.0).nearest(src.cuda())
+    ref, nn = ops.knn(src[None], tgt[None], 1)
+    inside = ref[0, :, 0] < 1.0
+    assert torch.isfinite(d2).cpu().sum() >= inside.sum() - 5
+    same = (idx.cpu() == nn[0, :, 0]) | ~inside
+    assert same.float().mean() > 0.999
