@@ -99,10 +99,9 @@ class LocalMap:
         if not self._frames:
             return None
         ref_inv = np.linalg.inv(self._frames[-1][0])
-        clouds = []
-        for pose, pts in self._frames:
-            rel = torch.from_numpy(ref_inv @ pose).float().to(pts.device)
-            clouds.append(pts @ rel[:3, :3].T + rel[:3, 3])
+        rels = torch.from_numpy(np.stack([ref_inv @ pose for pose, _ in self._frames])).float()
+        rels = rels.to(self._frames[-1][1].device)          # one copy for every frame
+        clouds = [pts @ rel[:3, :3].T + rel[:3, 3] for (_, pts), rel in zip(self._frames, rels)]
         centres, _, _ = ops.voxel_mean(torch.cat(clouds).contiguous(), self.cfg.voxel_size)
         centres = self._nearest(centres)
         if centres.shape[0] < max(self.cfg.normal_k, 6):
@@ -137,7 +136,9 @@ class MapRefinement:
     """The hybrid mode as a post-step of :class:`~unpwc_svdlo.estimator.Estimator`: each
     frame's scan downsampled (:meth:`LocalMap.downsample`), its learned pose refined against
     the map (:meth:`LocalMap.register`), and the frame added to the map once its pose is
-    final."""
+    final. The scans come checked (finite points), so the kernels run without their data
+    checks (``ops.unchecked``: no wait for the GPU a call); a refined pose that is not
+    finite is replaced by the guess in :meth:`LocalMap.register`."""
 
     needs_raw = True
 
@@ -145,10 +146,12 @@ class MapRefinement:
         self.map = LocalMap(cfg)
 
     def begin(self, raw: torch.Tensor) -> torch.Tensor:
-        return self.map.downsample(raw)
+        with ops.unchecked():
+            return self.map.downsample(raw)
 
     def refine(self, state: torch.Tensor, pose: np.ndarray) -> np.ndarray:
-        return self.map.register(state, pose)
+        with ops.unchecked():
+            return self.map.register(state, pose)
 
     def commit(self, state: torch.Tensor, pose: np.ndarray) -> None:
         self.map.add(state, pose)

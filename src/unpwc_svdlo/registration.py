@@ -43,9 +43,8 @@ class RadiusIndex:
     taken in chunks of queries.
     """
 
-    OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"),
-                          -1).reshape(27, 3)
     CHUNK = 1 << 23      # candidates at a time (query points x 27 x densest cell)
+    _offsets: dict = {}
 
     def __init__(self, points: torch.Tensor, radius: float):
         if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
@@ -54,16 +53,21 @@ class RadiusIndex:
         if not radius > 0:
             raise ValueError(f"RadiusIndex: radius must be positive, got {radius}")
         self.points, self.radius = points, float(radius)
-        self.origin = points.min(0).values
-        cells = torch.floor((points - self.origin) / self.radius).long() + 1   # >= 1
-        self.dims = cells.max(0).values + 2       # a margin cell on either side
+        # A margin cell below the cloud, so that every neighbour of an occupied cell has
+        # non-negative coordinates; cells of queries beyond the grid may share a key with
+        # an occupied cell, which only adds candidates that the distance test drops.
+        self.origin = points.min(0).values - self.radius
+        cells = torch.floor((points - self.origin) / self.radius).long()
+        self.dims = cells.max(0).values + 2
         key, self.order = torch.sort(self._key(cells))
-        self.keys, counts = torch.unique_consecutive(key, return_counts=True)
-        self.starts = torch.cumsum(counts, 0) - counts
-        self.counts = counts
-        self.densest = int(counts.max())
-        self.offsets = self.OFFSETS.to(points.device)
+        self.keys, self.counts = torch.unique_consecutive(key, return_counts=True)
+        self.starts = torch.cumsum(self.counts, 0) - self.counts
+        self.densest = int(self.counts.max())
         self.slots = torch.arange(self.densest, device=points.device)
+        if points.device not in self._offsets:
+            grid = torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij")
+            self._offsets[points.device] = torch.stack(grid, -1).reshape(27, 3).to(points.device)
+        self.offsets = self._offsets[points.device]
 
     def _key(self, cells: torch.Tensor) -> torch.Tensor:
         return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
@@ -75,23 +79,22 @@ class RadiusIndex:
         parts = [self._nearest(query[a:a + size]) for a in range(0, query.shape[0], size)]
         if not parts:
             return (query.new_zeros(0), torch.zeros(0, dtype=torch.long, device=query.device))
+        if len(parts) == 1:
+            return parts[0]
         return torch.cat([d for d, _ in parts]), torch.cat([i for _, i in parts])
 
     def _nearest(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        cell = torch.floor((query - self.origin) / self.radius).long() + 1
-        near = cell[:, None, :] + self.offsets                          # (n, 27, 3)
-        inside = ((near >= 0) & (near < self.dims)).all(-1)
-        key = self._key(near)
+        cell = torch.floor((query - self.origin) / self.radius).long()
+        key = self._key(cell[:, None, :] + self.offsets)                # (n, 27)
         pos = torch.searchsorted(self.keys, key).clamp_(max=self.keys.shape[0] - 1)
-        found = inside & (self.keys[pos] == key)
-        count = torch.where(found, self.counts[pos], 0)
-        cand = self.starts[pos][..., None] + self.slots                 # (n, 27, densest)
-        valid = self.slots < count[..., None]
-        idx = self.order[torch.where(valid, cand, 0)]
+        count = torch.where(self.keys[pos] == key, self.counts[pos], 0)
+        valid = self.slots < count[..., None]                           # (n, 27, densest)
+        idx = self.order[torch.where(valid, self.starts[pos][..., None] + self.slots, 0)]
         d2 = (self.points[idx] - query[:, None, None, :]).square().sum(-1)
         d2 = torch.where(valid & (d2 < self.radius ** 2), d2, torch.inf).flatten(1)
         best, arg = d2.min(1)
-        return best, torch.where(torch.isfinite(best), idx.flatten(1).gather(1, arg[:, None])[:, 0], 0)
+        found = torch.isfinite(best)
+        return best, torch.where(found, idx.flatten(1).gather(1, arg[:, None])[:, 0], 0)
 
 
 def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:
@@ -126,31 +129,36 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     if method == "po2pl" and tgt_normals is None:
         tgt_normals = ops.estimate_normals(tgt[None], min(cfg.normal_k, tgt.shape[0]))[0]
     dev = src.device
-    pose = torch.from_numpy(np.asarray(init, dtype=np.float64)).to(dev)
+    # The pose and its updates stay on the CPU in float64 (a 6-vector a step comes back);
+    # the clouds stay on their device.
+    pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
     src64 = src.double()
     index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
     for _ in range(cfg.max_iterations):
-        moved = (src64 @ pose[:3, :3].T + pose[:3, 3]).float()
+        rot, shift = pose[:3, :3].to(dev), pose[:3, 3].to(dev)
+        moved = (src64 @ rot.T + shift).float()
         if index is None:
             d, nn = ops.knn(moved[None], tgt[None], 1)
             d, nn = d[0, :, 0], nn[0, :, 0]
         else:
             d, nn = index.nearest(moved)
-        keep = d < cfg.max_correspondence ** 2
-        if int(keep.sum()) < 6:
+        sel = torch.nonzero(d < cfg.max_correspondence ** 2)[:, 0]
+        if sel.shape[0] < 6:
             break
-        m, q = moved[keep][None], tgt[nn[keep]][None]
+        m, pick = moved[sel][None], nn[sel]
+        q = tgt[pick][None]
         if method == "po2pl":
-            x, _ = ops.p2pl_solve(m, q, tgt_normals[nn[keep]][None])
-            d_rot, d_t = pose_from_x(x.double())
+            x, _ = ops.p2pl_solve(m, q, tgt_normals[pick][None])
+            x = x.double().cpu()
+            d_rot, d_t = pose_from_x(x)
             step = float(x.abs().max())
         else:
-            d_rot, d_t = kabsch(m.double(), q.double())
-            step = float((d_rot[0] - torch.eye(3, dtype=torch.float64, device=dev)).abs().max()
-                         + d_t.abs().max())
-        delta = torch.eye(4, dtype=torch.float64, device=dev)
+            d_rot, d_t = (r.cpu() for r in kabsch(m.double(), q.double()))
+            step = float((d_rot[0] - torch.eye(3, dtype=torch.float64)).abs().max() +
+                         d_t.abs().max())
+        delta = torch.eye(4, dtype=torch.float64)
         delta[:3, :3], delta[:3, 3] = d_rot[0], d_t[0]
         pose = delta @ pose
         if step < cfg.tolerance:
             break
-    return pose.cpu().numpy()
+    return pose.numpy()
