@@ -137,12 +137,13 @@ def throughput(args, device: str) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_odometry_") as tmp:
         t0 = time.perf_counter()
-        root = args.sim_dir or tmp
-        kept = args.sim_dir is not None and (Path(root) / f"{args.frames}.done").is_file()
+        # One folder per frame count: a drive of another length is another simulation.
+        root = Path(args.sim_dir) / f"frames_{args.frames}" if args.sim_dir else Path(tmp)
+        kept = args.sim_dir is not None and (root / "done").is_file()
         if not kept:
             simulate(root, seq="00", frames=args.frames, seed=5, scene="legacy-street")
             if args.sim_dir is not None:
-                (Path(root) / f"{args.frames}.done").write_text("simulate seq 00, seed 5\n")
+                (root / "done").write_text("simulate seq 00, seed 5\n")
         seq = open_sequence(root, "00")
         print(f"{'reused' if kept else 'simulated'} {len(seq)} frames in "
               f"{time.perf_counter() - t0:.1f} s ({len(seq[0])} points in frame 0), in a KITTI "

@@ -41,18 +41,20 @@ def test_switch_interval_must_be_positive():
 
 def test_sim_dir_simulates_once_and_is_reused(tmp_path, capsys):
     """--sim-dir: the first run simulates the drive there, a later one with the same --frames
-    reads it back (the rows say whether CUDA graphs ran: never on the CPU)."""
+    reads it back, one with other --frames simulates its own drive beside it (the rows say
+    whether CUDA graphs ran: never on the CPU)."""
     mod = load()
     sim = tmp_path / "sim"
     sim.mkdir()
     outs = []
-    for i in range(2):
+    for i, frames in enumerate([4, 4, 5]):
         out = tmp_path / f"o{i}.json"
-        mod.main(["--quick", "--no-kiss", "--threads", "1", "--frames", "4", "--sim-dir",
-                  str(sim), "--json", str(out)])
+        mod.main(["--quick", "--no-kiss", "--threads", "1", "--frames", str(frames),
+                  "--sim-dir", str(sim), "--json", str(out)])
         outs.append(json.loads(out.read_text())["rows"])
     printed = capsys.readouterr().out
     assert "simulated 4 frames" in printed and "reused 4 frames" in printed
-    assert (sim / "4.done").is_file()
+    assert "simulated 5 frames" in printed
+    assert (sim / "frames_4" / "done").is_file() and (sim / "frames_5" / "done").is_file()
     assert all(r["cuda_graphs"] is False for rows in outs for r in rows)
-    assert outs[0][0]["frames"] == outs[1][0]["frames"] == 4
+    assert outs[0][0]["frames"] == outs[1][0]["frames"] == 4 and outs[2][0]["frames"] == 5
