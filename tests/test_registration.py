@@ -91,6 +91,28 @@ def test_icp_recovers_a_known_motion_on_the_cpu():
         icp(src, tgt.double().float().to("meta"), np.eye(4), method, IcpConfig())
 
 
+
+def test_icp_kernel_resists_outliers_and_checks_its_scale():
+    """A quarter of the source points replaced by points 0.2-0.6 m off the surface, shifted
+    along one side (inside the 1 m correspondence radius, so the distance test keeps them):
+    the Geman-McClure kernel still recovers the motion, and beats the unweighted solve."""
+    src, tgt, truth = moved_pair()
+    g = torch.Generator().manual_seed(0)
+    bad = torch.randperm(src.shape[0], generator=g)[: src.shape[0] // 4]
+    off = torch.tensor([0.0, 0.0, 1.0]) * (0.2 + 0.4 * torch.rand(bad.shape[0], 1, generator=g))
+    noisy = src.clone()
+    noisy[bad] += off
+    cfg = IcpConfig(max_correspondence=1.0, max_iterations=30)
+    plain = icp(noisy, tgt, np.eye(4), "po2pl", cfg)
+    robust = icp(noisy, tgt, np.eye(4), "po2pl", IcpConfig(max_correspondence=1.0,
+                                                           max_iterations=30, kernel=0.1))
+    close_to_truth(robust, truth)
+    err = lambda p: np.abs(p[:3, 3] - truth[:3, 3]).max()
+    assert err(robust) < err(plain)
+    for bad_scale in (0.0, -1.0):
+        with pytest.raises(ValueError, match="kernel"):
+            IcpConfig(kernel=bad_scale)
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not (torch.cuda.is_available() and build_info()["cuda"]),
                     reason="needs a CUDA GPU and a build with CUDA kernels")

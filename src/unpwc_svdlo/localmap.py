@@ -40,12 +40,15 @@ class RefineConfig:
     iterations: int = 5              # point-to-plane ICP iterations per frame
     max_correspondence: float = 1.0  # m, nearest neighbours farther away are ignored
     normal_k: int = 10               # neighbours of the map's plane fits
+    kernel: float | None = None      # m, Geman-McClure scale of the ICP's residuals (None: off)
 
     def __post_init__(self):
         for name in ("voxel_size", "max_range", "max_correspondence"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefineConfig: {name} must be positive, got "
                                  f"{getattr(self, name)}")
+        if self.kernel is not None and not self.kernel > 0:
+            raise ValueError(f"RefineConfig: kernel must be positive or None, got {self.kernel}")
         for name, low in (("max_frames", 1), ("max_points", 3), ("iterations", 1),
                           ("normal_k", 3)):
             if int(getattr(self, name)) < low:
@@ -125,7 +128,8 @@ class LocalMap:
         init = np.linalg.inv(ref) @ guess          # the scan's pose in the newest frame
         icp_cfg = IcpConfig(voxel_size=self.cfg.voxel_size,
                             max_correspondence=self.cfg.max_correspondence,
-                            max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k)
+                            max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k,
+                            kernel=self.cfg.kernel)
         rel = icp(points, built[0], init, "po2pl", icp_cfg, tgt_normals=built[1])
         if not np.all(np.isfinite(rel)):
             return guess

@@ -29,6 +29,14 @@ class IcpConfig:
     max_iterations: int = 50
     tolerance: float = 1e-6           # stop when the update is smaller (rad and m)
     normal_k: int = 16
+    # po2pl only: a Geman-McClure kernel of this scale (m) on the point-to-plane residual
+    # (row weights (s^2 / (s^2 + r^2))^2, iteratively reweighted); None: every
+    # correspondence within max_correspondence counts fully.
+    kernel: float | None = None
+
+    def __post_init__(self):
+        if self.kernel is not None and not self.kernel > 0:
+            raise ValueError(f"IcpConfig: kernel must be positive or None, got {self.kernel}")
 
 
 class RadiusIndex:
@@ -148,7 +156,12 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
         m, pick = moved[sel][None], nn[sel]
         q = tgt[pick][None]
         if method == "po2pl":
-            x, _ = ops.p2pl_solve(m, q, tgt_normals[pick][None])
+            n = tgt_normals[pick][None]
+            w = None
+            if cfg.kernel is not None:
+                r2 = ((q - m) * n).sum(-1).square()
+                w = (cfg.kernel ** 2 / (cfg.kernel ** 2 + r2)).square()
+            x, _ = ops.p2pl_solve(m, q, n, w)
             x = x.double().cpu()
             d_rot, d_t = pose_from_x(x)
             step = float(x.abs().max())
