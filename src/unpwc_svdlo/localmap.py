@@ -35,9 +35,9 @@ class RefineConfig:
 
     voxel_size: float = 0.5          # m, the scan's and the map's voxel grid
     max_range: float = 80.0          # m, scan points farther from the sensor are not used
-    max_frames: int = 10             # recent frames held in the map
+    max_frames: int = 30             # recent frames held in the map
     max_points: int = 40000          # map cells kept (those nearest the sensor)
-    iterations: int = 5              # point-to-plane ICP iterations per frame
+    iterations: int = 15             # point-to-plane ICP iterations per frame (at most)
     max_correspondence: float = 1.0  # m, nearest neighbours farther away are ignored
     normal_k: int = 10               # neighbours of the map's plane fits
     kernel: float | None = None      # m, Geman-McClure scale of the ICP's residuals (None: off)
