@@ -184,14 +184,14 @@ def throughput(args, device: str) -> list[dict]:
                         np.array_equal(traj.score, traj0.score, equal_nan=True) and
                         np.array_equal(traj.skipped, traj0.skipped))
             diff = float(np.abs(traj.poses - traj0.poses).max())
-            for pf, w, t in ((depth, wall, traj), (0, wall0, traj0)):
+            for pf, w, t, runs in ((depth, wall, traj, walls[args.prefetch]),
+                                   (0, wall0, traj0, walls[0])):
                 rows.append(dict(method=label, model=name, device=device, weights=note,
                                  passes=passes, deskew=args.deskew,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
-                                 fps_runs=[round(len(seq) / x, 2)
-                                           for x in walls[args.prefetch if pf else 0]],
+                                 fps_runs=[round(len(seq) / x, 2) for x in runs],
                                  step_ms=round(float(np.median(t.runtime[1:])) * 1e3, 1)))
                 if pf:
                     rows[-1].update(vs_prefetch_0=round(wall0 / wall, 3), same_as_prefetch_0=same,

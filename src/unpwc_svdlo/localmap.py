@@ -65,6 +65,10 @@ class LocalMap:
 
     def __init__(self, cfg: RefineConfig | None = None):
         self.cfg = cfg or RefineConfig()
+        self._icp = IcpConfig(voxel_size=self.cfg.voxel_size,
+                              max_correspondence=self.cfg.max_correspondence,
+                              max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k,
+                              kernel=self.cfg.kernel)
         self._frames: deque[tuple[np.ndarray, torch.Tensor]] = deque(maxlen=self.cfg.max_frames)
 
     def __len__(self) -> int:
@@ -126,11 +130,7 @@ class LocalMap:
             return guess
         ref = self._frames[-1][0]
         init = np.linalg.inv(ref) @ guess          # the scan's pose in the newest frame
-        icp_cfg = IcpConfig(voxel_size=self.cfg.voxel_size,
-                            max_correspondence=self.cfg.max_correspondence,
-                            max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k,
-                            kernel=self.cfg.kernel)
-        rel = icp(points, built[0], init, "po2pl", icp_cfg, tgt_normals=built[1])
+        rel = icp(points, built[0], init, "po2pl", self._icp, tgt_normals=built[1])
         if not np.all(np.isfinite(rel)):
             return guess
         return ref @ rel

@@ -5,6 +5,7 @@ classical baselines (:mod:`unpwc_svdlo.eval.baselines`) both register with :func
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,13 @@ class IcpConfig:
             raise ValueError(f"IcpConfig: kernel must be positive or None, got {self.kernel}")
 
 
+@functools.lru_cache(maxsize=None)
+def _cell_offsets(device: torch.device) -> torch.Tensor:
+    """The (27, 3) offsets from a grid cell to itself and its 26 neighbours, on ``device``."""
+    grid = torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij")
+    return torch.stack(grid, -1).reshape(27, 3).to(device)
+
+
 class RadiusIndex:
     """The nearest point of a fixed cloud within a radius, on a grid of cells as wide as the
     radius: a point within ``radius`` of a query lies in the query's cell or one of its 26
@@ -52,7 +60,6 @@ class RadiusIndex:
     """
 
     CHUNK = 1 << 23      # candidates at a time (query points x 27 x densest cell)
-    _offsets: dict = {}
 
     def __init__(self, points: torch.Tensor, radius: float):
         if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
@@ -72,10 +79,7 @@ class RadiusIndex:
         self.starts = torch.cumsum(self.counts, 0) - self.counts
         self.densest = int(self.counts.max())
         self.slots = torch.arange(self.densest, device=points.device)
-        if points.device not in self._offsets:
-            grid = torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij")
-            self._offsets[points.device] = torch.stack(grid, -1).reshape(27, 3).to(points.device)
-        self.offsets = self._offsets[points.device]
+        self.offsets = _cell_offsets(points.device)
 
     def _key(self, cells: torch.Tensor) -> torch.Tensor:
         return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
@@ -143,8 +147,8 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     src64 = src.double()
     index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
     for _ in range(cfg.max_iterations):
-        rot, shift = pose[:3, :3].to(dev), pose[:3, 3].to(dev)
-        moved = (src64 @ rot.T + shift).float()
+        p = pose.to(dev)                       # one copy of the pose a step
+        moved = (src64 @ p[:3, :3].T + p[:3, 3]).float()
         if index is None:
             d, nn = ops.knn(moved[None], tgt[None], 1)
             d, nn = d[0, :, 0], nn[0, :, 0]
