@@ -6,6 +6,7 @@ flat.
                                         [--refine p2pl] [--no-kiss] [--threads N] [--quick]
                                         [--prefetch N] [--repeat R] [--json out.json]
                                         [--breakdown] [--passes 1,2,3] [--deskew]
+                                        [--workers 1,2,3]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
                                         [--via step|run]
 
@@ -34,7 +35,9 @@ A diagnosis of where the frames per second go, not a speed claim.
 
 ``--passes 1,2,3``: each model runs once per number of network passes a pair
 (``Odometry(passes=N)``), so the rows give the cost of each further pass; ``--deskew`` runs
-every row with ``Odometry(deskew=True)``.
+every row with ``Odometry(deskew=True)``. ``--workers 1,2,3``: each model runs once per
+number of preparing threads of the staged runner (``StagedRunner(workers=W)``; without the
+option, the runner's default).
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
@@ -115,6 +118,14 @@ def timed_reads(seq, spent: dict):
         yield scan
 
 
+def pipelined(args, workers):
+    """``Odometry.run``'s runner arguments of a pipelined row: ``--runner`` and
+    ``--prefetch``, or a staged runner with ``workers`` preparing threads."""
+    if workers is None:
+        return dict(prefetch=args.prefetch, runner=args.runner)
+    return dict(runner=StagedRunner(args.prefetch, workers))
+
+
 def breakdown(odo, seq, runner) -> dict:
     """One pipelined run of ``odo`` over ``seq``: the seconds of each stage of its runner's
     timeline (calling thread; the preparation as the stage thread reports it), the reader
@@ -123,7 +134,7 @@ def breakdown(odo, seq, runner) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t0 = time.perf_counter()
-        odo.run(timed_reads(seq, spent), progress=False, runner=runner)
+        odo.run(timed_reads(seq, spent), progress=False, **runner)
         wall = time.perf_counter() - t0
     out = {"wall_s": round(wall, 3), "frames": len(seq), "runner": type(odo.runner).__name__}
     where = "stage" if isinstance(odo.runner, StagedRunner) else "main"
@@ -153,28 +164,32 @@ def throughput(args, device: str) -> list[dict]:
             pass
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
-        for name, passes in [(m, n) for m in args.models for n in args.passes]:
+        for name, passes, workers in [(m, n, w) for m in args.models for n in args.passes
+                                      for w in args.workers]:
             odo, note = make_odometry(name, device, args.refine, args.batch_size,
                                       args.cuda_graphs, passes, args.deskew)
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
-                (f", {passes} passes" if passes != 1 else "") + (", deskew" if args.deskew else "")
-            depth = make_runner(args.runner, args.prefetch, odo.device).read_ahead(
-                odo.estimator, odo.batch_size)
+                (f", {passes} passes" if passes != 1 else "") + \
+                (", deskew" if args.deskew else "") + \
+                (f", {workers} workers" if workers is not None else "")
+            kw = pipelined(args, workers)
+            runner = kw["runner"] if workers is not None else \
+                make_runner(args.runner, args.prefetch, odo.device)
+            depth = runner.read_ahead(odo.estimator, odo.batch_size)
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
             # the side stream, the allocator's blocks) on CUDA; three frames on the CPU.
             warm = [seq[i] for i in range(min(len(seq), 3 if device == "cpu"
                                               else depth + 2 * odo.batch_size))]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
+                ways = {args.prefetch: kw, 0: dict(prefetch=0)}
                 for pf in (args.prefetch, 0):
-                    odo.run(warm, progress=False, prefetch=pf,
-                            runner=args.runner if pf != 0 else None)
+                    odo.run(warm, progress=False, **ways[pf])
                 best, walls = {}, defaultdict(list)
                 for _ in range(args.repeat):       # alternating, the faster of each kept
                     for pf in (args.prefetch, 0):
                         t0 = time.perf_counter()
-                        traj = odo.run(seq, progress=False, prefetch=pf,
-                                       runner=args.runner if pf != 0 else None)
+                        traj = odo.run(seq, progress=False, **ways[pf])
                         wall = time.perf_counter() - t0
                         walls[pf].append(wall)
                         if pf not in best or wall < best[pf][0]:
@@ -188,6 +203,7 @@ def throughput(args, device: str) -> list[dict]:
                                    (0, wall0, traj0, walls[0])):
                 rows.append(dict(method=label, model=name, device=device, weights=note,
                                  passes=passes, deskew=args.deskew,
+                                 workers=getattr(runner, "workers", None) if pf else None,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
@@ -197,7 +213,7 @@ def throughput(args, device: str) -> list[dict]:
                     rows[-1].update(vs_prefetch_0=round(wall0 / wall, 3), same_as_prefetch_0=same,
                                     max_pose_diff=diff)
                     if args.breakdown:
-                        parts = breakdown(odo, seq, args.runner)
+                        parts = breakdown(odo, seq, kw)
                         rows[-1]["breakdown"] = parts
                         print(f"  {label}, where a pipelined run's time goes ("
                               f"{parts['wall_s']:.2f} s wall, {len(seq)} frames, "
@@ -325,14 +341,23 @@ def main(argv=None):
                    help="throughput: network passes a pair, comma-separated (a row each)")
     p.add_argument("--deskew", action="store_true",
                    help="throughput: deskew every scan (Odometry(deskew=True))")
+    p.add_argument("--workers", default=None,
+                   help="throughput: the staged runner's preparing threads, comma-separated "
+                        "(a row each; default: the runner's own)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
-    try:
-        args.passes = [int(n) for n in args.passes.split(",") if n.strip()]
-    except ValueError:
-        sys.exit(f"bench_odometry: --passes takes positive integers, got {args.passes!r}")
-    if not args.passes or min(args.passes) < 1:
-        sys.exit(f"bench_odometry: --passes takes positive integers, got {args.passes}")
+    for opt in ("passes", "workers"):
+        text = getattr(args, opt)
+        if text is None:
+            setattr(args, opt, [None])
+            continue
+        try:
+            vals = [int(n) for n in text.split(",") if n.strip()]
+        except ValueError:
+            sys.exit(f"bench_odometry: --{opt} takes positive integers, got {text!r}")
+        if not vals or min(vals) < 1:
+            sys.exit(f"bench_odometry: --{opt} takes positive integers, got {text!r}")
+        setattr(args, opt, vals)
     if args.switch_interval is not None:
         if not args.switch_interval > 0:
             sys.exit("bench_odometry: --switch-interval must be positive")

@@ -68,6 +68,36 @@ inline void check_group_backward_args(const Tensor& grad, const Tensor& idx) {
   check_same_device(grad, idx, op, "grad", "idx");
 }
 
+// The radius index's search: query (N, 3), points (M >= 1, 3) of one float dtype and device
+// with keys, order (M,) int64, origin (3,) of the points' dtype and dims (3,) int64.
+inline void check_radius_args(const Tensor& query, const Tensor& points, const Tensor& keys,
+                              const Tensor& order, const Tensor& origin, const Tensor& dims,
+                              double radius) {
+  constexpr const char* op = "radius_nearest";
+  check_float(query, op, "query");
+  check_same_dtype(query, points, op, "query", "points");
+  check_same_dtype(query, origin, op, "query", "origin");
+  check_index(keys, op, "keys");
+  check_index(order, op, "order");
+  check_index(dims, op, "dims");
+  const Tensor* ts[] = {&points, &keys, &order, &origin, &dims};
+  const char* names[] = {"points", "keys", "order", "origin", "dims"};
+  for (int i = 0; i < 5; ++i) check_same_device(query, *ts[i], op, "query", names[i]);
+  TORCH_CHECK_VALUE(query.dim() == 2 && query.size(1) == 3, op,
+                    ": query must have shape (N, 3), got ", query.sizes());
+  TORCH_CHECK_VALUE(points.dim() == 2 && points.size(1) == 3 && points.size(0) >= 1, op,
+                    ": points must have shape (M, 3) with M >= 1, got ", points.sizes());
+  const int64_t M = points.size(0);
+  TORCH_CHECK_VALUE(keys.dim() == 1 && keys.size(0) == M && order.dim() == 1 &&
+                        order.size(0) == M, op, ": keys and order must have shape (M,) = (", M,
+                    ",), got ", keys.sizes(), " and ", order.sizes());
+  TORCH_CHECK_VALUE(origin.dim() == 1 && origin.size(0) == 3 && dims.dim() == 1 &&
+                        dims.size(0) == 3, op, ": origin and dims must have shape (3,), got ",
+                    origin.sizes(), " and ", dims.sizes());
+  TORCH_CHECK_VALUE(std::isfinite(radius) && radius > 0, op,
+                    ": radius must be a positive finite number, got ", radius);
+}
+
 inline void check_voxel_args(const Tensor& points, double voxel_size) {
   constexpr const char* op = "voxel_mean";
   check_float(points, op, "points");

@@ -25,6 +25,13 @@ TORCH_LIBRARY(unpwc_svdlo, m) {
   // `drop` lowest by z (stable: ties drop the lower index first). CPU only: the
   // preprocessing's U-drop (data/preprocess.py uses torch ops on other devices).
   m.def("drop_lowest(Tensor points, int drop) -> Tensor");
+  // The radius index's search (csrc/radius/radius_core.h; registration.RadiusIndex):
+  // query (N, 3), the index's points (M, 3) sorted by cell key, keys (M,) ascending, order
+  // (M,) their original indices, origin (3,), dims (3,) -> sq_dist (N,) (+inf: none
+  // closer than radius), idx (N,) int64 (0 where none).
+  m.def(
+      "radius_nearest(Tensor query, Tensor points, Tensor keys, Tensor order, Tensor origin, "
+      "Tensor dims, float radius) -> (Tensor, Tensor)");
   // points (B, N, 3) -> unit normals (B, N, 3) oriented toward the origin.
   m.def("estimate_normals(Tensor points, int k) -> Tensor");
   // The same for the rows idx (B, M) only -> (B, M, 3): estimate_normals(points)[b, idx[b]].

@@ -35,6 +35,15 @@ def test_drop_lowest_is_a_stable_sort_dropping_its_head(device, case):
     assert torch.equal(out.cpu(), ref.drop_lowest(pts, drop))
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@given(case=scans())
+def test_the_sorting_path_is_the_same_selection(device, case):
+    """The path off the CPU (two sorts, no wait for the device), run on each device."""
+    pts, drop = case
+    out = ops._drop_lowest_sorted(pts[:, :3].to(device), drop)
+    assert torch.equal(out.cpu(), ref.drop_lowest(pts, drop))
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_drop_lowest_scan_sized(dtype):
     """A scan's size: the radix selection's buckets hold many values each."""
@@ -42,7 +51,9 @@ def test_drop_lowest_scan_sized(dtype):
     pts = torch.randn(120000, 4, generator=g, dtype=dtype) * 20
     pts[::7, 2] = 0.5   # a large tie class at a common value
     for drop in (1, 60000, 119999):
-        assert torch.equal(ops.drop_lowest(pts, drop), ref.drop_lowest(pts, drop))
+        want = ref.drop_lowest(pts, drop)
+        assert torch.equal(ops.drop_lowest(pts, drop), want)
+        assert torch.equal(ops._drop_lowest_sorted(pts[:, :3], drop), want)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

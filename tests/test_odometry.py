@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings, strategies as st
 
 from unpwc_svdlo import Odometry, Trajectory, ops
 from unpwc_svdlo import odometry as odometry_module
@@ -20,6 +21,7 @@ from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
 from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
+from unpwc_svdlo.runners import DEFAULT_WORKERS
 
 from stand_ins import GroundTruthStandIn
 
@@ -496,7 +498,8 @@ def test_run_reads_ahead_boundedly(street):
             pulled[0] += 1
             yield scans[i % len(scans)]
 
-    for stage, bound in ((None, 2 + 1), (True, 2 + 1 + 2 + 1)):
+    w = DEFAULT_WORKERS      # the staged runner's preparing threads, each with one in hand
+    for stage, bound in ((None, 2 + 1), (True, 2 + w * max(1, 2 // w) + w + 1)):
         pulled[0], ahead_seen[:] = 0, []
         odo = pipelined(stage, model=Watch())
         odo.run(frames(10), progress=False, prefetch=2)
@@ -562,6 +565,54 @@ def test_prefetcher_order_errors_and_close():
     assert not p.alive() and list(p) == []
     with pytest.raises(TypeError):
         Prefetcher(42, 2)
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(0, 40), workers=st.integers(1, 4), depth=st.integers(1, 6),
+       fail=st.one_of(st.none(), st.integers(0, 40)), where=st.sampled_from(["stage", "read"]),
+       seed=st.integers(0, 2**16))
+def test_prefetcher_with_stage_workers_keeps_order_and_errors(n, workers, depth, fail, where,
+                                                              seed):
+    """Several stage threads, each item taking its own time: the results come in the
+    iterable's order, an error (of the stage or of the iterable) at its position after the
+    items before it, and no thread outlives the iteration."""
+    from unpwc_svdlo._prefetch import Prefetcher
+    delays = np.random.default_rng(seed).uniform(0, 0.002, max(n, 1))
+
+    def source():
+        for i in range(n):
+            if where == "read" and i == fail:
+                raise KeyError(i)
+            yield i
+
+    def stage(i):
+        time.sleep(delays[i])
+        if where == "stage" and i == fail:
+            raise KeyError(i)
+        return (i, threading.current_thread().name)
+
+    got, raised = [], False
+    p = Prefetcher(source(), depth, stage=stage, workers=workers)
+    try:
+        for item in p:
+            got.append(item)
+    except KeyError:
+        raised = True
+    stop = fail if fail is not None and fail < n else n
+    assert [i for i, _ in got] == list(range(stop)) and raised == (stop < n)
+    names = {name for _, name in got}
+    assert len(names) <= workers
+    if workers > 1 and stop > workers:          # item i went to thread i % workers
+        assert len(names) == workers
+    p.close()
+    assert not p.alive()
+
+
+def test_prefetcher_workers_refused_by_name():
+    from unpwc_svdlo._prefetch import Prefetcher
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be an int >= 1"):
+            Prefetcher(range(3), 2, stage=lambda x: x, workers=bad)
 
 
 # -- hybrid mode -----------------------------------------------------------------------------
@@ -761,7 +812,8 @@ def test_every_runner_gives_the_same_trajectory_and_a_timeline(street):
     odo = make_odo(batch_size=2)
     ref = odo.run(scans, progress=False, runner="serial")
     assert isinstance(odo.runner, SerialRunner)
-    for runner in ("prefetch", "staged", PrefetchRunner(1), StagedRunner(3), SerialRunner()):
+    for runner in ("prefetch", "staged", PrefetchRunner(1), StagedRunner(3), SerialRunner(),
+                   StagedRunner(workers=1), StagedRunner(2, workers=3)):
         same_trajectory(odo.run(scans, progress=False, runner=runner), ref)
         tl = odo.runner.timeline
         assert tuple(tl) == TIMELINE_STAGES and all(v >= 0 for v in tl.values())
@@ -776,6 +828,35 @@ def test_every_runner_gives_the_same_trajectory_and_a_timeline(street):
         odo.run(scans, progress=False, runner="serial", prefetch=2)
     with pytest.raises(ValueError, match="depth must be None or an int >= 1"):
         PrefetchRunner(0)
+    for bad in (0, 2.0, False):
+        with pytest.raises(ValueError, match="workers must be None or an int >= 1"):
+            StagedRunner(workers=bad)
+
+
+def test_staged_workers_read_a_sequences_files_themselves(tmp_path, street):
+    """With several preparing threads the staged runner reads a sequence's files in those
+    threads (LazyScan), one unreadable file becoming a skipped frame at its place; the
+    trajectory is the serial runner's bit for bit."""
+    from unpwc_svdlo.data.base import LazyScan, UnreadableScan
+    from unpwc_svdlo.runners import StagedRunner
+    simulate(tmp_path, seq="00", frames=6, seed=2, scene="legacy-street")
+    seq = open_sequence(tmp_path, "00")
+    lazy = list(seq.lazy_scans())
+    assert all(isinstance(x, LazyScan) for x in lazy) and len(lazy) == len(seq)
+    np.testing.assert_array_equal(lazy[3].read(), seq[3])
+    seq.files[4].write_bytes(b"\x00" * 10)          # not a whole number of points
+    assert isinstance(lazy[4].read(), UnreadableScan)
+    odo = make_odo(batch_size=2)
+    with pytest.warns(UserWarning, match="frame 4 skipped"):
+        ref = odo.run(seq, progress=False, runner="serial")
+    seen = []
+    for workers in (2, 3):
+        runner = StagedRunner(workers=workers)
+        source = runner._source(odo.estimator, seq)
+        seen.append(type(next(iter(source))).__name__)
+        with pytest.warns(UserWarning, match="frame 4 skipped"):
+            same_trajectory(odo.run(seq, progress=False, runner=runner), ref)
+    assert seen == ["LazyScan", "LazyScan"] and ref.skipped.tolist() == [0, 0, 0, 0, 1, 0]
 
 
 def test_on_frame_sees_every_frame_as_it_is_done(street):

@@ -23,11 +23,17 @@ def brute_nearest(query, cloud, radius):
     return torch.where(inside, best, torch.inf), inside, idx
 
 
+CUDA = pytest.mark.skipif(not (torch.cuda.is_available() and build_info()["cuda"]),
+                          reason="needs a CUDA GPU and a build with CUDA kernels")
+DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.cuda, CUDA])]
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @settings(max_examples=60, deadline=None)
 @given(n=st.integers(1, 60), m=st.integers(1, 80), seed=st.integers(0, 2**31 - 1),
        radius=st.sampled_from([0.05, 0.3, 1.0, 2.5]), spread=st.sampled_from([0.5, 3.0, 40.0]),
        grid=st.booleans())
-def test_radius_index_finds_the_brute_force_nearest(n, m, seed, radius, spread, grid):
+def test_radius_index_finds_the_brute_force_nearest(device, n, m, seed, radius, spread, grid):
     """Exact: the same nearest point wherever one lies within the radius (ties: the same
     distance), inf and index 0 elsewhere; integer grids put points on cell borders and make
     exact ties."""
@@ -36,7 +42,7 @@ def test_radius_index_finds_the_brute_force_nearest(n, m, seed, radius, spread, 
     query = (torch.rand(n, 3, generator=g) * 2 - 1) * spread * 1.2
     if grid:
         cloud, query = cloud.round() * radius, query.round() * radius / 2
-    d2, idx = RadiusIndex(cloud, radius).nearest(query)
+    d2, idx = (t.cpu() for t in RadiusIndex(cloud.to(device), radius).nearest(query.to(device)))
     ref, inside, ref_idx = brute_nearest(query, cloud, radius)
     assert d2.shape == (n,) and idx.dtype == torch.long
     # A point at the radius to float rounding may land on either side of the test.
@@ -49,17 +55,61 @@ def test_radius_index_finds_the_brute_force_nearest(n, m, seed, radius, spread, 
     assert (idx[~torch.isfinite(d2)] == 0).all()
 
 
-def test_radius_index_chunks_and_bad_input():
+@pytest.mark.parametrize("device", DEVICES)
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 200), m=st.integers(1, 300), seed=st.integers(0, 2**31 - 1),
+       radius=st.sampled_from([0.1, 0.5, 1.0]), dtype=st.sampled_from([torch.float32,
+                                                                        torch.float64]),
+       dup=st.booleans())
+def test_radius_index_is_knn_with_the_distance_test_bit_for_bit(device, n, m, seed, radius,
+                                                                dtype, dup):
+    """knn's nearest (the same distance formula, ties to the lower index) where it is
+    closer than the radius, +inf and index 0 elsewhere: the same bits, in float32 and
+    float64; duplicated points make exact ties."""
+    g = torch.Generator().manual_seed(seed)
+    cloud = ((torch.rand(m, 3, generator=g) * 2 - 1) * 4).to(dtype)
+    if dup:
+        cloud = torch.cat([cloud, cloud[: m // 2]])
+    query = ((torch.rand(n, 3, generator=g) * 2 - 1) * 5).to(dtype)
+    d2, idx = (t.cpu() for t in RadiusIndex(cloud.to(device), radius).nearest(query.to(device)))
+    kd, kn = ops.knn(query[None], cloud[None], 1)
+    kd, kn = kd[0, :, 0], kn[0, :, 0]
+    inside = kd < radius ** 2
+    # Within an ulp of a cell border the cell may differ from the exact one; only a point at
+    # the radius itself can be missed that way, so compare away from it.
+    clear = (kd - radius ** 2).abs() > 1e-5
+    assert d2.dtype == dtype
+    assert torch.equal(d2[clear], torch.where(inside, kd, torch.inf)[clear])
+    assert torch.equal(idx[clear], torch.where(inside, kn, 0)[clear])
+
+
+def test_radius_index_one_cell_and_bad_input():
     cloud = torch.zeros(50, 3)                    # one cell holding every point
     index = RadiusIndex(cloud, 1.0)
-    index.CHUNK = 27 * 50 * 3                      # three queries a chunk
     d2, idx = index.nearest(torch.full((10, 3), 0.5))
     torch.testing.assert_close(d2, torch.full((10,), 0.75))
+    assert (idx == 0).all()                        # every point ties: the lowest index
     assert index.nearest(torch.zeros(0, 3))[0].shape == (0,)
+    far = index.nearest(torch.tensor([[1e30, 0, 0], [float("nan"), 0, 0]]))
+    assert torch.isinf(far[0]).all() and (far[1] == 0).all()
     with pytest.raises(ValueError, match="points must be"):
         RadiusIndex(torch.zeros(0, 3), 1.0)
-    with pytest.raises(ValueError, match="radius"):
-        RadiusIndex(cloud, 0.0)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        RadiusIndex(torch.zeros(4, 3, dtype=torch.long), 1.0)
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="radius"):
+            RadiusIndex(cloud, bad)
+    op = torch.ops.unpwc_svdlo.radius_nearest
+    args = [torch.zeros(3, 3), index.sorted_points, index.keys, index.order, index.origin,
+            index.dims, 1.0]
+    for pos, bad, what in ((0, torch.zeros(3, 2), "query must have shape"),
+                           (2, index.keys[:5], "keys and order must have shape"),
+                           (4, torch.zeros(2), "origin and dims must have shape"),
+                           (6, -1.0, "radius must be a positive")):
+        with pytest.raises(ValueError, match=what):
+            op(*(args[:pos] + [bad] + args[pos + 1:]))
+    with pytest.raises(TypeError, match="query is Double but points is Float"):
+        op(*([torch.zeros(3, 3, dtype=torch.float64)] + args[1:]))
 
 
 @functools.lru_cache(maxsize=1)
@@ -114,8 +164,7 @@ def test_icp_kernel_resists_outliers_and_checks_its_scale():
             IcpConfig(kernel=bad_scale)
 
 @pytest.mark.cuda
-@pytest.mark.skipif(not (torch.cuda.is_available() and build_info()["cuda"]),
-                    reason="needs a CUDA GPU and a build with CUDA kernels")
+@CUDA
 @pytest.mark.parametrize("method", ["po2pl", "po2po"])
 def test_icp_on_cuda_uses_the_radius_index_and_matches_the_cpu(method):
     src, tgt, truth = moved_pair()

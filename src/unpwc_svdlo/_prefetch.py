@@ -4,7 +4,11 @@
 ``stage`` function, passes each through it in a second thread ("stage"), so reading, the
 stage and the consumer overlap. Bounded queues join the threads: however long the stream,
 at most ``depth`` finished items, ``stage_depth`` read ones and one in each thread's hands
-exist at a time. The consumer gets the results in the iterable's order.
+exist at a time (with ``W`` stage threads: ``depth`` rounded up to a multiple of W
+finished, ``max(1, stage_depth // W)`` read ones waiting for each thread). The consumer gets the results in the iterable's order. With
+``workers=W`` the stage runs in W threads: item i goes to thread ``i % W`` and the consumer
+takes results from the threads in turn, so the order holds and W items are staged at once
+(for a stage that waits on I/O or a device part of its time).
 
 Whatever the iterable or the stage raises (any ``BaseException``) comes out of ``next()`` at
 the position where it happened, after the items before it, with its own type and
@@ -48,23 +52,33 @@ class Prefetcher:
     consumer in background threads. See the module's docstring."""
 
     def __init__(self, iterable, depth: int, stage=None, stage_depth: int = 2,
-                 name: str = "prefetch", join_timeout: float = 2.0):
+                 name: str = "prefetch", join_timeout: float = 2.0, workers: int = 1):
         if depth < 1 or stage_depth < 1:
             raise ValueError(f"Prefetcher: depth and stage_depth must be at least 1, got "
                              f"{depth} and {stage_depth}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"Prefetcher: workers must be an int >= 1, got {workers!r}")
+        if stage is None:
+            workers = 1
         it = iter(iterable)          # in the caller's thread: "not iterable" raises here
         self.join_timeout = float(join_timeout)
+        self.workers = workers
         self._stop = threading.Event()
-        self._out: queue.Queue = queue.Queue(depth)
-        self._queues = [self._out]
+        # One output queue a stage thread (one in all without a stage); the consumer takes
+        # item i from queue i % workers.
+        per = max(1, -(-depth // workers))
+        self._outs: list[queue.Queue] = [queue.Queue(per) for _ in range(workers)]
+        self._queues = list(self._outs)
+        self._taken = 0
         self._finished = False
         if stage is None:
-            jobs = [(self._read, (it, self._out), "read")]
+            jobs = [(self._read, (it, self._outs), "read")]
         else:
-            mid: queue.Queue = queue.Queue(stage_depth)
-            self._queues.append(mid)
-            jobs = [(self._read, (it, mid), "read"), (self._apply, (mid, self._out, stage),
-                                                      "stage")]
+            mids = [queue.Queue(max(1, stage_depth // workers)) for _ in range(workers)]
+            self._queues += mids
+            jobs = [(self._read, (it, mids), "read")]
+            jobs += [(self._apply, (mid, out, stage), "stage" if workers == 1 else f"stage{w}")
+                     for w, (mid, out) in enumerate(zip(mids, self._outs))]
         del it   # the read thread holds the only reference we keep: it drops it on ending
         self._threads = [threading.Thread(target=fn, args=args, name=f"{name}-{what}",
                                           daemon=True) for fn, args, what in jobs]
@@ -89,7 +103,8 @@ class Prefetcher:
                 pass
         return _END
 
-    def _read(self, it, out: queue.Queue) -> None:
+    def _read(self, it, outs: list[queue.Queue]) -> None:
+        i = 0
         while not self._stop.is_set():
             try:
                 item = next(it)
@@ -97,7 +112,13 @@ class Prefetcher:
                 item = _END
             except BaseException as err:   # noqa: B036 (the consumer re-raises it)
                 item = _Raised(err)
-            if not self._put(out, item) or item is _END or isinstance(item, _Raised):
+            if not self._put(outs[i % len(outs)], item):
+                return
+            i += 1
+            if item is _END or isinstance(item, _Raised):
+                for k in range(1, len(outs)):     # the other stage threads end too
+                    if not self._put(outs[(i - 1 + k) % len(outs)], _END):
+                        return
                 return
 
     def _apply(self, inq: queue.Queue, out: queue.Queue, stage) -> None:
@@ -118,18 +139,20 @@ class Prefetcher:
     def __next__(self):
         if self._finished:
             raise StopIteration
+        out = self._outs[self._taken % len(self._outs)]
         while True:
             try:
-                item = self._out.get(timeout=POLL)
+                item = out.get(timeout=POLL)
                 break
             except queue.Empty:
                 if self._stop.is_set():
                     self._finished = True
                     raise StopIteration from None
-                if not any(t.is_alive() for t in self._threads) and self._out.empty():
+                if not any(t.is_alive() for t in self._threads) and out.empty():
                     self._finished = True
                     raise RuntimeError("Prefetcher: the background threads ended without "
                                        "a result") from None
+        self._taken += 1
         if item is _END:
             self._finished = True
             raise StopIteration

@@ -187,7 +187,10 @@ class Estimator:
         if self.deskew and not np.array_equal(self._velocity, np.eye(4)):
             pts = deskew_points(pts, self._velocity)
         try:
-            points, normals = preprocess(pts.contiguous(), self.preprocess_config)
+            # The points are finite (finite_points): the kernels' value checks, which wait
+            # for the device on CUDA, would find nothing.
+            with ops.unchecked():
+                points, normals = preprocess(pts.contiguous(), self.preprocess_config)
         except ValueError as err:
             raise BadFrame(str(err)) from None
         return PreparedScan(points, normals, pts)

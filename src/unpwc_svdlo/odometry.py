@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from unpwc_svdlo.data.base import Sequence, UnreadableScan
+from unpwc_svdlo.data.base import UnreadableScan
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.estimator import (BAD_FRAMES, DEGENERACY_THRESHOLD, Estimator,
                                    degeneracy_score)
@@ -299,7 +299,6 @@ class Odometry:
         if timestamps is None:
             timestamps = getattr(frames, "timestamps", None)
         total = len(frames) if progress and hasattr(frames, "__len__") else None
-        source = frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
         poses, infos, kind, bar = [], [], None, None
         try:
             if progress:
@@ -308,7 +307,7 @@ class Odometry:
                     bar = tqdm(total=total, unit="frame", desc="odometry")
                 except ImportError:
                     pass
-            for pose, info, k in runner.steps(self.estimator, source, self.batch_size):
+            for pose, info, k in runner.steps(self.estimator, frames, self.batch_size):
                 kind = k if kind is None else kind
                 self.info = info
                 poses.append(pose)

@@ -5,7 +5,6 @@ classical baselines (:mod:`unpwc_svdlo.eval.baselines`) both register with :func
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,73 +39,47 @@ class IcpConfig:
             raise ValueError(f"IcpConfig: kernel must be positive or None, got {self.kernel}")
 
 
-@functools.lru_cache(maxsize=None)
-def _cell_offsets(device: torch.device) -> torch.Tensor:
-    """The (27, 3) offsets from a grid cell to itself and its 26 neighbours, on ``device``."""
-    grid = torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij")
-    return torch.stack(grid, -1).reshape(27, 3).to(device)
-
-
 class RadiusIndex:
     """The nearest point of a fixed cloud within a radius, on a grid of cells as wide as the
     radius: a point within ``radius`` of a query lies in the query's cell or one of its 26
-    neighbours, so the answer is exact (the same as ``knn`` with k=1 and the distance test).
+    neighbours, so the answer is exact (the same as ``knn`` with k=1 and the distance test,
+    ties to the lower index).
 
-    Built from the cloud's points sorted by cell (one sort, one sync for the cell count); a
-    query is a few tensor operations on the cloud's device with no host synchronisation, so
-    ICP on CUDA runs its iterations without the brute-force scan of ``knn``, whose cost grows
-    with both clouds. Memory of a query: ``27 * densest cell`` candidates a query point,
-    taken in chunks of queries.
+    Built from the cloud's points sorted by their cells' keys (torch ops on the cloud's
+    device, no host synchronisation); a query is one kernel (``radius_nearest``,
+    csrc/radius/radius_core.h: per query a binary search of each neighbouring column of
+    cells, then the distances to their points), so ICP on CUDA runs its iterations without
+    the brute-force scan of ``knn``, whose cost grows with both clouds, and without waiting
+    for the device.
     """
-
-    CHUNK = 1 << 23      # candidates at a time (query points x 27 x densest cell)
 
     def __init__(self, points: torch.Tensor, radius: float):
         if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
             raise ValueError(f"RadiusIndex: points must be (M, 3) with M > 0, got "
                              f"{tuple(points.shape)}")
-        if not radius > 0:
-            raise ValueError(f"RadiusIndex: radius must be positive, got {radius}")
+        if not points.is_floating_point():
+            raise TypeError(f"RadiusIndex: points must be float32 or float64, got "
+                            f"{points.dtype}")
+        if not (radius > 0 and radius < float("inf")):
+            raise ValueError(f"RadiusIndex: radius must be positive and finite, got {radius}")
         self.points, self.radius = points, float(radius)
         # A margin cell below the cloud, so that every neighbour of an occupied cell has
-        # non-negative coordinates; cells of queries beyond the grid may share a key with
-        # an occupied cell, which only adds candidates that the distance test drops.
-        self.origin = points.min(0).values - self.radius
-        cells = torch.floor((points - self.origin) / self.radius).long()
-        self.dims = cells.max(0).values + 2
-        key, self.order = torch.sort(self._key(cells))
-        self.keys, self.counts = torch.unique_consecutive(key, return_counts=True)
-        self.starts = torch.cumsum(self.counts, 0) - self.counts
-        self.densest = int(self.counts.max())
-        self.slots = torch.arange(self.densest, device=points.device)
-        self.offsets = _cell_offsets(points.device)
-
-    def _key(self, cells: torch.Tensor) -> torch.Tensor:
-        return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
+        # non-negative coordinates. The cells as the kernel computes a query's:
+        # floor((p - origin) * inv), inv = 1 / radius rounded to the points' dtype.
+        self.origin = (points.min(0).values - self.radius).contiguous()
+        cells = torch.floor((points - self.origin) * (1.0 / self.radius)).long()
+        self.dims = (cells.max(0).values + 2).contiguous()
+        key = (cells[:, 0] * self.dims[1] + cells[:, 1]) * self.dims[2] + cells[:, 2]
+        self.keys, self.order = torch.sort(key)
+        self.sorted_points = points[self.order].contiguous()
 
     def nearest(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """For queries (N, 3): the squared distance (N,) to the nearest point closer than the
-        radius (inf where there is none) and its index (N,) into the cloud (0 there)."""
-        size = max(1, self.CHUNK // (27 * self.densest))
-        parts = [self._nearest(query[a:a + size]) for a in range(0, query.shape[0], size)]
-        if not parts:
-            return (query.new_zeros(0), torch.zeros(0, dtype=torch.long, device=query.device))
-        if len(parts) == 1:
-            return parts[0]
-        return torch.cat([d for d, _ in parts]), torch.cat([i for _, i in parts])
-
-    def _nearest(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        cell = torch.floor((query - self.origin) / self.radius).long()
-        key = self._key(cell[:, None, :] + self.offsets)                # (n, 27)
-        pos = torch.searchsorted(self.keys, key).clamp_(max=self.keys.shape[0] - 1)
-        count = torch.where(self.keys[pos] == key, self.counts[pos], 0)
-        valid = self.slots < count[..., None]                           # (n, 27, densest)
-        idx = self.order[torch.where(valid, self.starts[pos][..., None] + self.slots, 0)]
-        d2 = (self.points[idx] - query[:, None, None, :]).square().sum(-1)
-        d2 = torch.where(valid & (d2 < self.radius ** 2), d2, torch.inf).flatten(1)
-        best, arg = d2.min(1)
-        found = torch.isfinite(best)
-        return best, torch.where(found, idx.flatten(1).gather(1, arg[:, None])[:, 0], 0)
+        """For queries (N, 3) of the cloud's dtype and device: the squared distance (N,) to
+        the nearest point closer than the radius (inf where there is none) and its index
+        (N,) into the cloud (0 there)."""
+        return torch.ops.unpwc_svdlo.radius_nearest(
+            query.contiguous(), self.sorted_points, self.keys, self.order, self.origin,
+            self.dims, self.radius)
 
 
 def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:
@@ -141,36 +114,42 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     if method == "po2pl" and tgt_normals is None:
         tgt_normals = ops.estimate_normals(tgt[None], min(cfg.normal_k, tgt.shape[0]))[0]
     dev = src.device
-    # The pose and its updates stay on the CPU in float64 (a 6-vector a step comes back);
-    # the clouds stay on their device.
+    # The pose and its updates stay on the CPU in float64 (one small read-back a step: the
+    # 6-vector, or the Kabsch pose, with the count of correspondences); the clouds stay on
+    # their device. Correspondences enter the solve as 0/1 row weights, not as a selection,
+    # so that no step waits for the device to learn how many there are.
     pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
     src64 = src.double()
     index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
+    r2 = cfg.max_correspondence ** 2
     for _ in range(cfg.max_iterations):
         p = pose.to(dev)                       # one copy of the pose a step
-        moved = (src64 @ p[:3, :3].T + p[:3, 3]).float()
+        moved = (src64 @ p[:3, :3].T + p[:3, 3]).to(tgt.dtype)
         if index is None:
             d, nn = ops.knn(moved[None], tgt[None], 1)
             d, nn = d[0, :, 0], nn[0, :, 0]
         else:
             d, nn = index.nearest(moved)
-        sel = torch.nonzero(d < cfg.max_correspondence ** 2)[:, 0]
-        if sel.shape[0] < 6:
-            break
-        m, pick = moved[sel][None], nn[sel]
-        q = tgt[pick][None]
+        w = (d < r2).to(moved.dtype)
+        count = w.sum().double()[None]
+        q = tgt[nn]
         if method == "po2pl":
-            n = tgt_normals[pick][None]
-            w = None
+            n = tgt_normals[nn]
             if cfg.kernel is not None:
-                r2 = ((q - m) * n).sum(-1).square()
-                w = (cfg.kernel ** 2 / (cfg.kernel ** 2 + r2)).square()
-            x, _ = ops.p2pl_solve(m, q, n, w)
-            x = x.double().cpu()
-            d_rot, d_t = pose_from_x(x)
-            step = float(x.abs().max())
+                r = ((q - moved) * n).sum(-1).square()
+                w = w * (cfg.kernel ** 2 / (cfg.kernel ** 2 + r)).square()
+            x, _ = ops.p2pl_solve(moved[None], q[None], n[None], w[None])
+            got = torch.cat([x[0].double(), count]).cpu()
+            if got[6] < 6:
+                break
+            d_rot, d_t = pose_from_x(got[None, :6])
+            step = float(got[:6].abs().max())
         else:
-            d_rot, d_t = (r.cpu() for r in kabsch(m.double(), q.double()))
+            d_rot, d_t = kabsch(moved[None].double(), q[None].double(), w[None].double())
+            got = torch.cat([d_rot.flatten(), d_t.flatten(), count]).cpu()
+            if got[12] < 6:
+                break
+            d_rot, d_t = got[:9].reshape(1, 3, 3), got[9:12].reshape(1, 3)
             step = float((d_rot[0] - torch.eye(3, dtype=torch.float64)).abs().max() +
                          d_t.abs().max())
         delta = torch.eye(4, dtype=torch.float64)

@@ -11,9 +11,12 @@ where the reading and the preparation happen; the poses are the same with every 
 - :class:`PrefetchRunner`: a background thread reads ``depth`` scans ahead; the calling
   thread prepares them (on the CPU a second preparing thread would compete with the network
   for the cores);
-- :class:`StagedRunner`: a background thread reads and a second one prepares; on CUDA the
-  preparation runs on a side stream (pinned host memory, a non-blocking copy, the
-  preprocessing, an event the network's stream waits for) while the network works.
+- :class:`StagedRunner`: a background thread reads and ``workers`` more prepare; on CUDA
+  each preparing thread runs on a side stream of its own (pinned host memory, a
+  non-blocking copy, the preprocessing, an event the network's stream waits for) while the
+  network works. With several workers a sequence's files are read by the preparing
+  threads (:meth:`ScanList.lazy_scans <unpwc_svdlo.data.base.ScanList.lazy_scans>`), so
+  reading is as parallel as the preparation.
 
 Every runner keeps a :attr:`Runner.timeline`: the seconds the last run spent in each stage,
 measured on the calling thread (the stage thread's preparation as it reports it).
@@ -21,6 +24,7 @@ measured on the calling thread (the stage thread's preparation as it reports it)
 
 from __future__ import annotations
 
+import threading
 import time
 from abc import ABC, abstractmethod
 
@@ -28,11 +32,11 @@ import numpy as np
 import torch
 
 from unpwc_svdlo._prefetch import Prefetcher
-from unpwc_svdlo.data.base import UnreadableScan
+from unpwc_svdlo.data.base import LazyScan, Sequence, UnreadableScan
 from unpwc_svdlo.estimator import Estimator, PreparedScan
 from unpwc_svdlo.frames import BadFrame, as_tensor
 
-__all__ = ["PrefetchRunner", "Runner", "SerialRunner", "StagedRunner", "TIMELINE_STAGES",
+__all__ = ["DEFAULT_WORKERS", "PrefetchRunner", "Runner", "SerialRunner", "StagedRunner", "TIMELINE_STAGES",
            "make_runner"]
 
 # The preparing stream runs at a higher priority than the network's: its host syncs wait
@@ -81,6 +85,11 @@ class Runner(ABC):
     def _open(self, est: Estimator, source, depth: int):
         """An iterator of scans or :class:`_Frame` s, and a function that closes it."""
 
+    def _source(self, est: Estimator, frames):
+        """What the feed iterates: a :class:`~unpwc_svdlo.data.Sequence`'s scans (a file
+        its reader refuses as an :class:`UnreadableScan`), else ``frames`` itself."""
+        return frames.scans(unreadable="mark") if isinstance(frames, Sequence) else frames
+
     def chunk_size(self, est: Estimator, batch_size: int) -> int:
         """Frames a network batch takes: ``batch_size``, or 1 for a sequential estimator."""
         return 1 if est.sequential else batch_size
@@ -97,7 +106,7 @@ class Runner(ABC):
         shape, is raised at its frame, after the frames before it."""
         self.timeline = dict.fromkeys(TIMELINE_STAGES, 0.0)
         size = self.chunk_size(est, batch_size)
-        feed, close = self._open(est, source, self.read_ahead(est, batch_size))
+        feed, close = self._open(est, self._source(est, source), self.read_ahead(est, batch_size))
         try:
             for chunk, error in self._chunks(est, feed, size):
                 if chunk:
@@ -124,6 +133,8 @@ class Runner(ABC):
                 break
             finally:
                 tl["waiting for frames"] += time.perf_counter() - t0
+            if isinstance(item, LazyScan):
+                item = item.read()
             if isinstance(item, UnreadableScan):
                 item = unreadable_frame(item, est.bad_frames)
             elif not isinstance(item, _Frame):
@@ -211,25 +222,52 @@ class PrefetchRunner(Runner):
 
 
 class StagedRunner(PrefetchRunner):
-    """A background thread reads, a second one prepares (on CUDA on a side stream, see the
-    module's docstring). A deskewing estimator prepares each scan only once the frame
-    before it is done, so it runs as :class:`PrefetchRunner` does."""
+    """A background thread reads, ``workers`` more prepare (on CUDA each on a side stream
+    of its own, see the module's docstring); with more than one worker a sequence's files
+    are read by the preparing threads. A deskewing estimator prepares each scan only once
+    the frame before it is done, so it runs as :class:`PrefetchRunner` does."""
+
+    def __init__(self, depth: int | None = None, workers: int | None = None):
+        super().__init__(depth)
+        if workers is not None and (isinstance(workers, bool) or
+                                    not isinstance(workers, (int, np.integer)) or workers < 1):
+            raise ValueError(f"StagedRunner: workers must be None or an int >= 1, got "
+                             f"{workers!r}")
+        self.workers = DEFAULT_WORKERS if workers is None else int(workers)
+
+    def read_ahead(self, est, batch_size):
+        return max(super().read_ahead(est, batch_size), self.workers)
+
+    def _source(self, est, frames):
+        lazy = getattr(frames, "lazy_scans", None) \
+            if self.workers > 1 and not est.deskew else None
+        scans = lazy() if lazy is not None and isinstance(frames, Sequence) else None
+        return super()._source(est, frames) if scans is None else scans
 
     def _open(self, est, source, depth):
         if est.deskew:
             return super()._open(est, source, depth)
-        stream = torch.cuda.Stream(est.device, priority=_PREP_STREAM_PRIORITY) \
-            if est.device.type == "cuda" else None
-        feed = Prefetcher(source, depth, stage=_stage(est, stream), name="odometry-prefetch")
+        feed = Prefetcher(source, depth, stage=_stage(est), name="odometry-prefetch",
+                          workers=self.workers)
         return feed, feed.close
 
 
-def _stage(est: Estimator, stream):
-    """The stage function (its own thread): a scan -> a :class:`_Frame` checked and
-    prepared, on CUDA on the side ``stream``."""
+# Preparing threads of the staged runner: two keep one side stream's host waits (the
+# voxel grid's size, the finite points' count) off the other's critical path
+# (docs/benchmarks.md, issue 39's table).
+DEFAULT_WORKERS = 2
+
+
+def _stage(est: Estimator):
+    """The stage function (run by each preparing thread): a scan -> a :class:`_Frame`
+    checked and prepared, on CUDA on the calling thread's own side stream."""
     keep_raw = est.needs_raw
+    cuda = est.device.type == "cuda"
+    local = threading.local()
 
     def load(scan) -> _Frame:
+        if isinstance(scan, LazyScan):
+            scan = scan.read()
         if isinstance(scan, UnreadableScan):
             return unreadable_frame(scan, est.bad_frames)
         try:
@@ -239,9 +277,13 @@ def _stage(est: Estimator, stream):
         t0 = time.perf_counter()
         event = None
         with torch.inference_mode():          # thread-local: this thread's own
-            if stream is None:
+            if not cuda:
                 prep = est.try_prepare(tensor)
             else:
+                stream = getattr(local, "stream", None)
+                if stream is None:
+                    stream = local.stream = torch.cuda.Stream(est.device,
+                                                              priority=_PREP_STREAM_PRIORITY)
                 # A CUDA scan was made on this thread's current stream of its device.
                 made = torch.cuda.current_stream(tensor.device) if tensor.is_cuda else None
                 with torch.cuda.device(stream.device), torch.cuda.stream(stream):

@@ -10,16 +10,17 @@ truth exists, per-frame poses in the lidar frame. Every dataset class (one per f
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
-from typing import Iterator, Protocol, runtime_checkable
+from typing import Callable, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
 from unpwc_svdlo.data.poses import parse_numbers
 from unpwc_svdlo.data.scans import read_scan
 
-__all__ = ["Sequence", "ScanList", "UnreadableScan", "frame_index", "read_times"]
+__all__ = ["LazyScan", "Sequence", "ScanList", "UnreadableScan", "frame_index", "read_times"]
 
 UNREADABLE = ("raise", "mark")
 
@@ -91,6 +92,12 @@ class ScanList:
                 scan = UnreadableScan(f, err)
             yield scan
 
+    def lazy_scans(self) -> Iterator["LazyScan"] | None:
+        """Every frame in order as a :class:`LazyScan`, read when its ``read()`` is called
+        (from any thread, so that several frames can be read at once: ``Odometry.run``'s
+        staged runner does); None where the frames can only be read one after the other."""
+        return (LazyScan(functools.partial(self._read, f), f) for f in self.files)
+
     def _read(self, path: Path) -> np.ndarray:
         """One frame's (N, 4) float32 scan; a dataset with its own format overrides this."""
         return read_scan(path)
@@ -123,6 +130,26 @@ def frame_index(i, k: int) -> int:
     if not -k <= i < k:
         raise IndexError(f"frame {i} out of range for a sequence of {k} frames")
     return int(i) % k
+
+
+class LazyScan:
+    """One frame of a sequence to be read later: ``read()`` gives its scan, or an
+    :class:`UnreadableScan` where the reader refuses the file (its ``ValueError`` or
+    ``OSError``), as ``scans(unreadable="mark")`` yields them."""
+
+    __slots__ = ("_read", "path")
+
+    def __init__(self, read: Callable[[], np.ndarray], path: str | os.PathLike):
+        self._read, self.path = read, Path(path)
+
+    def read(self) -> "np.ndarray | UnreadableScan":
+        try:
+            return self._read()
+        except (OSError, ValueError) as err:
+            return UnreadableScan(self.path, err)
+
+    def __repr__(self) -> str:
+        return f"LazyScan({str(self.path)!r})"
 
 
 class UnreadableScan:

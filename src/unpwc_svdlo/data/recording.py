@@ -90,6 +90,10 @@ class Recording(ScanList, abc.ABC):
                 scan = UnreadableScan(self.path, err)
             yield scan
 
+    def lazy_scans(self) -> None:
+        """None: a recording's frames are decoded from one reader, in order (``scans``)."""
+        return None
+
     @abc.abstractmethod
     def _frame(self, k: int) -> Frame:
         """Frame ``k`` (0 <= k < len) read on its own."""

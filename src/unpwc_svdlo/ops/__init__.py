@@ -47,6 +47,11 @@ def unchecked() -> Iterator[None]:
         unpwc_svdlo._ext._C._set_data_checks(before)
 
 
+def _checked() -> bool:
+    """Whether this thread runs the data-dependent checks (False inside :func:`unchecked`)."""
+    return bool(unpwc_svdlo._ext._C._data_checks())
+
+
 @contextlib.contextmanager
 def kernel_variant(op: str, name: str) -> Iterator[None]:
     """Run another kernel variant of an op inside the block, to compare variants (the tests
@@ -177,9 +182,10 @@ def drop_lowest(points: torch.Tensor, drop: int) -> torch.Tensor:
 
     Returns:
         (N - drop, 3): exactly the rows a stable sort by z keeps after its first ``drop``
-        entries (points tied at the threshold are dropped lowest index first), found by
-        selection (O(N)). CPU tensors go through one C++ pass (threshold, finiteness check,
-        copy); others through torch ops (``kthvalue``). Not differentiable.
+        entries (points tied at the threshold are dropped lowest index first). CPU tensors
+        go through one C++ pass (a selection, O(N): threshold, finiteness check, copy);
+        others through two sorts, with no wait for the device (the finiteness check, which
+        waits, is skipped inside :func:`unchecked`). Not differentiable.
     """
     op = "drop_lowest"
     chk.rows(op, "points", points)
@@ -188,17 +194,18 @@ def drop_lowest(points: torch.Tensor, drop: int) -> torch.Tensor:
     if points.device.type == "cpu":
         return _ops.drop_lowest(points, int(drop))
     pts = points[:, :3]
-    if not bool(torch.isfinite(pts).all()):
+    if _checked() and not bool(torch.isfinite(pts).all()):
         raise ValueError(f"{op}: points has a non-finite coordinate")
+    return _drop_lowest_sorted(pts, drop)
+
+
+def _drop_lowest_sorted(pts: torch.Tensor, drop: int) -> torch.Tensor:
+    """:func:`drop_lowest` off the CPU: the definition itself, with no wait for the device
+    (a stable sort by z, its first ``drop`` entries dropped, the rest back in their
+    original order)."""
     if drop == 0:
         return pts.contiguous()
-    z = pts[:, 2]
-    thr = torch.kthvalue(z, drop).values
-    keep = z > thr
-    extra = (n - drop) - int(keep.sum())
-    if extra > 0:  # points tied at the threshold: the stable sort drops the lower indices
-        ties = torch.nonzero(z == thr).flatten()
-        keep[ties[len(ties) - extra:]] = True
+    keep = torch.sort(torch.sort(pts[:, 2], stable=True).indices[drop:]).values
     return pts[keep].contiguous()
 
 
@@ -245,7 +252,7 @@ def estimate_normals_at(points: torch.Tensor, idx: torch.Tensor, k: int) -> torc
     chk.device_supported(op, points)
     if points.device.type == "cpu":
         return _ops.estimate_normals_at(points, idx, k)
-    if idx.numel() and not bool(((idx >= 0) & (idx < n)).all()):
+    if idx.numel() and _checked() and not bool(((idx >= 0) & (idx < n)).all()):
         raise ValueError(f"{op}: idx must be in [0, N={n})")
     full = _ops.estimate_normals(points, k)
     return torch.gather(full, 1, idx[..., None].expand(-1, -1, 3))

@@ -53,6 +53,12 @@ def _drop_lowest_fake(points, drop):
     return points.new_empty((points.shape[0] - drop, 3))
 
 
+@register_fake("unpwc_svdlo::radius_nearest")
+def _radius_nearest_fake(query, points, keys, order, origin, dims, radius):
+    return query.new_empty((query.shape[0],)), query.new_empty((query.shape[0],),
+                                                               dtype=torch.int64)
+
+
 @register_fake("unpwc_svdlo::estimate_normals_at")
 def _normals_at_fake(points, idx, k):
     return points.new_empty((points.shape[0], idx.shape[1], 3))
