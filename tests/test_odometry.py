@@ -649,6 +649,23 @@ def test_hybrid_run_batches_the_network_and_equals_stepping(street):
     np.testing.assert_allclose(batched.poses, stepped, atol=1e-5)
 
 
+def test_hybrid_downsampling_goes_with_the_preparation(street):
+    """The map refinement begins early: its downsampled scan is made in the preparing
+    threads and travels with the prepared scan, which then drops its raw points; every
+    runner gives the serial trajectory bit for bit."""
+    from unpwc_svdlo.runners import StagedRunner
+    scans = street[0][:6]
+    odo = make_odo(refine="p2pl", batch_size=2)
+    assert odo.estimator.needs_raw is False
+    with torch.inference_mode():
+        prep = odo.estimator.prepare(torch.from_numpy(scans[0]))
+    assert isinstance(prep.states[0], torch.Tensor) and prep.states[0].shape[1] == 3
+    assert any(t is prep.states[0] for t in prep.tensors())
+    ref = odo.run(scans, progress=False, runner="serial")
+    for runner in ("prefetch", StagedRunner(workers=1), StagedRunner(workers=3)):
+        same_trajectory(odo.run(scans, progress=False, runner=runner), ref)
+
+
 def test_local_map_recovers_a_known_motion(street):
     scans, poses, _ = street
     lmap = LocalMap()

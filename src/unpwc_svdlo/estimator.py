@@ -65,9 +65,17 @@ class PreparedScan:
     points: torch.Tensor
     normals: torch.Tensor
     raw: torch.Tensor | None = None
+    #: what the post-steps that begin early (``PostStep.begins_early``) made of ``raw`` at
+    #: preparation, one entry a post-step (None for the others); None where none does
+    states: tuple | None = None
 
     def without_raw(self) -> "PreparedScan":
         return dataclasses.replace(self, raw=None) if self.raw is not None else self
+
+    def tensors(self):
+        """The tensors this prepared scan holds (its states' too)."""
+        yield from (t for t in (self.raw, self.points, self.normals) if t is not None)
+        yield from (t for t in self.states or () if isinstance(t, torch.Tensor))
 
 
 @dataclass(frozen=True)
@@ -86,9 +94,13 @@ class PostStep(Protocol):
     :class:`unpwc_svdlo.localmap.MapRefinement`). Per frame: :meth:`begin` with the scan's
     raw points (every frame that prepared), :meth:`refine` of the pose where the network
     gave a motion, :meth:`commit` once the frame's pose is final; :meth:`reset` for a new
-    trajectory."""
+    trajectory. A post-step whose :meth:`begin` depends on the scan alone (no state of the
+    trajectory) says so with ``begins_early = True``: it then runs with the scan's
+    preparation, in a runner's preparing thread, and its result travels with the prepared
+    scan (:attr:`PreparedScan.states`)."""
 
     needs_raw: bool
+    begins_early: bool = False
 
     def begin(self, raw: torch.Tensor) -> object: ...
 
@@ -97,6 +109,10 @@ class PostStep(Protocol):
     def commit(self, state: object, pose: np.ndarray) -> None: ...
 
     def reset(self) -> None: ...
+
+
+def _early(step) -> bool:
+    return bool(getattr(step, "begins_early", False))
 
 
 class Estimator:
@@ -139,8 +155,9 @@ class Estimator:
 
     @property
     def needs_raw(self) -> bool:
-        """Whether a post-step takes the scans' raw points."""
-        return any(s.needs_raw for s in self.post_steps)
+        """Whether a post-step takes the scans' raw points after their preparation (one
+        that begins early has taken them by then)."""
+        return any(s.needs_raw and not _early(s) for s in self.post_steps)
 
     @property
     def sequential(self) -> bool:
@@ -193,7 +210,10 @@ class Estimator:
                 points, normals = preprocess(pts.contiguous(), self.preprocess_config)
         except ValueError as err:
             raise BadFrame(str(err)) from None
-        return PreparedScan(points, normals, pts)
+        states = None
+        if any(_early(s) for s in self.post_steps):
+            states = tuple(s.begin(pts) if _early(s) else None for s in self.post_steps)
+        return PreparedScan(points, normals, pts, states)
 
     def try_prepare(self, scan: torch.Tensor) -> PreparedScan | BadFrame:
         """:meth:`prepare`, returning the :class:`BadFrame` instead of raising it."""
@@ -281,7 +301,9 @@ class Estimator:
                     raise BadFrame(est.reason)
                 motion, score = est.motion, est.score
             pose = self._pose @ self._velocity if motion is None else self._prev_pose @ motion
-            states = [s.begin(prepared.raw) for s in self.post_steps]
+            early = prepared.states or (None,) * len(self.post_steps)
+            states = [s.begin(prepared.raw) if st is None else st
+                      for s, st in zip(self.post_steps, early)]
             if motion is not None:
                 for s, st in zip(self.post_steps, states):
                     pose = s.refine(st, pose)

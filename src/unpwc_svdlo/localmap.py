@@ -138,13 +138,15 @@ class LocalMap:
 
 class MapRefinement:
     """The hybrid mode as a post-step of :class:`~unpwc_svdlo.estimator.Estimator`: each
-    frame's scan downsampled (:meth:`LocalMap.downsample`), its learned pose refined against
+    frame's scan downsampled (:meth:`LocalMap.downsample`, with the scan's preparation: in
+    ``Odometry.run``'s preparing threads where there are some), its learned pose refined against
     the map (:meth:`LocalMap.register`), and the frame added to the map once its pose is
     final. The scans come checked (finite points), so the kernels run without their data
     checks (``ops.unchecked``: no wait for the GPU a call); a refined pose that is not
     finite is replaced by the guess in :meth:`LocalMap.register`."""
 
     needs_raw = True
+    begins_early = True     # the downsampling needs the scan alone: done with its preparation
 
     def __init__(self, cfg: RefineConfig | None = None):
         self.map = LocalMap(cfg)

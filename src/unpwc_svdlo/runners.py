@@ -196,9 +196,8 @@ def _adopt(device: torch.device, frames) -> None:
             main = torch.cuda.current_stream(device)
         main.wait_event(f.event)
         if isinstance(f.prep, PreparedScan):
-            for t in (f.prep.raw, f.prep.points, f.prep.normals):
-                if t is not None:
-                    t.record_stream(main)
+            for t in f.prep.tensors():
+                t.record_stream(main)
 
 
 class SerialRunner(Runner):
