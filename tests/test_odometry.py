@@ -666,6 +666,29 @@ def test_hybrid_downsampling_goes_with_the_preparation(street):
         same_trajectory(odo.run(scans, progress=False, runner=runner), ref)
 
 
+@pytest.mark.parametrize("reanchor", [1e9, 0.7])
+def test_local_map_holds_each_frame_moved_into_the_newest_one(street, reanchor):
+    """The held clouds (one tensor in an anchor frame, moved to a new anchor every
+    ``REANCHOR`` metres) are each frame's own points moved directly into the newest frame's
+    coordinates, to float32 rounding; the oldest frame goes once ``max_frames`` are held."""
+    scans, poses, _ = street
+    lmap = LocalMap(RefineConfig(max_frames=3))
+    lmap.REANCHOR = reanchor
+    clouds = []
+    for scan, pose in zip(scans, poses):
+        pts = lmap.downsample(torch.from_numpy(scan))
+        lmap.add(pts, pose)
+        clouds.append((pts, pose))
+        inv = np.linalg.inv(pose)
+        want = torch.cat([p @ torch.from_numpy(inv @ q)[:3, :3].float().T +
+                          torch.from_numpy(inv @ q)[:3, 3].float() for p, q in clouds[-3:]])
+        got = lmap.cloud()
+        assert got.shape == want.shape and len(lmap) == min(3, len(clouds))
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
+    lmap.clear()
+    assert len(lmap) == 0 and lmap.cloud() is None and lmap.build() is None
+
+
 def test_local_map_recovers_a_known_motion(street):
     scans, poses, _ = street
     lmap = LocalMap()

@@ -2,9 +2,10 @@
 
 ``Odometry(refine="p2pl")`` refines every learned pose by a few point-to-plane ICP
 iterations against a small map of the last ``max_frames`` frames, initialised with the
-learned pose. Each frame is kept voxel-downsampled in its own lidar frame together with its
-pose; on every query the map is built in the newest frame's coordinates (so float32 stays
-precise however far the drive goes), averaged again on the voxel grid, capped to the
+learned pose. Each frame is kept voxel-downsampled together with its pose (the clouds in
+one tensor, in the coordinates of an anchor frame near the drive's recent past); on every
+query the map is moved into the newest frame's coordinates (so float32 stays precise
+however far the drive goes), averaged again on the voxel grid, capped to the
 ``max_points`` cells nearest the sensor, and given normals by plane fitting. Memory is
 bounded by ``max_frames`` clouds of at most ``max_points`` points each.
 
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from unpwc_svdlo import ops
-from unpwc_svdlo.registration import IcpConfig, icp
+from unpwc_svdlo.registration import IcpConfig, icp, to_device
 
 __all__ = ["LocalMap", "MapRefinement", "RefineConfig"]
 
@@ -60,8 +61,16 @@ class LocalMap:
     """A bounded map of the last ``cfg.max_frames`` frames for scan-to-map refinement.
 
     Poses are (4, 4) float64 numpy arrays of each frame in a common frame (the first
-    frame's lidar frame in :class:`~unpwc_svdlo.odometry.Odometry`).
+    frame's lidar frame in :class:`~unpwc_svdlo.odometry.Odometry`). The frames' clouds are
+    held as one tensor in the coordinates of an anchor frame (each frame's cloud moved there
+    once, when it is added; the oldest dropped from the front), so that assembling the map
+    in the newest frame's coordinates is one transform of one tensor. The anchor follows
+    the drive: once the newest frame is more than :attr:`REANCHOR` metres from it, the held
+    clouds move to the newest frame's coordinates, which keeps float32 as precise as in
+    the newest frame's own.
     """
+
+    REANCHOR = 100.0     # m from the anchor at which the held clouds move to a new one
 
     def __init__(self, cfg: RefineConfig | None = None):
         self.cfg = cfg or RefineConfig()
@@ -69,13 +78,15 @@ class LocalMap:
                               max_correspondence=self.cfg.max_correspondence,
                               max_iterations=self.cfg.iterations, normal_k=self.cfg.normal_k,
                               kernel=self.cfg.kernel)
-        self._frames: deque[tuple[np.ndarray, torch.Tensor]] = deque(maxlen=self.cfg.max_frames)
+        self.clear()
 
     def __len__(self) -> int:
         return len(self._frames)
 
     def clear(self) -> None:
-        self._frames.clear()
+        self._frames: deque[tuple[np.ndarray, int]] = deque()   # (pose, points held)
+        self._anchor = np.eye(4)
+        self._cloud: torch.Tensor | None = None    # (P, 3) float32, in the anchor's frame
 
     def downsample(self, points: torch.Tensor) -> torch.Tensor:
         """A scan's finite points (N, >=3) -> voxel means (V, 3) float32 on the scan's device
@@ -94,22 +105,46 @@ class LocalMap:
         keep = torch.topk(pts.norm(dim=1), self.cfg.max_points, largest=False).indices
         return pts[torch.sort(keep).values].contiguous()
 
+    @staticmethod
+    def _moved(pts: torch.Tensor, rel: np.ndarray) -> torch.Tensor:
+        """``pts`` (P, 3) float32 moved by the (4, 4) float64 ``rel`` (cast to float32)."""
+        m = to_device(torch.from_numpy(rel).float(), pts.device)
+        return torch.addmm(m[:3, 3], pts, m[:3, :3].T)
+
     def add(self, points: torch.Tensor, pose: np.ndarray) -> None:
         """Keep a downsampled cloud (V, 3) (from :meth:`downsample`) with its (4, 4) pose;
         the oldest frame goes once ``max_frames`` are held."""
-        if points.shape[0] > 0:
-            self._frames.append((np.asarray(pose, dtype=np.float64).copy(), points))
+        if points.shape[0] == 0:
+            return
+        pose = np.asarray(pose, dtype=np.float64).copy()
+        if self._cloud is None:
+            self._anchor, self._cloud = pose, points.to(torch.float32).contiguous()
+            self._frames.append((pose, points.shape[0]))
+            return
+        if np.linalg.norm(pose[:3, 3] - self._anchor[:3, 3]) > self.REANCHOR:
+            self._cloud = self._moved(self._cloud, np.linalg.inv(pose) @ self._anchor)
+            self._anchor = pose
+        kept = self._cloud
+        if len(self._frames) == self.cfg.max_frames:
+            kept = kept[self._frames.popleft()[1]:]
+        new = self._moved(points.to(torch.float32), np.linalg.inv(self._anchor) @ pose)
+        self._cloud = torch.cat([kept, new])
+        self._frames.append((pose, points.shape[0]))
+
+    def cloud(self) -> torch.Tensor | None:
+        """The held frames' points (P, 3) float32 in the newest frame's coordinates, oldest
+        frame first (None while the map is empty)."""
+        if not self._frames:
+            return None
+        rel = np.linalg.inv(self._frames[-1][0]) @ self._anchor
+        return self._moved(self._cloud, rel).contiguous()
 
     def build(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The map in the newest frame's coordinates: (points (M, 3), normals (M, 3))
         float32, or None while it holds too few points for plane fits."""
         if not self._frames:
             return None
-        ref_inv = np.linalg.inv(self._frames[-1][0])
-        rels = torch.from_numpy(np.stack([ref_inv @ pose for pose, _ in self._frames])).float()
-        rels = rels.to(self._frames[-1][1].device)          # one copy for every frame
-        clouds = [pts @ rel[:3, :3].T + rel[:3, 3] for (_, pts), rel in zip(self._frames, rels)]
-        centres, _, _ = ops.voxel_mean(torch.cat(clouds).contiguous(), self.cfg.voxel_size)
+        centres, _, _ = ops.voxel_mean(self.cloud(), self.cfg.voxel_size)
         centres = self._nearest(centres)
         if centres.shape[0] < max(self.cfg.normal_k, 6):
             return None

@@ -13,7 +13,7 @@ import torch
 from unpwc_svdlo import ops
 from unpwc_svdlo.geometry import kabsch, pose_from_x
 
-__all__ = ["METHODS", "IcpConfig", "RadiusIndex", "icp"]
+__all__ = ["METHODS", "IcpConfig", "RadiusIndex", "icp", "to_device"]
 
 METHODS = ("po2po", "po2pl", "gicp")
 
@@ -82,6 +82,14 @@ class RadiusIndex:
             self.dims, self.radius)
 
 
+def to_device(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A small CPU tensor on ``device``: on CUDA through pinned memory without waiting (a
+    copy from pageable memory may wait for the device's queue)."""
+    if device.type != "cuda":
+        return t.to(device)
+    return t.pin_memory().to(device, non_blocking=True)
+
+
 def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:
     """Generalized ICP through small_gicp (an optional extra: ``pip install small_gicp``)."""
     try:
@@ -123,7 +131,7 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
     r2 = cfg.max_correspondence ** 2
     for _ in range(cfg.max_iterations):
-        p = pose.to(dev)                       # one copy of the pose a step
+        p = to_device(pose, dev)               # one copy of the pose a step
         moved = (src64 @ p[:3, :3].T + p[:3, 3]).to(tgt.dtype)
         if index is None:
             d, nn = ops.knn(moved[None], tgt[None], 1)
