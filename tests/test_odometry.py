@@ -310,7 +310,7 @@ def test_devices(monkeypatch):
 # -- the pipelined run -----------------------------------------------------------------------
 
 def prefetch_threads():
-    return [t for t in threading.enumerate() if t.name.startswith("odometry-prefetch")]
+    return [t for t in threading.enumerate() if t.name.startswith("odometry-")]
 
 
 def same_trajectory(a, b):
@@ -664,6 +664,83 @@ def test_hybrid_downsampling_goes_with_the_preparation(street):
     ref = odo.run(scans, progress=False, runner="serial")
     for runner in ("prefetch", StagedRunner(workers=1), StagedRunner(workers=3)):
         same_trajectory(odo.run(scans, progress=False, runner=runner), ref)
+
+
+class FlakyModel(torch.nn.Module):
+    """The tiny network, with a non-finite pose for the pairs whose target is one of the
+    scans in ``bad`` (matched by their first point), so those frames turn bad on the
+    network's side."""
+
+    def __init__(self, bad_targets):
+        super().__init__()
+        self.inner, self.bad = tiny_model(), bad_targets
+
+    def forward(self, sp, sn, tp, tn):
+        out = self.inner(sp, sn, tp, tn)
+        for j in range(tp.shape[0]):
+            if any(torch.equal(tp[j, 0], b) for b in self.bad):
+                out.rotations[0] = out.rotations[0].clone()
+                out.rotations[0][j] = float("nan")
+        return out
+
+
+@pytest.mark.parametrize("refine", [None, "p2pl"])
+def test_network_thread_batches_ahead_and_changes_no_pose(street, refine):
+    """StagedRunner(network_thread=True): the network's batches run a chunk ahead in their
+    own thread, each chunk's first pair against the last prepared frame before it; where the
+    network turns a frame bad (so the true reference differs), advance makes its own pair.
+    Poses, flags and reasons are the serial runner's bit for bit; the default is off on the
+    CPU and for the network alone."""
+    from unpwc_svdlo.runners import StagedRunner
+    scans = street[0]
+    with torch.inference_mode():
+        pre = [Odometry(TINY, model=tiny_model(), preprocess=PRE, device="cpu",
+                        refine=None).estimator.prepare(torch.from_numpy(s)) for s in scans]
+    bad = [pre[3].points[0], pre[4].points[0]]   # frames 3 and 4: 4 closes the chunk of 2
+    model = FlakyModel(bad)
+    odo = make_odo(model=model, refine=refine, batch_size=2)
+    with pytest.warns(UserWarning, match="frame 3 skipped"):
+        ref = odo.run(scans, progress=False, runner="serial")
+    assert ref.skipped.tolist() == [0, 0, 0, 1, 1, 0, 0, 0]
+    runner = StagedRunner(network_thread=True)
+    assert runner.batches_ahead(odo.estimator)
+    assert not StagedRunner().batches_ahead(odo.estimator)          # CPU: off by default
+    for r in (runner, StagedRunner(workers=3, network_thread=True)):
+        with pytest.warns(UserWarning, match="frame 3 skipped"):
+            same_trajectory(odo.run(scans, progress=False, runner=r), ref)
+        tl = odo.runner.timeline
+        assert tl["network batch"] > 0 and tl["per-frame steps"] > 0
+    with pytest.raises(ValueError, match="network_thread must be None, True or False"):
+        StagedRunner(network_thread=1)
+
+
+def test_network_thread_raises_at_its_chunk_and_stops(street):
+    """An error of the network in the batching thread comes out of run after the frames
+    before its chunk, and no thread is left."""
+    from unpwc_svdlo.runners import StagedRunner
+    scans = street[0]
+    calls = [0]
+
+    class Breaks(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = tiny_model()
+
+        def forward(self, *args):
+            calls[0] += 1
+            if calls[0] == 3:
+                raise KeyError("the third batch")
+            return self.inner(*args)
+
+    odo = make_odo(model=Breaks(), refine="p2pl", batch_size=2)
+    done = []
+    with pytest.raises(KeyError, match="the third batch"):
+        odo.run(scans, progress=False, runner=StagedRunner(network_thread=True),
+                on_frame=lambda k, pose, info: done.append(k))
+    assert done == [0, 1, 2, 3]
+    assert odo.partial_trajectory is not None and len(odo.partial_trajectory.poses) == 4
+    time.sleep(0.2)
+    assert prefetch_threads() == []
 
 
 @pytest.mark.parametrize("reanchor", [1e9, 0.7])

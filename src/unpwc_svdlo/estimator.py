@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Protocol, Sequence
@@ -151,6 +152,7 @@ class Estimator:
         self.degeneracy_threshold = float(degeneracy_threshold)
         self.deskew = bool(deskew)
         self.post_steps = tuple(post_steps)
+        self._forward_lock = threading.Lock()
         self.reset()
 
     @property
@@ -231,6 +233,26 @@ class Estimator:
         sn = torch.stack([p.normals for p in prevs])
         tp = torch.stack([c.points for c in curs])
         tn = torch.stack([c.normals for c in curs])
+        # One forward at a time, its outputs read before the next (a runner's network thread
+        # and advance's own pairs; a replayed CUDA graph's output is overwritten by the
+        # next replay of its shape).
+        with self._forward_lock:
+            mats, ok_pose, ok_eig, eig = self._forward_pairs(sp, sn, tp, tn)
+        res = []
+        for j in range(len(prevs)):
+            if not bool(ok_pose[j]):
+                res.append(Estimate(None, math.nan, "the network's pose is not finite"))
+            elif not bool(ok_eig[j]):
+                res.append(Estimate(None, math.nan,
+                                    "the network's point-to-plane eigenvalues are not finite"))
+            else:
+                res.append(Estimate(nearest_rigid(np.linalg.inv(mats[j])),
+                                    degeneracy_score(eig[j], sp.shape[1])))
+        return res
+
+    def _forward_pairs(self, sp, sn, tp, tn):
+        """The network on stacked pairs: host copies of the (B, 4, 4) motions, the finite
+        flags of the poses and of the eigenvalues, and the eigenvalues."""
         R, T, out = network_passes(self.forward, sp, sn, tp, tn, self.passes)
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)
@@ -245,26 +267,19 @@ class Estimator:
         ok_pose = ok_pose.cpu()
         ok_eig = torch.isfinite(eig).all(1).cpu()
         eig = eig.cpu()
-        res = []
-        for j in range(len(prevs)):
-            if not bool(ok_pose[j]):
-                res.append(Estimate(None, math.nan, "the network's pose is not finite"))
-            elif not bool(ok_eig[j]):
-                res.append(Estimate(None, math.nan,
-                                    "the network's point-to-plane eigenvalues are not finite"))
-            else:
-                res.append(Estimate(nearest_rigid(np.linalg.inv(mats[j])),
-                                    degeneracy_score(eig[j], sp.shape[1])))
-        return res
+        return mats, ok_pose, ok_eig, eig
 
-    def lookahead(self, preps: Sequence[PreparedScan | BadFrame]
+    def lookahead(self, preps: Sequence[PreparedScan | BadFrame],
+                  prev: PreparedScan | None = None
                   ) -> list[tuple[PreparedScan, Estimate] | None]:
         """Motions for consecutive prepared frames in one batch, each against the good frame
         before it (the pairs :meth:`advance` forms, as long as no frame turns out bad on the
-        network's side; :meth:`advance` checks that the reference matches). Aligned with
-        ``preps``: ``(reference, estimate)``, or None for a bad frame and for a first
-        frame."""
-        prev, pairs, slots = self._prev, [], []
+        network's side; :meth:`advance` checks that the reference matches), the first
+        against ``prev`` (None: the last good frame so far; a runner that batches ahead
+        passes the last prepared frame of the chunk before). Aligned with ``preps``:
+        ``(reference, estimate)``, or None for a bad frame and for a first frame. Changes
+        no state (another thread may run it while frames advance)."""
+        prev, pairs, slots = self._prev if prev is None else prev, [], []
         for j, p in enumerate(preps):
             if isinstance(p, BadFrame):
                 continue

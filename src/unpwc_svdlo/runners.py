@@ -12,18 +12,23 @@ where the reading and the preparation happen; the poses are the same with every 
   thread prepares them (on the CPU a second preparing thread would compete with the network
   for the cores);
 - :class:`StagedRunner`: a background thread reads and ``workers`` more prepare; on CUDA
-  each preparing thread runs on a side stream of its own (pinned host memory, a
+  in the hybrid mode one more runs the network batches a chunk ahead of the frames'
+  refinement (``network_thread``), on a stream of its own; each preparing thread runs on a
+  side stream of its own (pinned host memory, a
   non-blocking copy, the preprocessing, an event the network's stream waits for) while the
   network works. With several workers a sequence's files are read by the preparing
   threads (:meth:`ScanList.lazy_scans <unpwc_svdlo.data.base.ScanList.lazy_scans>`), so
   reading is as parallel as the preparation.
 
 Every runner keeps a :attr:`Runner.timeline`: the seconds the last run spent in each stage,
-measured on the calling thread (the stage thread's preparation as it reports it).
+measured on the calling thread (the stage thread's preparation as it reports it; with a
+network thread, the network batches and the waits for frames are that thread's).
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -107,14 +112,60 @@ class Runner(ABC):
         self.timeline = dict.fromkeys(TIMELINE_STAGES, 0.0)
         size = self.chunk_size(est, batch_size)
         feed, close = self._open(est, self._source(est, source), self.read_ahead(est, batch_size))
+        batches = self._batches(est, self._chunks(est, feed, size))
         try:
-            for chunk, error in self._chunks(est, feed, size):
+            for chunk, error, batch in batches:
                 if chunk:
-                    yield from self._run_chunk(est, chunk)
+                    yield from self._advance(est, chunk, *batch)
                 if error is not None:
                     raise error
         finally:
-            close()
+            close()           # the feed first: a thread batching ahead waits on it
+            batches.close()
+
+    def _batches(self, est: Estimator, chunks):
+        """``(frames, error, (preps, ahead, shared seconds))`` for each chunk, its network
+        batch run on the calling thread as the chunk comes (against the estimator's last
+        good frame); a runner may run them ahead (:class:`StagedRunner`)."""
+        for chunk, error in chunks:
+            yield chunk, error, (self._batch(est, chunk, None) if chunk else None)
+
+    def _batch(self, est: Estimator, frames: list, prev, tl: dict | None = None):
+        """One chunk's network pairs in one batch, the first against ``prev`` (None: the
+        estimator's last good frame): ``(preps, ahead, seconds a frame)``; its seconds are
+        added to ``tl`` (default the timeline)."""
+        tl = self.timeline if tl is None else tl
+        t0 = time.perf_counter()
+        preps, ahead = [f.prep for f in frames], [None] * len(frames)
+        with torch.inference_mode():
+            _adopt(est.device, frames)            # what the stage thread prepared ahead
+            t1 = time.perf_counter()
+            tl["stage events"] += t1 - t0
+            if len(frames) > 1:
+                # Frames not prepared ahead are prepared here (an unreadable file's frame
+                # comes with its bad-frame reason).
+                preps = [est.try_prepare(f.tensor) if p is None else p
+                         for f, p in zip(frames, preps)]
+                t2 = time.perf_counter()
+                tl["preparation"] += t2 - t1
+                ahead = est.lookahead(preps, prev)
+                tl["network batch"] += time.perf_counter() - t2
+        return preps, ahead, (time.perf_counter() - t0) / len(frames)
+
+    def _advance(self, est: Estimator, frames: list, preps, ahead, shared: float):
+        """The frames of a chunk in order. Each frame's runtime: its own step, plus its share
+        of the chunk's batch (and of the preparation done there), plus the seconds its
+        preparation took in a preparing thread."""
+        tl = self.timeline
+        for f, prep, hit in zip(frames, preps, ahead):
+            tl["preparation"] += f.seconds
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                info = est.advance(est.try_prepare(f.tensor) if prep is None else prep, hit)
+            seconds = time.perf_counter() - t0
+            tl["per-frame steps"] += seconds
+            info.runtime = seconds + shared + f.seconds
+            yield est.pose, info, f.kind
 
     def _chunks(self, est: Estimator, it, size: int):
         """``(frames, error)`` chunks of ``size`` from ``it``. ``error`` is an exception of
@@ -151,38 +202,6 @@ class Runner(ABC):
                     chunk = []
         if chunk or error is not None:
             yield chunk, error
-
-    def _run_chunk(self, est: Estimator, frames: list):
-        """One chunk: its network pairs in one batch, then the frames in order. Each frame's
-        runtime: its own step, plus its share of the chunk's preparation (done here) and
-        batch, plus the seconds its preparation took in the stage thread."""
-        tl = self.timeline
-        t0 = time.perf_counter()
-        preps, ahead = [f.prep for f in frames], [None] * len(frames)
-        with torch.inference_mode():
-            _adopt(est.device, frames)            # what the stage thread prepared ahead
-            t1 = time.perf_counter()
-            tl["stage events"] += t1 - t0
-            if len(frames) > 1:
-                # Frames not prepared ahead are prepared here (an unreadable file's frame
-                # comes with its bad-frame reason).
-                preps = [est.try_prepare(f.tensor) if p is None else p
-                         for f, p in zip(frames, preps)]
-                t2 = time.perf_counter()
-                tl["preparation"] += t2 - t1
-                ahead = est.lookahead(preps)
-                tl["network batch"] += time.perf_counter() - t2
-        shared = (time.perf_counter() - t0) / len(frames)
-        for f, prep, hit in zip(frames, preps, ahead):
-            tl["preparation"] += f.seconds
-            t0 = time.perf_counter()
-            with torch.inference_mode():
-                info = est.advance(est.try_prepare(f.tensor) if prep is None else prep, hit)
-            seconds = time.perf_counter() - t0
-            tl["per-frame steps"] += seconds
-            info.runtime = seconds + shared + f.seconds
-            yield est.pose, info, f.kind
-
 
 def _adopt(device: torch.device, frames) -> None:
     """Make this thread's stream wait for the stage's work on ``frames`` and mark their
@@ -226,13 +245,63 @@ class StagedRunner(PrefetchRunner):
     are read by the preparing threads. A deskewing estimator prepares each scan only once
     the frame before it is done, so it runs as :class:`PrefetchRunner` does."""
 
-    def __init__(self, depth: int | None = None, workers: int | None = None):
+    def __init__(self, depth: int | None = None, workers: int | None = None,
+                 network_thread: bool | None = None):
         super().__init__(depth)
         if workers is not None and (isinstance(workers, bool) or
                                     not isinstance(workers, (int, np.integer)) or workers < 1):
             raise ValueError(f"StagedRunner: workers must be None or an int >= 1, got "
                              f"{workers!r}")
+        if network_thread is not None and not isinstance(network_thread, bool):
+            raise ValueError(f"StagedRunner: network_thread must be None, True or False, got "
+                             f"{network_thread!r}")
         self.workers = DEFAULT_WORKERS if workers is None else int(workers)
+        self.network_thread = network_thread
+
+    def batches_ahead(self, est: Estimator) -> bool:
+        """Whether the network batches run in a thread of their own, one chunk ahead of the
+        frames' advance: ``network_thread``, or where None, on CUDA for an estimator with
+        post-steps (the hybrid mode, whose per-frame refinement then overlaps the next
+        batch); never for a sequential (deskewing) one."""
+        if est.sequential:
+            return False
+        if self.network_thread is not None:
+            return self.network_thread
+        return bool(est.post_steps) and est.device.type == "cuda"
+
+    def _batches(self, est, chunks):
+        if not self.batches_ahead(est):
+            yield from super()._batches(est, chunks)
+            return
+        stream = torch.cuda.Stream(est.device) if est.device.type == "cuda" else None
+        prev = [None]     # the last prepared frame of the chunk before (None: the estimator's)
+
+        def batch(item):
+            chunk, error = item
+            if not chunk:
+                return chunk, error, None, {}
+            spent = collections.Counter()     # merged into the timeline by the caller
+            with contextlib.ExitStack() as stack:
+                if stream is not None:
+                    stack.enter_context(torch.cuda.stream(stream))
+                out = self._batch(est, chunk, prev[0], spent)
+            good = [p for p in out[0] if isinstance(p, PreparedScan)]
+            if good:
+                prev[0] = good[-1]
+            return chunk, error, out, spent
+
+        ahead = Prefetcher(chunks, 1, stage=batch, name="odometry-network")
+        try:
+            for chunk, error, out, spent in ahead:
+                for k, v in spent.items():
+                    self.timeline[k] += v
+                if chunk and stream is not None:
+                    # This thread's stream waits for the preparation too (the post-steps'
+                    # states, the raw points) and marks what it uses.
+                    _adopt(est.device, chunk)
+                yield chunk, error, out
+        finally:
+            ahead.close()
 
     def read_ahead(self, est, batch_size):
         return max(super().read_ahead(est, batch_size), self.workers)
