@@ -6,7 +6,7 @@ flat.
                                         [--refine p2pl] [--no-kiss] [--threads N] [--quick]
                                         [--prefetch N] [--repeat R] [--json out.json]
                                         [--breakdown] [--passes 1,2,3] [--deskew]
-                                        [--workers 1,2,3]
+                                        [--workers 1,2,3] [--[no-]network-thread]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
                                         [--via step|run]
 
@@ -37,7 +37,8 @@ A diagnosis of where the frames per second go, not a speed claim.
 (``Odometry(passes=N)``), so the rows give the cost of each further pass; ``--deskew`` runs
 every row with ``Odometry(deskew=True)``. ``--workers 1,2,3``: each model runs once per
 number of preparing threads of the staged runner (``StagedRunner(workers=W)``; without the
-option, the runner's default).
+option, the runner's default); ``--[no-]network-thread`` sets the staged runner's network
+thread (``StagedRunner(network_thread=...)``; default: on in the hybrid mode on CUDA).
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
@@ -121,9 +122,9 @@ def timed_reads(seq, spent: dict):
 def pipelined(args, workers):
     """``Odometry.run``'s runner arguments of a pipelined row: ``--runner`` and
     ``--prefetch``, or a staged runner with ``workers`` preparing threads."""
-    if workers is None:
+    if workers is None and args.network_thread is None:
         return dict(prefetch=args.prefetch, runner=args.runner)
-    return dict(runner=StagedRunner(args.prefetch, workers))
+    return dict(runner=StagedRunner(args.prefetch, workers, args.network_thread))
 
 
 def breakdown(odo, seq, runner) -> dict:
@@ -173,7 +174,7 @@ def throughput(args, device: str) -> list[dict]:
                 (", deskew" if args.deskew else "") + \
                 (f", {workers} workers" if workers is not None else "")
             kw = pipelined(args, workers)
-            runner = kw["runner"] if workers is not None else \
+            runner = kw["runner"] if not isinstance(kw["runner"], (str, type(None))) else \
                 make_runner(args.runner, args.prefetch, odo.device)
             depth = runner.read_ahead(odo.estimator, odo.batch_size)
             # Warm-up: both ways, on enough frames to fill the pipeline (pinned buffers,
@@ -202,6 +203,9 @@ def throughput(args, device: str) -> list[dict]:
             for pf, w, t, runs in ((depth, wall, traj, walls[args.prefetch]),
                                    (0, wall0, traj0, walls[0])):
                 rows.append(dict(method=label, model=name, device=device, weights=note,
+                                 network_thread=(runner.batches_ahead(odo.estimator)
+                                                 if pf and hasattr(runner, "batches_ahead")
+                                                 else None),
                                  passes=passes, deskew=args.deskew,
                                  workers=getattr(runner, "workers", None) if pf else None,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
@@ -344,6 +348,10 @@ def main(argv=None):
     p.add_argument("--workers", default=None,
                    help="throughput: the staged runner's preparing threads, comma-separated "
                         "(a row each; default: the runner's own)")
+    p.add_argument("--network-thread", action=argparse.BooleanOptionalAction, default=None,
+                   help="throughput: the staged runner's network thread (StagedRunner("
+                        "network_thread=...); default: its own choice, on in the hybrid "
+                        "mode on CUDA)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     for opt in ("passes", "workers"):
