@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Issue 39's table on a GPU machine in one call, the most wanted rows first, each step under
+# its own time limit so that a call cut short keeps what it measured. At most eight files
+# come back: OUT_DIR/log.txt (everything printed), OUT_DIR/_C.so (the build, to keep as
+# .carry/_C.so for the next fresh machine) and one JSON a benchmark:
+#   1. the CUDA tests (pytest -m cuda tests), summary in the log;          TESTS_S (240)
+#   2. the network alone, eager, 1 and 2 preparing threads, 3 runs each;   NET_S (150)
+#   3. the same with CUDA graphs for every batch (2 threads);              GRAPHS_S (120)
+#   4. the hybrid mode, the network thread on and off (60 frames);         HYBRID_S (80 each)
+#   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
+#   6. adapt on the default model (bench_adapt.py, 100 frames);             ADAPT_S (150)
+# A step's limit of 0 skips it.
+#   bash scripts/gpu_issue39.sh OUT_DIR
+set -uo pipefail
+OUT_DIR=${1:?usage: scripts/gpu_issue39.sh OUT_DIR (step limits as environment variables)}
+mkdir -p "$OUT_DIR"
+LOG="$OUT_DIR/log.txt"
+export PYTHONUNBUFFERED=1
+t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" >> "$LOG"; }
+source scripts/gpu_build.sh /tmp/gpu_issue39_build >> "$LOG" 2>&1 || { tail -20 "$LOG"; exit 1; }
+python -c "import unpwc_svdlo._C as c; print(c.__file__)" 2>/dev/null | xargs -r -I{} cp {} "$OUT_DIR/_C.so"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$LOG"
+echo "host threads: $(nproc)" >> "$LOG"
+stamp built
+step() {   # step NAME LIMIT COMMAND...: run COMMAND under LIMIT seconds unless LIMIT is 0
+  local name=$1 limit=$2; shift 2
+  [ "$limit" -gt 0 ] || return 0
+  timeout "$limit" "$@" 2>&1 | grep -E "^\| |^    |^\{|passed|failed|error|frames/s|ms a frame|steps in" >> "$LOG"
+  stamp "$name (exit ${PIPESTATUS[0]})"
+}
+SIM="--sim-dir /tmp/gpu_issue39_sim"
+step "cuda tests" "${TESTS_S:-240}" python -m pytest -q -p no:cacheprovider -m cuda tests
+step "network alone, eager" "${NET_S:-150}" python benchmarks/bench_odometry.py --device cuda \
+  --frames 200 --models default,lite --no-kiss --repeat 3 --workers 1,2 --breakdown $SIM \
+  --json "$OUT_DIR/net_eager.json"
+step "network alone, graphs" "${GRAPHS_S:-120}" python benchmarks/bench_odometry.py \
+  --device cuda --frames 200 --models default,lite --no-kiss --repeat 3 --workers 2 \
+  --cuda-graphs $SIM --json "$OUT_DIR/net_graphs.json"
+for way in network-thread no-network-thread; do
+  step "hybrid, --$way" "${HYBRID_S:-80}" python benchmarks/bench_odometry.py --device cuda \
+    --frames 60 --models default,lite --refine p2pl --no-kiss --repeat 2 --$way --breakdown \
+    $SIM --json "$OUT_DIR/hybrid_${way//-/_}.json"
+done
+step "refinement profile" "${PROF_S:-40}" python benchmarks/profile_refine.py --device cuda \
+  --frames 30 --json "$OUT_DIR/refine.json"
+step "adapt" "${ADAPT_S:-150}" python benchmarks/bench_adapt.py --device cuda --model default \
+  --frames 100 --json "$OUT_DIR/adapt.json"
+cat "$LOG"
