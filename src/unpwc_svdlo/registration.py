@@ -109,9 +109,9 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     """The (4, 4) transform mapping src (N, 3) onto tgt (M, 3), refined from ``init``.
 
     Runs on the clouds' device. Correspondences are each moved source point's nearest
-    target point closer than ``cfg.max_correspondence``: from ``ops.knn`` on the CPU, from a
-    :class:`RadiusIndex` of the target on CUDA (the same neighbours, without a scan of the
-    whole target per point)."""
+    target point closer than ``cfg.max_correspondence``, from a :class:`RadiusIndex` of the
+    target (the neighbours of ``ops.knn`` with the distance test, bit for bit, without a
+    search of the whole target per point)."""
     if method not in METHODS:
         raise ValueError(f"icp: method must be one of {METHODS}, got {method!r}")
     if method == "gicp":
@@ -128,16 +128,12 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     # so that no step waits for the device to learn how many there are.
     pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
     src64 = src.double()
-    index = RadiusIndex(tgt, cfg.max_correspondence) if tgt.is_cuda else None
+    index = RadiusIndex(tgt, cfg.max_correspondence)
     r2 = cfg.max_correspondence ** 2
     for _ in range(cfg.max_iterations):
         p = to_device(pose, dev)               # one copy of the pose a step
         moved = (src64 @ p[:3, :3].T + p[:3, 3]).to(tgt.dtype)
-        if index is None:
-            d, nn = ops.knn(moved[None], tgt[None], 1)
-            d, nn = d[0, :, 0], nn[0, :, 0]
-        else:
-            d, nn = index.nearest(moved)
+        d, nn = index.nearest(moved)
         w = (d < r2).to(moved.dtype)
         count = w.sum().double()[None]
         q = tgt[nn]
