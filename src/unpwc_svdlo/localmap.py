@@ -10,9 +10,9 @@ however far the drive goes), averaged again on the voxel grid, capped to the
 bounded by ``max_frames`` clouds of at most ``max_points`` points each.
 
 The ICP loop is :func:`unpwc_svdlo.registration.icp` (the ICP-po2pl baseline's, on our
-kernels ``knn`` and ``p2pl_solve``). The map and the ICP stay on the device of the scans
-(the network's: on CUDA the refinement runs there, its correspondences from a
-:class:`~unpwc_svdlo.registration.RadiusIndex`). Unlike the network's input, the scan keeps
+kernels ``radius_nearest`` and ``p2pl_solve``, its correspondences from a
+:class:`~unpwc_svdlo.registration.RadiusIndex`). The map and the ICP stay on the device of
+the scans (the network's: on CUDA the refinement runs there). Unlike the network's input, the scan keeps
 its ground points, which pin down height, roll and pitch.
 """
 
