@@ -274,7 +274,9 @@ class Odometry:
         2; 0: no threads, every scan is read and processed on the calling thread. ``runner``
         chooses where reading and preparation happen (:mod:`unpwc_svdlo.runners`):
         ``"serial"``, ``"prefetch"`` (reading ahead), ``"staged"`` (reading and preparing
-        ahead; on CUDA on a side stream) or a :class:`~unpwc_svdlo.runners.Runner`; None:
+        ahead in two preparing threads, on CUDA each on a side stream; in the hybrid mode
+        on CUDA the network's batches also run ahead, in a thread of their own) or a
+        :class:`~unpwc_svdlo.runners.Runner` (``StagedRunner(workers=W)``, say); None:
         serial for ``prefetch=0``, else staged on CUDA and prefetching on the CPU.
         ``self.runner`` is the last run's, with its :attr:`~unpwc_svdlo.runners.Runner.timeline`.
         The poses are the same with every runner; what the iterable raises is raised here,
