@@ -5,6 +5,7 @@ training sequence comes from, and on real scans.
                                                [--seqs NAME,...] [--role test|val]
                                                [--real DIR] [--threads N]
                                                [--device cpu|cuda] [--weights NAME=CKPT]
+                                               [--refine-config KEY=VALUE,...]
 
 ROOT holds (or receives: missing sequences are simulated first) the test sequences of the
 ``cross-domain`` split (``unpwc_svdlo.data.splits``: the held-out family with seen sensors,
@@ -27,6 +28,8 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
 
 ``--role val`` runs the same methods on the split's validation sequences instead, the data
 that weights, epochs and defaults are chosen on (never the test sequences).
+``--refine-config max_frames=30,iterations=15`` gives the hybrid rows (``+p2pl``) those
+``RefineConfig`` fields instead of its defaults (``kernel=none`` turns the kernel off).
 
 ``--real DIR``: a folder of real scans without ground truth (the 22 KITTI scans in
 ``shared/realdata/kitti_unlabeled_22``: ``.bin`` or ``.bin.xz``, checked against its
@@ -105,8 +108,34 @@ def split_passes(method: str) -> tuple[str, int]:
     return base, int(count)
 
 
-def run_method(method: str, seq, device: str, weights: dict | None = None
-               ) -> tuple[np.ndarray, float, dict]:
+def refine_config(text: str):
+    """``--refine-config key=value,...`` -> a :class:`RefineConfig` of those fields (None
+    for an empty text); SystemExit naming a field that is not one, or a bad value."""
+    import dataclasses
+
+    from unpwc_svdlo.localmap import RefineConfig
+    if not text:
+        return None
+    fields = {f.name: f for f in dataclasses.fields(RefineConfig)}
+    kw = {}
+    for item in text.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or key not in fields:
+            sys.exit(f"cross_domain: --refine-config takes key=value of {', '.join(fields)}; "
+                     f"got {item!r}")
+        try:
+            kw[key] = None if value == "none" else (int(value) if fields[key].type == "int"
+                                                     else float(value))
+        except ValueError:
+            sys.exit(f"cross_domain: --refine-config {key}: not a number: {value!r}")
+    try:
+        return RefineConfig(**kw)
+    except ValueError as err:
+        sys.exit(f"cross_domain: --refine-config: {err}")
+
+
+def run_method(method: str, seq, device: str, weights: dict | None = None,
+               refine_cfg=None) -> tuple[np.ndarray, float, dict]:
     """Poses (K, 4, 4) in the first frame's lidar frame, frames per second (adaptation
     included) and, for a ``+adapt`` method, what the adaptation did."""
     from unpwc_svdlo import Odometry
@@ -120,6 +149,8 @@ def run_method(method: str, seq, device: str, weights: dict | None = None
         return poses, len(seq) / (time.perf_counter() - t0), info
     name, adapt, refine, passes = parse_learned(method)
     kw = {"device": device, "refine": refine, "passes": passes}
+    if refine and refine_cfg is not None:
+        kw["refine_config"] = refine_cfg
     odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else
            Odometry.from_pretrained(name=name, **kw))
     if adapt:
@@ -204,7 +235,10 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--weights", action="append", default=[], metavar="NAME=CKPT")
+    p.add_argument("--refine-config", default="", metavar="KEY=VALUE,...",
+                   help="the hybrid rows' RefineConfig fields (default: its defaults)")
     a = p.parse_args(argv)
+    refine_cfg = refine_config(a.refine_config)
     weights = dict(w.split("=", 1) for w in a.weights if "=" in w)
     taken = CLASSICAL + ("default", "lite")
     if len(weights) != len(a.weights) or any(k in taken or "+" in k or "@" in k for k in weights):
@@ -252,7 +286,7 @@ def main(argv=None):
             key = f"{m}/{n}"
             if key in results:
                 continue
-            poses, fps, info = run_method(m, seq, a.device, weights)
+            poses, fps, info = run_method(m, seq, a.device, weights, refine_cfg)
             met = kitti_metrics(gt, poses)
             te, re = frame_errors(gt, poses)
             results[key] = {**{k: (round(v, 4) if isinstance(v, float) else v)
@@ -270,7 +304,7 @@ def main(argv=None):
             if key in results and "poses" in results[key]:
                 traj[m] = np.asarray(results[key]["poses"])
                 continue
-            traj[m], fps, info = run_method(m, seq, a.device, weights)
+            traj[m], fps, info = run_method(m, seq, a.device, weights, refine_cfg)
             results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq),
                             **info}
         for m, poses in traj.items():

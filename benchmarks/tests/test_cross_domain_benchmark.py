@@ -117,3 +117,26 @@ def test_adapt_methods_fine_tune_on_the_sequence_and_role_val_scores_validation(
     if summary["kept"] != "initial":
         assert res["lite+adapt/val-c"]["t_rel"] != res["lite/val-c"]["t_rel"]
     assert "| val-c |" in (out / "cross_domain.md").read_text()
+
+
+def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
+    """--refine-config sets the hybrid rows' RefineConfig fields (and only theirs); a field
+    that is not one, or a bad value, is refused by name."""
+    from unpwc_svdlo import odometry
+    seen = []
+    real_init = odometry.Odometry.__init__
+
+    def spy(self, *args, **kw):
+        seen.append((kw.get("refine"), kw.get("refine_config")))
+        real_init(self, *args, **kw)
+    monkeypatch.setattr(odometry.Odometry, "__init__", spy)
+    xd.main([str(tmp_path / "data"), str(tmp_path / "out"), "--methods", "lite,lite+p2pl",
+             "--seqs", "test-a", "--threads", "1",
+             "--refine-config", "max_frames=5,voxel_size=0.4,kernel=none"])
+    (plain, none), (hybrid, cfg) = seen
+    assert plain is None and none is None and hybrid == "p2pl"
+    assert (cfg.max_frames, cfg.voxel_size, cfg.kernel, cfg.iterations) == (5, 0.4, None, 15)
+    for bad, what in (("frames=3", "takes key=value of"), ("max_frames", "takes key=value"),
+                      ("voxel_size=big", "not a number"), ("voxel_size=0", "must be positive")):
+        with pytest.raises(SystemExit, match=what):
+            xd.main([str(tmp_path / "data"), str(tmp_path / "o2"), "--refine-config", bad])
