@@ -18,6 +18,8 @@ least 200 m so that the KITTI metric applies. Every method runs on the same fram
   for shipping, once chosen on validation data);
 - ``NAME@N`` for a learned method: ``N`` network passes a pair (``Odometry(passes=N)``),
   e.g. ``lite@2``, ``default+p2pl@2``;
+- ``NAME+deskew`` (also ``NAME+deskew+p2pl``): each scan deskewed first with the
+  constant-velocity model (``Odometry(deskew=True)``);
 - ``NAME+adapt`` (also ``NAME+adapt+p2pl``, ``NAME+adapt@N``): the network first fine-tuned
   without labels on the very sequence it then runs on (``Odometry.adapt`` at its defaults,
   the unlabeled frames only), what a user can do on their own data; the adaptation's summary
@@ -83,17 +85,19 @@ def ensure_test_data(root: Path, names) -> dict:
     return {n: entries.get(n, {}).get("metres") for n in names}
 
 
-def parse_learned(method: str) -> tuple[str, bool, str | None, int]:
-    """``"lite+adapt+p2pl@2"`` -> ``("lite", True, "p2pl", 2)``: the network's name, whether
-    it adapts first, the refinement and the passes. ValueError for an unknown modifier or a
-    bad pass count."""
+def parse_learned(method: str) -> tuple[str, bool, str | None, int, bool]:
+    """``"lite+adapt+deskew+p2pl@2"`` -> ``("lite", True, "p2pl", 2, True)``: the network's
+    name, whether it adapts first, the refinement, the passes and whether scans are
+    deskewed. ValueError for an unknown or misplaced modifier or a bad pass count."""
     base, passes = split_passes(method)
     name, *mods = base.split("+")
-    adapt = bool(mods) and mods[0] == "adapt"
-    rest = mods[1:] if adapt else mods
-    if rest not in ([], ["p2pl"]):
-        raise ValueError(f"{method}: a learned method is NAME[+adapt][+p2pl][@N]")
-    return name, adapt, rest[0] if rest else None, passes
+    flags = {}
+    for mod in ("adapt", "deskew", "p2pl"):       # each optional, in this order
+        flags[mod] = bool(mods) and mods[0] == mod
+        mods = mods[1:] if flags[mod] else mods
+    if mods:
+        raise ValueError(f"{method}: a learned method is NAME[+adapt][+deskew][+p2pl][@N]")
+    return name, flags["adapt"], "p2pl" if flags["p2pl"] else None, passes, flags["deskew"]
 
 
 def split_passes(method: str) -> tuple[str, int]:
@@ -147,8 +151,8 @@ def run_method(method: str, seq, device: str, weights: dict | None = None,
         poses = (run_kiss_icp(iter(seq), threads=1)[0] if method == "kiss" else
                  run_icp_odometry(iter(seq), method)[0])
         return poses, len(seq) / (time.perf_counter() - t0), info
-    name, adapt, refine, passes = parse_learned(method)
-    kw = {"device": device, "refine": refine, "passes": passes}
+    name, adapt, refine, passes, deskew = parse_learned(method)
+    kw = {"device": device, "refine": refine, "passes": passes, "deskew": deskew}
     if refine and refine_cfg is not None:
         kw["refine_config"] = refine_cfg
     odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else

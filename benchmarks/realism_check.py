@@ -40,7 +40,7 @@ MEAN_SPEED = {"urban": 7.0, "suburban": 8.0, "highway": 19.0, "rural": 13.0,
               "parking": 4.0, "tunnel": 15.0}
 OTHER_SENSORS = {"vlp16": ("urban", "rural"), "hdl32": ("suburban", "parking"),
                  "os64": ("highway", "urban"), "os128": ("rural", "tunnel")}
-METHODS = ("kiss", "po2pl", "kiss_deskew")
+METHODS = ("kiss", "po2pl", "kiss_deskew", "kiss_sparse")
 DEFAULT_METHODS = ("kiss", "po2pl")
 
 
@@ -80,6 +80,8 @@ def run_method(method, scans):
         return run_kiss_icp(iter(scans), threads=1)
     if method == "kiss_deskew":
         return run_kiss_icp(iter(scans), deskew=True, threads=1)
+    if method == "kiss_sparse":
+        return run_kiss_icp(iter(scans), sparse=True, threads=1)
     return run_icp_odometry(iter(scans), "po2pl")
 
 

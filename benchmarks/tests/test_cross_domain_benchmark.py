@@ -81,7 +81,7 @@ def test_bad_arguments_and_corrupt_real_scans(xd, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="unknown methods"):
         xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", "lite,icp"])
     for bad in ("po2pl@2", "lite@0", "lite@two", "po2pl+adapt", "lite+p2pl+adapt", "lite+x",
-                "mine+adapt"):
+                "mine+adapt", "lite+p2pl+deskew", "lite+deskew+adapt", "lite+deskew+deskew"):
         with pytest.raises(SystemExit, match="unknown methods"):
             xd.main([str(tmp_path), str(tmp_path / "o"), "--methods", bad])
     with pytest.raises(SystemExit, match="unknown test sequences"):
@@ -140,3 +140,23 @@ def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
                       ("voxel_size=big", "not a number"), ("voxel_size=0", "must be positive")):
         with pytest.raises(SystemExit, match=what):
             xd.main([str(tmp_path / "data"), str(tmp_path / "o2"), "--refine-config", bad])
+
+
+def test_deskew_modifier_reaches_odometry(xd, tmp_path, monkeypatch):
+    """``NAME+deskew[+p2pl]`` runs ``Odometry(deskew=True)``; the plain rows do not deskew,
+    and the deskewed poses differ from the raw ones (the scans are moved)."""
+    from unpwc_svdlo import odometry
+    seen = []
+    real_init = odometry.Odometry.__init__
+
+    def spy(self, *args, **kw):
+        seen.append((kw.get("refine"), kw.get("deskew")))
+        real_init(self, *args, **kw)
+    monkeypatch.setattr(odometry.Odometry, "__init__", spy)
+    assert xd.parse_learned("lite+adapt+deskew+p2pl@2") == ("lite", True, "p2pl", 2, True)
+    out = tmp_path / "out"
+    xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,lite+deskew,lite+deskew+p2pl",
+             "--seqs", "test-a", "--threads", "1"])
+    assert seen == [(None, False), (None, True), ("p2pl", True)]
+    res = json.loads((out / "cross_domain.json").read_text())
+    assert res["lite+deskew/test-a"]["t_rel"] != res["lite/test-a"]["t_rel"]

@@ -55,7 +55,7 @@ def run_icp_odometry(frames, method: str = "po2pl", cfg: IcpConfig | None = None
 
 
 def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
-                 drop_lowest: float = 0.0, threads: int = 0):
+                 drop_lowest: float = 0.0, threads: int = 0, sparse: bool = False):
     """KISS-ICP (Vizzo et al., 2023; ``pip install kiss-icp``, an optional extra) over an
     iterable of (N, >=3) scans, with its default adaptive configuration (the voxel size
     follows ``max_range``). ``deskew`` corrects each scan's sweep distortion with KISS-ICP's
@@ -68,7 +68,10 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
     (docs/results.md). ``threads``: KISS-ICP's worker threads (0: as many as it likes);
     its parallel reductions make runs with several threads differ from each other in the
     last bits, which a marginal registration can turn into a different trajectory, so
-    ``threads=1`` is the reproducible choice for scoring.
+    ``threads=1`` is the reproducible choice for scoring. ``sparse``: register the frame's
+    first downsampling (voxel/2) instead of KISS-ICP's second, coarser one (voxel x 1.5),
+    the configuration its maintainers give for 16- and 32-beam sensors, on which the double
+    downsampling leaves too few points (kiss-icp issues 128, 239, 240).
 
     Returns ``(poses, seconds)`` as :func:`run_icp_odometry` does.
     """
@@ -81,7 +84,15 @@ def run_kiss_icp(frames, max_range: float = 100.0, deskew: bool = False,
     cfg.data.max_range, cfg.data.deskew = max_range, deskew
     cfg.mapping.voxel_size = max_range / 100.0
     cfg.registration.max_num_threads = int(threads)
-    odo = KissICP(cfg)
+    if sparse:
+        class _SingleDownsample(KissICP):
+            def voxelize(self, iframe):
+                _, frame_downsample = super().voxelize(iframe)
+                return frame_downsample, frame_downsample
+
+        odo = _SingleDownsample(cfg)
+    else:
+        odo = KissICP(cfg)
     poses, times = [], []
     for scan in frames:
         t0 = time.perf_counter()
