@@ -94,3 +94,29 @@ def test_gicp_baseline_through_small_gicp():
     est, _ = run_icp_odometry(scans, "gicp")
     m = kitti_metrics(gt, est)
     assert m["t_rel"] < 2.0 and m["r_rel"] < 2.0, m
+
+
+def test_kiss_icp_sparse_configuration_registers_the_first_downsampling(monkeypatch):
+    """``run_kiss_icp(sparse=True)`` registers the frame's voxel/2 downsampling (what the map
+    takes) instead of KISS-ICP's coarser second one; the default registers fewer points."""
+    pytest.importorskip("kiss_icp")
+    from kiss_icp.voxelization import voxel_down_sample
+
+    from unpwc_svdlo.eval.baselines import run_kiss_icp
+    scans = simulate_sequence(SimConfig(frames=3, seed=2, scene="urban", sensor="vlp16",
+                                        azimuth_steps=400))[0]
+    from kiss_icp.kiss_icp import KissICP
+    seen = {}
+    real = KissICP.register_frame
+
+    def spy(self, frame, stamps):
+        out = real(self, frame, stamps)
+        seen.setdefault(type(self).__name__ != "KissICP", []).append(len(out[1]))
+        return out
+    monkeypatch.setattr(KissICP, "register_frame", spy)
+    dense, _ = run_kiss_icp(iter(scans), threads=1)
+    sparse, _ = run_kiss_icp(iter(scans), threads=1, sparse=True)
+    assert dense.shape == sparse.shape == (3, 4, 4) and np.isfinite(sparse).all()
+    half = [len(voxel_down_sample(s[:, :3].astype(np.float64), 0.5)) for s in scans]
+    assert seen[True] == half                                # voxel 1.0 m / 2
+    assert all(d < h for d, h in zip(seen[False], half))
