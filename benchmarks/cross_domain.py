@@ -128,10 +128,16 @@ def refine_config(text: str):
             sys.exit(f"cross_domain: --refine-config takes key=value of {', '.join(fields)}; "
                      f"got {item!r}")
         try:
-            kw[key] = None if value == "none" else (int(value) if fields[key].type == "int"
-                                                     else float(value))
+            if fields[key].type == "bool":
+                if value not in ("true", "false"):
+                    raise ValueError
+                kw[key] = value == "true"
+            else:
+                kw[key] = None if value == "none" else (int(value) if fields[key].type == "int"
+                                                         else float(value))
         except ValueError:
-            sys.exit(f"cross_domain: --refine-config {key}: not a number: {value!r}")
+            sys.exit(f"cross_domain: --refine-config {key}: not a "
+                     f"{'true or false' if fields[key].type == 'bool' else 'number'}: {value!r}")
     try:
         return RefineConfig(**kw)
     except ValueError as err:

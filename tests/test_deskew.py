@@ -209,3 +209,55 @@ def test_hybrid_mode_maps_the_deskewed_points(sweeps, monkeypatch):
 def test_deskew_option_checked():
     with pytest.raises(ValueError, match="deskew must be True or False"):
         Odometry(TINY, model=MotionStandIn(None), preprocess=PRE, device="cpu", deskew="yes")
+
+
+def test_refinement_deskews_its_points_only_when_asked(sweeps):
+    """``RefineConfig(deskew=True)``: the scan joins the map deskewed with the motion from
+    the map's newest frame to its pose, which brings its voxel means nearer to the
+    simulator's motion-compensated scan than the raw ones; without it the map takes the
+    downsampled scan as it is."""
+    from unpwc_svdlo.localmap import MapRefinement, RefineConfig
+    raw, comp, poses = sweeps
+    near = {}
+    for on in (False, True):
+        step = MapRefinement(RefineConfig(deskew=on))
+        s0 = step.begin(torch.from_numpy(raw[0]))
+        step.commit(s0, poses[0])
+        assert torch.equal(step.map.cloud(), s0)        # nothing to deskew against yet
+        s1 = step.begin(torch.from_numpy(raw[1]))
+        step.commit(s1, poses[1])
+        newest = step.map.cloud()[-len(s1):]
+        want = deskew(s1, np.linalg.inv(poses[0]) @ poses[1]) if on else s1
+        torch.testing.assert_close(newest, want, atol=1e-4, rtol=0)
+        ref = torch.from_numpy(comp[1][:, :3])
+        near[on] = torch.cdist(newest[newest.norm(dim=1) < 30], ref).min(1).values.mean()
+    assert near[True] < 0.8 * near[False]
+
+
+def test_refinement_deskew_registers_twice_and_keeps_a_true_pose(sweeps, monkeypatch):
+    """With a map, a refined pose comes from two registrations (the second with the scan
+    deskewed by the first one's motion); from the true pose, against a map of true poses,
+    it stays near it."""
+    from unpwc_svdlo.localmap import LocalMap, MapRefinement, RefineConfig
+    raw, _, poses = sweeps
+    calls = []
+    real = LocalMap.register
+    monkeypatch.setattr(LocalMap, "register",
+                        lambda self, pts, guess: (calls.append(guess), real(self, pts, guess))[1])
+    step = MapRefinement(RefineConfig(deskew=True))
+    for k in range(4):
+        state = step.begin(torch.from_numpy(raw[k]))
+        if k:
+            pose = step.refine(state, poses[k])
+            assert np.linalg.norm(pose[:3, 3] - poses[k][:3, 3]) < 0.2
+        step.commit(state, poses[k])
+    assert len(calls) == 6
+
+
+def test_refinement_deskew_option_checked():
+    from unpwc_svdlo.localmap import RefineConfig
+    with pytest.raises(ValueError, match="deskew must be True or False"):
+        RefineConfig(deskew=1)
+    with pytest.raises(ValueError, match="ask for one of them"):
+        Odometry(TINY, model=MotionStandIn(None), preprocess=PRE, device="cpu", deskew=True,
+                 refine="p2pl", refine_config=RefineConfig(deskew=True))

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from unpwc_svdlo import ops
+from unpwc_svdlo.data.deskew import deskew
 from unpwc_svdlo.registration import IcpConfig, icp, to_device
 
 __all__ = ["LocalMap", "MapRefinement", "RefineConfig"]
@@ -42,12 +43,15 @@ class RefineConfig:
     max_correspondence: float = 1.0  # m, nearest neighbours farther away are ignored
     normal_k: int = 10               # neighbours of the map's plane fits
     kernel: float | None = None      # m, Geman-McClure scale of the ICP's residuals (None: off)
+    deskew: bool = False             # deskew the refinement's points (see MapRefinement)
 
     def __post_init__(self):
         for name in ("voxel_size", "max_range", "max_correspondence"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefineConfig: {name} must be positive, got "
                                  f"{getattr(self, name)}")
+        if not isinstance(self.deskew, bool):
+            raise ValueError(f"RefineConfig: deskew must be True or False, got {self.deskew!r}")
         if self.kernel is not None and not self.kernel > 0:
             raise ValueError(f"RefineConfig: kernel must be positive or None, got {self.kernel}")
         for name, low in (("max_frames", 1), ("max_points", 3), ("iterations", 1),
@@ -131,6 +135,10 @@ class LocalMap:
         self._cloud = torch.cat([kept, new])
         self._frames.append((pose, points.shape[0]))
 
+    def newest_pose(self) -> np.ndarray | None:
+        """The (4, 4) pose of the newest frame held (None while the map is empty)."""
+        return self._frames[-1][0] if self._frames else None
+
     def cloud(self) -> torch.Tensor | None:
         """The held frames' points (P, 3) float32 in the newest frame's coordinates, oldest
         frame first (None while the map is empty)."""
@@ -178,7 +186,18 @@ class MapRefinement:
     the map (:meth:`LocalMap.register`), and the frame added to the map once its pose is
     final. The scans come checked (finite points), so the kernels run without their data
     checks (``ops.unchecked``: no wait for the GPU a call); a refined pose that is not
-    finite is replaced by the guess in :meth:`LocalMap.register`."""
+    finite is replaced by the guess in :meth:`LocalMap.register`.
+
+    With ``RefineConfig(deskew=True)`` the downsampled scan is deskewed
+    (:func:`unpwc_svdlo.data.deskew.deskew`, each voxel mean's firing time from its
+    azimuth) with the motion from the map's newest frame to the learned pose and
+    registered, then deskewed with the motion to that refined pose and registered again
+    (two registrations a frame), and deskewed with the final motion when it joins the map;
+    the network
+    still gets the raw scan, so ``Odometry.run`` keeps batching its pairs (unlike
+    ``Odometry(deskew=True)``, which deskews every scan before the network and makes the
+    frames sequential). After a skipped frame that motion spans the gap, so the scan
+    following it is deskewed by more than one frame's motion."""
 
     needs_raw = True
     begins_early = True     # the downsampling needs the scan alone: done with its preparation
@@ -192,10 +211,22 @@ class MapRefinement:
 
     def refine(self, state: torch.Tensor, pose: np.ndarray) -> np.ndarray:
         with ops.unchecked():
-            return self.map.register(state, pose)
+            refined = self.map.register(self._deskewed(state, pose), pose)
+            if self.map.cfg.deskew and self.map.newest_pose() is not None:
+                # The learned motion deskews poorly at speed; the refined one, better.
+                refined = self.map.register(self._deskewed(state, refined), refined)
+            return refined
 
     def commit(self, state: torch.Tensor, pose: np.ndarray) -> None:
-        self.map.add(state, pose)
+        self.map.add(self._deskewed(state, pose), pose)
+
+    def _deskewed(self, state: torch.Tensor, pose: np.ndarray) -> torch.Tensor:
+        """``state`` deskewed with the motion from the map's newest frame to ``pose`` (as it
+        is without ``RefineConfig(deskew=True)`` or while the map is empty)."""
+        newest = self.map.newest_pose()
+        if not self.map.cfg.deskew or newest is None or state.shape[0] == 0:
+            return state
+        return deskew(state, np.linalg.inv(newest) @ np.asarray(pose, dtype=np.float64))
 
     def reset(self) -> None:
         self.map.clear()

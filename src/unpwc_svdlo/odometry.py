@@ -117,6 +117,10 @@ class Odometry:
         passes = check_passes(passes, "Odometry")
         if not isinstance(deskew, bool):
             raise ValueError(f"Odometry: deskew must be True or False, got {deskew!r}")
+        if deskew and refine_config is not None and refine_config.deskew:
+            raise ValueError("Odometry: deskew=True deskews the scans already; "
+                             "RefineConfig(deskew=True) deskews the refinement's points only: "
+                             "ask for one of them")
         state = None
         # Where the weights came from: adapt() reads the training recipe beside them.
         self.weights_source = Path(weights) if isinstance(weights, (str, Path)) else None
