@@ -48,6 +48,7 @@ and the tables to ``OUT/cross_domain.md``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import importlib.util
 import json
@@ -115,8 +116,6 @@ def split_passes(method: str) -> tuple[str, int]:
 def refine_config(text: str):
     """``--refine-config key=value,...`` -> a :class:`RefineConfig` of those fields (None
     for an empty text); SystemExit naming a field that is not one, or a bad value."""
-    import dataclasses
-
     from unpwc_svdlo.localmap import RefineConfig
     if not text:
         return None
@@ -195,9 +194,10 @@ def real_scans(folder: Path, work: Path) -> Path:
     return work
 
 
-def _md(results: dict, names: list, methods: list) -> str:
-    lines = ["## Simulated test sequences (held-out family and sensor), t_rel % / r_rel "
-             "deg/100 m", ""]
+def _md(results: dict, names: list, methods: list, role: str = "test") -> str:
+    what = ("test sequences (held-out family and sensor)" if role == "test"
+            else "validation sequences (seen families and sensors)")
+    lines = [f"## Simulated {what}, t_rel % / r_rel deg/100 m", ""]
     head = "| sequence | metres | " + " | ".join(methods) + " |"
     lines += [head, "|" + " --- |" * (len(methods) + 2)]
     mean = {m: [] for m in methods}
@@ -265,8 +265,9 @@ def main(argv=None):
             bad.append(m)
     if bad:
         sys.exit(f"cross_domain: unknown methods {bad}; known: {', '.join(CLASSICAL)} and, for "
-                 f"a network NAME in {', '.join(networks)}, NAME[+adapt][+p2pl][@N] (+adapt: "
-                 "fine-tuned on the sequence first; @N: N network passes a pair)")
+                 f"a network NAME in {', '.join(networks)}, NAME[+adapt][+deskew][+p2pl][@N] "
+                 "(+adapt: fine-tuned on the sequence first; +deskew: scans deskewed; @N: N "
+                 "network passes a pair)")
     every = split_names("cross-domain", a.role) + (
         split_names("cross-domain", "other") if a.role == "test" else [])
     names = a.seqs.split(",") if a.seqs else every
@@ -286,6 +287,14 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "cross_domain.json"
     results = json.loads(path.read_text()) if path.exists() else {}
+    # A rerun reuses the rows it finds, so the hybrid rows of one folder must all come from
+    # the same refinement settings.
+    cfg = None if refine_cfg is None else dataclasses.asdict(refine_cfg)
+    if results.get("_refine_config", cfg) != cfg:
+        sys.exit(f"cross_domain: {path} holds rows scored with --refine-config "
+                 f"{results['_refine_config']}, not {a.refine_config or 'the defaults'}: "
+                 "score into another folder")
+    results["_refine_config"] = cfg
     results["_machine"] = f"{platform.processor() or platform.machine()}, torch threads " \
                           f"{torch.get_num_threads()}, device {a.device}"
     ensure_test_data(a.root, names)
@@ -323,8 +332,9 @@ def main(argv=None):
                 te, re = frame_errors(traj[ref], poses)
                 res[f"vs_{ref}"] = [round(float(te.mean()) * 100, 2), round(float(re.mean()), 4)]
         path.write_text(json.dumps(results, indent=1))
-    (a.out / "cross_domain.md").write_text(_md(results, names, methods))
-    print(_md(results, names, methods))
+    table = _md(results, names, methods, a.role)
+    (a.out / "cross_domain.md").write_text(table)
+    print(table)
 
 
 if __name__ == "__main__":

@@ -116,7 +116,8 @@ def test_adapt_methods_fine_tune_on_the_sequence_and_role_val_scores_validation(
     assert "adapt" not in res["lite/val-c"]
     if summary["kept"] != "initial":
         assert res["lite+adapt/val-c"]["t_rel"] != res["lite/val-c"]["t_rel"]
-    assert "| val-c |" in (out / "cross_domain.md").read_text()
+    table = (out / "cross_domain.md").read_text()
+    assert "| val-c |" in table and "Simulated validation sequences" in table
 
 
 def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
@@ -136,6 +137,16 @@ def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
     (plain, none), (hybrid, cfg) = seen
     assert plain is None and none is None and hybrid == "p2pl"
     assert (cfg.max_frames, cfg.voxel_size, cfg.kernel, cfg.iterations) == (5, 0.4, None, 15)
+    # A folder's rows all come from one refinement setting: a rerun with the same settings
+    # reuses them, one with other settings is refused before anything is written.
+    args = [str(tmp_path / "data"), str(tmp_path / "out"), "--methods", "lite+p2pl", "--seqs",
+            "test-a", "--threads", "1", "--refine-config"]
+    xd.main(args + ["max_frames=5,voxel_size=0.4,kernel=none"])
+    assert len(seen) == 2
+    before = (tmp_path / "out" / "cross_domain.json").read_text()
+    with pytest.raises(SystemExit, match="holds rows scored with --refine-config"):
+        xd.main(args + ["max_frames=6"])
+    assert (tmp_path / "out" / "cross_domain.json").read_text() == before
     for bad, what in (("frames=3", "takes key=value of"), ("max_frames", "takes key=value"),
                       ("voxel_size=big", "not a number"), ("voxel_size=0", "must be positive")):
         with pytest.raises(SystemExit, match=what):
