@@ -1,4 +1,4 @@
-"""``unpwc-svdlo adapt`` and run's --passes and --deskew, through typer's CliRunner on a tiny
+"""``unpwc-svdlo adapt`` and run's --passes, --deskew and --refine-deskew, through typer's CliRunner on a tiny
 network and short simulated sequences."""
 
 import json
@@ -85,3 +85,20 @@ def test_run_refuses_bad_passes(tiny, root, tmp_path):
     r = invoke("run", "--data", root, "--seq", "00", "--out", tmp_path, "--weights", tiny,
                "--passes", 0)
     assert r.exit_code == 2 and "passes" in r.output.lower()
+
+
+def test_run_refine_deskew_reaches_the_hybrid_refinement(tiny, root, tmp_path):
+    """``run --refine-deskew`` runs the hybrid mode with ``RefineConfig(deskew=True)`` (the
+    scans themselves stay raw) and says so in NAME_config.json; with ``--refine none`` or
+    with ``--deskew`` it is refused in one line, before anything is written."""
+    velo = root / "sequences" / "00" / "velodyne"
+    r = invoke("run", "--scans", velo, "--out", tmp_path / "res", "--weights", tiny,
+               "--device", "cpu", "--refine", "p2pl", "--refine-deskew", "--no-progress")
+    assert r.exit_code == 0, r.output
+    run_cfg = json.loads((tmp_path / "res" / "velodyne_config.json").read_text())
+    assert run_cfg["deskew"] is False and run_cfg["refine_config"]["deskew"] is True
+    failed(invoke("run", "--scans", velo, "--out", tmp_path / "a", "--weights", tiny,
+                  "--refine", "none", "--refine-deskew"), "--refine-deskew", "--refine p2pl")
+    failed(invoke("run", "--scans", velo, "--out", tmp_path / "b", "--weights", tiny,
+                  "--deskew", "--refine-deskew"), "one of them")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

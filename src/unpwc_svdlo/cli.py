@@ -49,6 +49,10 @@ PASSES = typer.Option(1, min=1, help="Network passes a frame pair: pass n runs o
                       "moved by the motion of the passes before (1: the paper's single pass).")
 DESKEW = typer.Option(False, help="Deskew each raw scan (points fired across the sweep) with "
                       "the last frame-to-frame motion before preprocessing.")
+REFINE_DESKEW = typer.Option(False, help="In the hybrid mode, deskew the refinement's "
+                             "downsampled scan only (registered twice, the second time with "
+                             "the refined motion); the network keeps raw scans and its "
+                             "batches. For raw scans; not with --deskew.")
 BENCHES = ("kernels", "model", "odometry")
 RUN_EXIT_CODES = (f"Exit codes: 0 every frame estimated; {EXIT_SKIPPED} finished, but frames "
                   f"were skipped (each got the constant-velocity guess; NAME_config.json and "
@@ -194,6 +198,7 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
                                               "and preprocess sections to use."),
         refine: Optional[str] = REFINE, device: str = DEVICE,
         batch_size: Optional[int] = BATCH, passes: int = PASSES, deskew: bool = DESKEW,
+        refine_deskew: bool = REFINE_DESKEW,
         bad_frames: str = typer.Option(
             "skip", callback=check_bad_frames,
             help=f"skip: a scan that cannot be read or used gets the constant-velocity guess, "
@@ -213,7 +218,7 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         with reported("run"):
             sequence = open_input(data, seq, scans, poses, bag, topic, pcap, meta)
             odo, used = make_odometry(weights, lite, config, device, refine, "run",
-                                      batch_size, bad_frames, passes, deskew)
+                                      batch_size, bad_frames, passes, deskew, refine_deskew)
             name = sequence.name
             cfg = odometry_config(odo, command="run", weights=used,
                                   input=str(getattr(sequence, "path", scans or data)),

@@ -242,17 +242,28 @@ def load_train_config(path: Path | None):
 
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
                   refine: str | None, command: str, batch_size: int | None = None,
-                  bad_frames: str = "skip", passes: int = 1, deskew: bool = False):
+                  bad_frames: str = "skip", passes: int = 1, deskew: bool = False,
+                  refine_deskew: bool = False):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
     shipped weights: ``lite`` with ``--lite``, otherwise what
-    :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``)."""
+    :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``). ``refine_deskew``:
+    ``RefineConfig(deskew=True)`` for the hybrid mode."""
     import warnings
 
     from unpwc_svdlo import odometry
+    from unpwc_svdlo.localmap import RefineConfig
 
     cfg = load_train_config(config)
     kw = dict(device=device, refine=refine, bad_frames=bad_frames, passes=passes,
               deskew=deskew)
+    if refine_deskew:
+        if refine is None:
+            raise CliError("--refine-deskew deskews the hybrid mode's refinement; it needs "
+                           "--refine p2pl (with --refine none use --deskew)")
+        if deskew:
+            raise CliError("--deskew deskews the scans already; --refine-deskew deskews the "
+                           "refinement's points only: ask for one of them")
+        kw["refine_config"] = RefineConfig(deskew=True)
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if cfg is not None:
