@@ -1,5 +1,5 @@
-"""``unpwc-svdlo adapt`` and run's --passes, --deskew and --refine-deskew, through typer's CliRunner on a tiny
-network and short simulated sequences."""
+"""``unpwc-svdlo adapt`` and run's --passes, --deskew and --refine-deskew, through typer's
+CliRunner on a tiny network and short simulated sequences."""
 
 import json
 
