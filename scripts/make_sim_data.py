@@ -2,6 +2,7 @@
 
     python scripts/make_sim_data.py ROOT [--split cross-domain|legacy] [--workers N]
                                          [--roles train,val,test,other] [--only NAME,NAME]
+                                         [--scans as-split|raw|compensated]
 
 ``cross-domain`` (the default) is the randomised simulator's split whose test sequences
 come from a scene family and a sensor that training never sees; ``legacy`` is the original
@@ -10,6 +11,9 @@ trained on. Every sequence has a fixed seed, so every machine writes the same da
 Sequences already written are kept. Each finished sequence prints a progress line, and
 ``ROOT/manifest.json`` lists every sequence written so far: its role, seed, scene, sensor,
 frames, metres driven and what the simulator drew for it (mounting, traffic, weather).
+``--scans raw`` or ``compensated`` writes every sequence's scans that way instead of as the
+split draws them (the same seeds, so the same drives): how a method fares on distorted
+against motion-compensated scans of the same streets (``docs/results.md``).
 """
 
 from __future__ import annotations
@@ -19,10 +23,12 @@ import json
 import os
 import sys
 import time
+import dataclasses
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 ROLES = ("train", "val", "test", "other")
+SCANS = ("as-split", "raw", "compensated")
 
 
 def share_cores(threads):
@@ -51,6 +57,8 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=4)
     p.add_argument("--roles", default=",".join(ROLES))
     p.add_argument("--only", default="")
+    p.add_argument("--scans", default="as-split", help="as-split (each sequence as the split "
+                   "draws it), raw or compensated (every sequence so)")
     a = p.parse_args(argv)
     from unpwc_svdlo.data.splits import SPLITS
 
@@ -58,7 +66,12 @@ def main(argv=None):
         sys.exit(f"make_sim_data: unknown split {a.split!r}; known: {', '.join(SPLITS)}")
     if a.workers < 1:
         sys.exit(f"make_sim_data: --workers must be >= 1, got {a.workers}")
+    if a.scans not in SCANS:
+        sys.exit(f"make_sim_data: --scans must be one of {', '.join(SCANS)}, got {a.scans!r}")
     specs = SPLITS[a.split]
+    if a.scans != "as-split":
+        specs = {k: dataclasses.replace(v, motion_compensated=a.scans == "compensated")
+                 for k, v in specs.items()}
     roles = a.roles.split(",")
     bad = [r for r in roles if r not in ROLES]
     if bad:
@@ -76,6 +89,14 @@ def main(argv=None):
                  f"{a.split!r} split to another folder")
     manifest["split"] = a.split
     entries = manifest.setdefault("sequences", {})
+    # A written sequence is kept, so one folder must not be asked for both kinds of scans.
+    clash = [s for s in seqs if entries.get(s, {}).get("motion_compensated",
+                                                      specs[s].motion_compensated)
+             != specs[s].motion_compensated]
+    if clash:
+        sys.exit(f"make_sim_data: {a.root} holds {clash[0]} with "
+                 f"{'compensated' if entries[clash[0]]['motion_compensated'] else 'raw'} scans; "
+                 f"write --scans {a.scans} to another folder")
     threads = max(1, (os.cpu_count() or 1) // a.workers)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers, initializer=share_cores, initargs=(threads,)) as ex:

@@ -89,11 +89,37 @@ def test_writes_the_manifest_and_keeps_what_is_written(sim, tmp_path, monkeypatc
         sim.main([str(tmp_path), "--split", "legacy", "--only", "07"])
 
 
+def test_scans_option_writes_every_sequence_raw_or_compensated(sim, tmp_path, monkeypatch):
+    """``--scans compensated`` writes the split's drives (same seeds) with motion-compensated
+    scans, ``--scans raw`` with raw ones; a folder holding the other kind is refused, as is
+    an unknown value."""
+    import numpy as np
+
+    tiny = {"a": SeqSpec("a", "val", "urban", 3, 5, "vlp16", motion_compensated=False)}
+    monkeypatch.setitem(splits.SPLITS, "tiny", tiny)
+    monkeypatch.setattr(SeqSpec, "config", lambda self: _small(self))
+    monkeypatch.setattr(sim, "ProcessPoolExecutor", _InProcess)
+    scans = {}
+    for kind in ("raw", "compensated"):
+        sim.main([str(tmp_path / kind), "--split", "tiny", "--workers", "1", "--scans", kind])
+        entry = json.loads((tmp_path / kind / "manifest.json").read_text())["sequences"]["a"]
+        assert entry["motion_compensated"] is (kind == "compensated")
+        scans[kind] = np.fromfile(tmp_path / kind / "sequences" / "a" / "velodyne" /
+                                  "000002.bin", dtype=np.float32)
+    assert scans["raw"].shape != scans["compensated"].shape or \
+        not np.array_equal(scans["raw"], scans["compensated"])
+    with pytest.raises(SystemExit, match="holds a with compensated scans"):
+        sim.main([str(tmp_path / "compensated"), "--split", "tiny", "--scans", "raw"])
+    with pytest.raises(SystemExit, match="--scans must be one of"):
+        sim.main([str(tmp_path / "x"), "--split", "tiny", "--scans", "deskewed"])
+    assert not (tmp_path / "x").exists()
+
+
 def _small(spec):
     from unpwc_svdlo.data.simulate import SimConfig
 
     return SimConfig(frames=spec.frames, seed=spec.seed, scene=spec.scene, sensor=spec.sensor,
-                     azimuth_steps=64)
+                     motion_compensated=spec.motion_compensated, azimuth_steps=64)
 
 
 class _InProcess:
