@@ -261,3 +261,30 @@ def test_refinement_deskew_option_checked():
     with pytest.raises(ValueError, match="ask for one of them"):
         Odometry(TINY, model=MotionStandIn(None), preprocess=PRE, device="cpu", deskew=True,
                  refine="p2pl", refine_config=RefineConfig(deskew=True))
+
+
+@pytest.mark.cuda
+def test_deskew_and_refinement_deskew_on_cuda_match_the_cpu(sweeps):
+    """Deskewing runs as torch ops on the scan's device: on CUDA the points match the CPU's
+    to float32 rounding, and the hybrid mode's deskewing refinement gives the CPU's poses
+    (to 5 mm, the hybrid mode's CUDA tolerance) from a guess 0.3 m and 1 deg off."""
+    from unpwc_svdlo.localmap import MapRefinement, RefineConfig
+    raw, _, poses = sweeps
+    m = np.linalg.inv(poses[0]) @ poses[1]
+    pts = torch.from_numpy(raw[1][:, :3])
+    torch.testing.assert_close(deskew(pts.cuda(), m).cpu(), deskew(pts, m), atol=1e-4, rtol=0)
+    out = {}
+    for device in ("cpu", "cuda"):
+        step = MapRefinement(RefineConfig(deskew=True))
+        got = []
+        for k in range(4):
+            state = step.begin(torch.from_numpy(raw[k]).to(device))
+            pose = poses[k]
+            if k:
+                guess = poses[k] @ motion(1.0, [0.3, 0.0, 0.0])
+                pose = step.refine(state, guess)
+                got.append(pose)
+            step.commit(state, pose)
+        out[device] = np.stack(got)
+    np.testing.assert_allclose(out["cuda"][:, :3, 3], out["cpu"][:, :3, 3], atol=5e-3)
+    np.testing.assert_allclose(out["cuda"][:, :3, :3], out["cpu"][:, :3, :3], atol=5e-4)
