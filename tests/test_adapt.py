@@ -248,7 +248,8 @@ def test_non_finite_scans(frames):
     (dict(steps=0), "steps must be a positive int"), (dict(steps=1.5), "steps must be"),
     (dict(time_budget=-1), "time_budget must be a number >= 0"),
     (dict(time_budget=float("nan")), "time_budget must be"),
-    (dict(lr=0), "lr must be a positive number"), (dict(lr=True), "lr must be")])
+    (dict(lr=0), "lr must be a positive number"), (dict(lr=True), "lr must be"),
+    (dict(check="icp"), "check must be None or 'hybrid'")])
 def test_bad_options(frames, kw, words):
     with pytest.raises(ValueError, match=f"Odometry.adapt: {words}"):
         make_odo().adapt(frames, progress=False, **kw)
@@ -271,3 +272,73 @@ def test_a_network_without_per_level_poses_is_refused(frames):
     odo = Odometry(TINY, model=StandIn(), preprocess=PRE, device="cpu")
     with pytest.raises(ValueError, match="no per-level poses"):
         odo.adapt(frames, steps=1, progress=False)
+
+
+def t_rel_between(state, frames, ref_refine):
+    """t_rel of the network alone with ``state`` against the hybrid mode's trajectory with
+    ``state``, each from its own Odometry (the check's reference, by hand)."""
+    from unpwc_svdlo.eval import kitti_metrics
+    runs = {}
+    for refine in (None, ref_refine):
+        odo = Odometry(weights=(TINY, state), preprocess=PRE, device="cpu", refine=refine)
+        runs[refine] = np.asarray(odo.run(frames, progress=False).poses, dtype=np.float64)
+    return runs, float(kitti_metrics(runs[ref_refine], runs[None])["t_rel"])
+
+
+def test_hybrid_check_scores_the_network_alone_against_the_hybrid_trajectory(frames):
+    """``check="hybrid"``: the summary's ``before`` is the network alone's t_rel against the
+    hybrid mode's trajectory, both with the weights as they were, and ``after`` the same
+    for the weights kept (against the same reference); the weights stay only if closer.
+    (Seed 1: three steps lower this tiny network's held-back loss.)"""
+    odo = make_odo(1)
+    initial = state_of(odo)
+    s = odo.adapt(frames, steps=3, progress=False, check="hybrid")
+    runs, before = t_rel_between(initial, frames, "p2pl")
+    c = s.check
+    assert c["reference"].startswith("the hybrid mode") and c["metric"] == "t_rel"
+    assert c["before"] == pytest.approx(before, abs=1e-4)
+    from unpwc_svdlo.eval import kitti_metrics
+    alone = Odometry(weights=(TINY, state_of(odo)), preprocess=PRE, device="cpu", refine=None)
+    now = float(kitti_metrics(runs["p2pl"], np.asarray(alone.run(frames, progress=False).poses,
+                                                       dtype=np.float64))["t_rel"])
+    if c["passed"]:
+        assert c["after"] == pytest.approx(now, abs=1e-4) and c["after"] < c["before"]
+        assert s.kept == "last"
+        assert "check: the network alone" in s.message
+    else:
+        assert s.kept == "initial" and same_state(state_of(odo), initial)
+        assert "not closer: the weights are as they were" in s.message
+    assert s.to_dict()["check"] == c
+
+
+@pytest.mark.parametrize("closer", [True, False])
+def test_hybrid_check_puts_back_weights_that_are_not_closer(frames, monkeypatch, closer):
+    """Steered distances: a trained state that is not closer to the reference is replaced
+    by the weights as they were, bit for bit, whatever the held-back loss said; one that is
+    closer stays as the held-back loss picked it."""
+    odo = make_odo(1)
+    initial = state_of(odo)
+    plain = make_odo(1).adapt(frames, steps=3, progress=False)
+    assert plain.kept == "last"                      # training moved the weights
+    calls = []
+
+    def steered(ref, poses):
+        calls.append(len(poses))
+        return 2.0 if len(calls) == 1 else (1.0 if closer else 3.0)
+    monkeypatch.setattr(adapt_module, "_distance", steered)
+    s = odo.adapt(frames, steps=3, progress=False, check="hybrid")
+    assert len(calls) == 2 and calls[0] == len(frames)
+    assert s.check["passed"] is closer and s.check["before"] == 2.0
+    assert s.check["after"] == (1.0 if closer else 3.0)
+    if closer:
+        assert s.kept == plain.kept and s.loss_after == plain.loss_after
+        assert not same_state(state_of(odo), initial)
+    else:
+        assert s.kept == "initial" and s.kept_step == 0 and s.loss_after == s.loss_before
+        assert same_state(state_of(odo), initial)
+        assert "2.00 -> 3.00 % t_rel" in s.message and "not closer" in s.message
+
+
+def test_hybrid_check_needs_frames_it_can_read_again(frames):
+    with pytest.raises(ValueError, match="check='hybrid' runs over the frames again"):
+        make_odo().adapt(iter(frames), progress=False, check="hybrid")

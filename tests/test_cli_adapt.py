@@ -102,3 +102,19 @@ def test_run_refine_deskew_reaches_the_hybrid_refinement(tiny, root, tmp_path):
     failed(invoke("run", "--scans", velo, "--out", tmp_path / "b", "--weights", tiny,
                   "--deskew", "--refine-deskew"), "one of them")
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_adapt_check_hybrid_is_logged_and_bad_values_refused(tiny, root, tmp_path):
+    """``adapt --check hybrid`` scores the network alone against the hybrid mode's
+    trajectory before and after and logs the verdict; another value is a usage error."""
+    out = tmp_path / "adapted"
+    r = invoke("adapt", "--data", root, "--seq", "00", "--out", out, "--weights", tiny,
+               "--steps", 2, "--device", "cpu", "--check", "hybrid", "--no-progress")
+    assert r.exit_code == 0, r.output
+    check = json.loads((out / "adapt_log.json").read_text())["summary"]["check"]
+    assert check["metric"] == "t_rel" and isinstance(check["passed"], bool)
+    assert "t_rel from the hybrid mode's trajectory" in r.output
+    r = invoke("adapt", "--data", root, "--seq", "00", "--out", tmp_path / "x", "--weights",
+               tiny, "--check", "icp")
+    assert r.exit_code == 2 and "check must be none or hybrid" in r.output
+    assert not (tmp_path / "x").exists()

@@ -11,7 +11,9 @@ sequence (or sensor) it is to run on. :func:`adapt` preprocesses the frames as t
 weights were trained with, at a constant learning rate and without its weight average. The
 loss on the held-back pairs, before training and after every epoch, picks the weights kept:
 when it rose, the best earlier state (or the weights as they were) is put back, and the
-summary says so.
+summary says so. With ``check="hybrid"`` the state kept must also bring the network alone
+closer to the hybrid mode's trajectory over the same frames (a label-free reference: ICP
+against a local map) than the weights as they were, or they are put back.
 
 The recipe: a run's checkpoint carries its whole training configuration; shipped weights
 have it beside them (``weights/<name>_config.json``); otherwise the paper's defaults
@@ -40,12 +42,13 @@ from unpwc_svdlo.train.config import TrainConfig
 from unpwc_svdlo.train.pairs import FramePairs, PreprocessedSequence, collate_pairs, loss_cloud
 from unpwc_svdlo.train.step import batch_loss, make_optimizer, optimisation_step, to_device
 
-__all__ = ["AdaptSummary", "DEFAULT_EPOCHS", "HOLD_EVERY", "MIN_FRAMES", "adapt",
+__all__ = ["AdaptSummary", "CHECKS", "DEFAULT_EPOCHS", "HOLD_EVERY", "MIN_FRAMES", "adapt",
            "refuse_shipped", "save_checkpoint", "training_config"]
 
 MIN_FRAMES = 6          # the fewest frames adapt takes: 5 pairs, one of them held back
 HOLD_EVERY = 10         # every 10th pair (at least one) is held back, never trained on
 DEFAULT_EPOCHS = 5      # steps=None: this many passes over the pairs trained on
+CHECKS = (None, "hybrid")   # adapt(check=...): none, or against the hybrid mode's trajectory
 # The network side of PreprocessConfig: taken from the Odometry, so that adaptation trains on
 # the clouds inference makes; the loss side comes from the recipe.
 _NETWORK_FIELDS = ("drop_lowest", "voxel_size", "num_points", "normal_k")
@@ -78,6 +81,7 @@ class AdaptSummary:
     recipe: str
     skipped_frames: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    check: dict | None = None
 
     @property
     def message(self) -> str:
@@ -87,8 +91,15 @@ class AdaptSummary:
                            f"state kept",
                 "initial": "the held-back loss never fell: the weights are as they were"
                 if self.steps else "no step taken: the weights are as they were"}
+        said = kept[self.kept]
+        c = self.check
+        if c is not None:
+            moved = f"the network alone {c['before']:.2f} -> {c['after']:.2f} % t_rel from " \
+                    f"the hybrid mode's trajectory"
+            said = (f"{said}; check: {moved}" if c["passed"] else
+                    f"check: {moved}, not closer: the weights are as they were")
         return (f"{self.steps} steps in {self.seconds:.1f} s ({self.stopped}); held-back "
-                f"loss {self.loss_before:.4f} -> {self.loss_after:.4f}; {kept[self.kept]}")
+                f"loss {self.loss_before:.4f} -> {self.loss_after:.4f}; {said}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -206,8 +217,32 @@ def _snapshot(model: torch.nn.Module) -> dict:
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
+def _trajectory(odo, frames, refine: str | None, progress: bool) -> np.ndarray:
+    """Poses of ``odo``'s network as it is now over ``frames``: alone (``refine=None``)
+    or in the hybrid mode, with ``odo``'s other settings (its RefineConfig, if it has one)."""
+    from unpwc_svdlo.odometry import Odometry
+
+    cfg = odo.local_map.cfg if refine and odo.local_map is not None else None
+    other = Odometry(odo.config, model=odo.model, device=odo.device, refine=refine,
+                     preprocess=odo.preprocess_config, bad_frames="skip",
+                     degeneracy_threshold=odo.degeneracy_threshold, min_points=odo.min_points,
+                     refine_config=cfg, batch_size=odo.batch_size, passes=odo.passes,
+                     deskew=odo.deskew)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")     # bad frames were reported by the preprocessing
+        traj = other.run(frames, progress=progress)
+    odo.model.eval()
+    return np.asarray(traj.poses, dtype=np.float64)
+
+
+def _distance(ref: np.ndarray, poses: np.ndarray) -> float:
+    from unpwc_svdlo.eval import kitti_metrics
+    return float(kitti_metrics(ref, poses)["t_rel"])
+
+
 def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = None,
-          lr: float | None = None, progress: bool = True) -> AdaptSummary:
+          lr: float | None = None, progress: bool = True, check: str | None = None
+          ) -> AdaptSummary:
     """Fine-tune ``odo.model`` in place on consecutive pairs of ``frames`` (see
     :meth:`unpwc_svdlo.Odometry.adapt`). ValueError, in one line, for fewer than
     :data:`MIN_FRAMES` usable frames in a row, a bad option, or a network whose output has
@@ -217,6 +252,11 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
     steps = _option(steps, "steps", integer=True)
     time_budget = _option(time_budget, "time_budget", integer=False, zero=True)
     lr = _option(lr, "lr", integer=False)
+    if check not in CHECKS:
+        raise ValueError(f"Odometry.adapt: check must be None or 'hybrid', got {check!r}")
+    if check and iter(frames) is frames:
+        raise ValueError("Odometry.adapt: check='hybrid' runs over the frames again after "
+                         "training; pass a Sequence or a list, not a one-pass iterator")
     if hasattr(frames, "__len__") and len(frames) < MIN_FRAMES:
         k = len(frames)
         raise _too_short(f"{k} frame{'s' if k != 1 else ''} given" if k else "no frames given")
@@ -244,6 +284,11 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
         steps = DEFAULT_EPOCHS * per_epoch
 
     model, dev = odo.model, odo.device
+    if check:
+        tc = time.perf_counter()
+        reference = _trajectory(odo, frames, "p2pl", progress)
+        check_before = _distance(reference, _trajectory(odo, frames, None, progress))
+        check_s = time.perf_counter() - tc
     amp = cfg.amp and dev.type == "cuda"
     rate = cfg.lr if lr is None else float(lr)
     _check_levels(model, held_set, dev)
@@ -329,6 +374,22 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
                 best = (last, step, _snapshot(model))
         loss_kept, kept_step, state = best
         model.load_state_dict(state)
+        if bar is not None:
+            bar.close()
+            bar = None
+        verdict = None
+        if check:
+            tc = time.perf_counter()
+            after = check_before if kept_step == 0 else \
+                _distance(reference, _trajectory(odo, frames, None, progress))
+            passed = kept_step == 0 or after < check_before
+            if not passed:
+                model.load_state_dict(initial)
+                loss_kept, kept_step = before, 0
+            verdict = {"reference": "the hybrid mode (refine='p2pl') with the weights as they "
+                       "were", "metric": "t_rel", "before": round(check_before, 4),
+                       "after": round(after, 4), "passed": bool(passed),
+                       "seconds": round(check_s + time.perf_counter() - tc, 3)}
     except BaseException:
         model.load_state_dict(initial)
         raise
@@ -343,7 +404,7 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
         loss_before=before, loss_after=loss_kept, loss_last=last, kept=kept,
         kept_step=kept_step, stopped=stopped, seconds=round(time.perf_counter() - t0, 3),
         preprocess_seconds=round(prep_s, 3), recipe=recipe,
-        skipped_frames=skipped, history=history)
+        skipped_frames=skipped, history=history, check=verdict)
     odo.adapted = summary
     return summary
 

@@ -278,14 +278,21 @@ def adapt(out: Path = typer.Option(..., help="Where adapted.pt and adapt_log.jso
               "then training stops."),
           lr: Optional[float] = typer.Option(None, min=0, help="Learning rate (default: the "
                                              "recipe's the weights were trained with)."),
+          check: str = typer.Option("none", help="hybrid: keep the adapted weights only "
+                                    "if the network alone gets closer (t_rel) to the hybrid "
+                                    "mode's trajectory over the same scans; none: no check."),
           device: str = DEVICE, progress: bool = PROGRESS):
     """Fine-tune the network on your own unlabeled scans with the paper's unsupervised loss
     (no ground truth), then run with --weights OUT/adapted.pt."""
     from unpwc_svdlo.cli_run import adapt_command
 
+    if check not in ("none", "hybrid"):
+        raise typer.BadParameter(f"check must be none or hybrid, got {check!r}",
+                                 param_hint="--check")
     with reported("adapt"):
         summary, path = adapt_command(out, data, seq, scans, weights, lite, steps,
-                                      time_budget, lr, device, progress)
+                                      time_budget, lr, device, progress,
+                                      None if check == "none" else check)
     typer.echo(f"{summary.message}; wrote {path} and {out / 'adapt_log.json'} "
                f"(run it with: unpwc-svdlo run --weights {path} ...)")
 

@@ -330,7 +330,8 @@ def run_odometry(odo, frames, timestamps, progress: bool, viewer=None):
 
 def adapt_command(out: Path, data: Path | None, seq: str | None, scans: Path | None,
                   weights: Path | None, lite: bool, steps: int | None,
-                  time_budget: float | None, lr: float | None, device: str, progress: bool):
+                  time_budget: float | None, lr: float | None, device: str, progress: bool,
+                  check: str | None = None):
     """``unpwc-svdlo adapt``: fine-tune the chosen weights on the sequence without ground
     truth (:meth:`Odometry.adapt`), then write ``OUT/adapted.pt`` (:meth:`Odometry.save`)
     and ``OUT/adapt_log.json`` (the summary, the input, the weights adapted, the settings).
@@ -343,7 +344,7 @@ def adapt_command(out: Path, data: Path | None, seq: str | None, scans: Path | N
     odo, used = make_odometry(weights, lite, None, device, None, "adapt")
     with echoed_warnings():
         summary = odo.adapt(sequence, steps=steps, time_budget=time_budget, lr=lr,
-                            progress=progress)
+                            progress=progress, check=check)
     odo.save(target)
     log = {"command": "adapt", "input": str(getattr(sequence, "path", scans or data)),
            "weights": used, "adapted": str(target), "summary": summary.to_dict(),

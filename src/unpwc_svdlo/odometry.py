@@ -238,7 +238,7 @@ class Odometry:
 
     # -- adaptation and checkpoints -------------------------------------------------------------
     def adapt(self, frames, *, steps: int | None = None, time_budget: float | None = None,
-              lr: float | None = None, progress: bool = True):
+              lr: float | None = None, progress: bool = True, check: str | None = None):
         """Fine-tune the network in place on consecutive pairs of ``frames`` with the
         paper's unsupervised loss: no ground truth needed, so on the very sequence (or
         sensor) it is to run on. Returns an :class:`~unpwc_svdlo.adapt.AdaptSummary`.
@@ -250,11 +250,14 @@ class Odometry:
         epochs over the pairs trained on); ``time_budget``: seconds of the whole call after
         which training stops; ``lr``: default the training recipe's. The optimiser
         settings, augmentation, weight average and loss clouds come from the recipe the
-        weights were trained with (docs/odometry.md). The shipped weight files are never
-        written; :meth:`save` writes the adapted network."""
+        weights were trained with (docs/odometry.md). ``check="hybrid"``: keep the adapted
+        weights only if they bring the network alone closer (t_rel) to the hybrid mode's
+        trajectory over the same frames than the weights as they were (three more runs over
+        ``frames``, which must then be a Sequence or a list). The shipped weight files are
+        never written; :meth:`save` writes the adapted network."""
         from unpwc_svdlo.adapt import adapt
         return adapt(self, frames, steps=steps, time_budget=time_budget, lr=lr,
-                     progress=progress)
+                     progress=progress, check=check)
 
     def save(self, path) -> Path:
         """Write the network as a checkpoint (``config`` with the training recipe, ``model``,
