@@ -144,9 +144,11 @@ def refine_config(text: str):
 
 
 def run_method(method: str, seq, device: str, weights: dict | None = None,
-               refine_cfg=None) -> tuple[np.ndarray, float, dict]:
+               refine_cfg=None, adapt_check: str | None = None
+               ) -> tuple[np.ndarray, float, dict]:
     """Poses (K, 4, 4) in the first frame's lidar frame, frames per second (adaptation
-    included) and, for a ``+adapt`` method, what the adaptation did."""
+    included) and, for a ``+adapt`` method, what the adaptation did (``adapt_check``:
+    :meth:`Odometry.adapt`'s ``check``)."""
     from unpwc_svdlo import Odometry
     from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
 
@@ -163,10 +165,11 @@ def run_method(method: str, seq, device: str, weights: dict | None = None,
     odo = (Odometry(weights=weights[name], **kw) if name in (weights or {}) else
            Odometry.from_pretrained(name=name, **kw))
     if adapt:
-        s = odo.adapt(seq, progress=False)
+        s = odo.adapt(seq, progress=False, check=adapt_check)
         info = {"adapt": {"steps": s.steps, "seconds": round(s.seconds, 1),
                           "loss_before": round(s.loss_before, 5),
-                          "loss_after": round(s.loss_after, 5), "kept": s.kept}}
+                          "loss_after": round(s.loss_after, 5), "kept": s.kept,
+                          **({"check": s.check} if s.check else {})}}
     poses = np.asarray(odo.run(seq, progress=False).poses, dtype=np.float64)
     return poses, len(seq) / (time.perf_counter() - t0), info
 
@@ -247,7 +250,10 @@ def main(argv=None):
     p.add_argument("--weights", action="append", default=[], metavar="NAME=CKPT")
     p.add_argument("--refine-config", default="", metavar="KEY=VALUE,...",
                    help="the hybrid rows' RefineConfig fields (default: its defaults)")
+    p.add_argument("--adapt-check", choices=("none", "hybrid"), default="none",
+                   help="the +adapt rows' Odometry.adapt(check=...)")
     a = p.parse_args(argv)
+    adapt_check = None if a.adapt_check == "none" else a.adapt_check
     refine_cfg = refine_config(a.refine_config)
     weights = dict(w.split("=", 1) for w in a.weights if "=" in w)
     taken = CLASSICAL + ("default", "lite")
@@ -295,6 +301,11 @@ def main(argv=None):
                  f"{results['_refine_config']}, not {a.refine_config or 'the defaults'}: "
                  "score into another folder")
     results["_refine_config"] = cfg
+    if results.get("_adapt_check", adapt_check) != adapt_check:
+        sys.exit(f"cross_domain: {path} holds rows scored with --adapt-check "
+                 f"{results['_adapt_check'] or 'none'}, not {a.adapt_check}: score into "
+                 "another folder")
+    results["_adapt_check"] = adapt_check
     results["_machine"] = f"{platform.processor() or platform.machine()}, torch threads " \
                           f"{torch.get_num_threads()}, device {a.device}"
     ensure_test_data(a.root, names)
@@ -305,7 +316,7 @@ def main(argv=None):
             key = f"{m}/{n}"
             if key in results:
                 continue
-            poses, fps, info = run_method(m, seq, a.device, weights, refine_cfg)
+            poses, fps, info = run_method(m, seq, a.device, weights, refine_cfg, adapt_check)
             met = kitti_metrics(gt, poses)
             te, re = frame_errors(gt, poses)
             results[key] = {**{k: (round(v, 4) if isinstance(v, float) else v)
@@ -323,7 +334,8 @@ def main(argv=None):
             if key in results and "poses" in results[key]:
                 traj[m] = np.asarray(results[key]["poses"])
                 continue
-            traj[m], fps, info = run_method(m, seq, a.device, weights, refine_cfg)
+            traj[m], fps, info = run_method(m, seq, a.device, weights, refine_cfg,
+                                            adapt_check)
             results[key] = {"poses": traj[m].tolist(), "fps": round(fps, 2), "frames": len(seq),
                             **info}
         for m, poses in traj.items():

@@ -118,6 +118,17 @@ def test_adapt_methods_fine_tune_on_the_sequence_and_role_val_scores_validation(
         assert res["lite+adapt/val-c"]["t_rel"] != res["lite/val-c"]["t_rel"]
     table = (out / "cross_domain.md").read_text()
     assert "| val-c |" in table and "Simulated validation sequences" in table
+    assert "check" not in summary
+    # --adapt-check hybrid: the adapt rows carry the check's verdict; a folder scored
+    # without it refuses a rerun with it.
+    with pytest.raises(SystemExit, match="holds rows scored with --adapt-check none"):
+        xd.main([str(tmp_path / "data"), str(out), "--role", "val", "--methods",
+                 "lite+adapt", "--adapt-check", "hybrid", "--threads", "1"])
+    out2 = tmp_path / "out2"
+    xd.main([str(tmp_path / "data"), str(out2), "--role", "val", "--methods", "lite+adapt",
+             "--adapt-check", "hybrid", "--threads", "1"])
+    check = json.loads((out2 / "cross_domain.json").read_text())["lite+adapt/val-c"]["adapt"]
+    assert check["check"]["metric"] == "t_rel" and isinstance(check["check"]["passed"], bool)
 
 
 def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
