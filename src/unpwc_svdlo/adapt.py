@@ -219,11 +219,10 @@ def _snapshot(model: torch.nn.Module) -> dict:
 
 def _trajectory(odo, frames, refine: str | None, progress: bool) -> np.ndarray:
     """Poses of ``odo``'s network as it is now over ``frames``: alone (``refine=None``)
-    or in the hybrid mode, with ``odo``'s other settings (its RefineConfig, if it has one)."""
-    from unpwc_svdlo.odometry import Odometry
-
+    or in the hybrid mode, with ``odo``'s other settings (its RefineConfig, if it has one):
+    an Odometry of ``odo``'s own class sharing its network."""
     cfg = odo.local_map.cfg if refine and odo.local_map is not None else None
-    other = Odometry(odo.config, model=odo.model, device=odo.device, refine=refine,
+    other = type(odo)(odo.config, model=odo.model, device=odo.device, refine=refine,
                      preprocess=odo.preprocess_config, bad_frames="skip",
                      degeneracy_threshold=odo.degeneracy_threshold, min_points=odo.min_points,
                      refine_config=cfg, batch_size=odo.batch_size, passes=odo.passes,
