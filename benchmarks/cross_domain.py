@@ -293,19 +293,17 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "cross_domain.json"
     results = json.loads(path.read_text()) if path.exists() else {}
-    # A rerun reuses the rows it finds, so the hybrid rows of one folder must all come from
-    # the same refinement settings.
-    cfg = None if refine_cfg is None else dataclasses.asdict(refine_cfg)
-    if results.get("_refine_config", cfg) != cfg:
-        sys.exit(f"cross_domain: {path} holds rows scored with --refine-config "
-                 f"{results['_refine_config']}, not {a.refine_config or 'the defaults'}: "
-                 "score into another folder")
-    results["_refine_config"] = cfg
-    if results.get("_adapt_check", adapt_check) != adapt_check:
-        sys.exit(f"cross_domain: {path} holds rows scored with --adapt-check "
-                 f"{results['_adapt_check'] or 'none'}, not {a.adapt_check}: score into "
-                 "another folder")
-    results["_adapt_check"] = adapt_check
+    # A rerun reuses the rows it finds, so the rows of one folder must all come from the
+    # same refinement settings and adaptation check.
+    for key, value, flag, asked in (
+            ("_refine_config", None if refine_cfg is None else dataclasses.asdict(refine_cfg),
+             "--refine-config", a.refine_config or "the defaults"),
+            ("_adapt_check", adapt_check, "--adapt-check", a.adapt_check)):
+        if results.get(key, value) != value:
+            sys.exit(f"cross_domain: {path} holds rows scored with {flag} "
+                     f"{results[key] if results[key] is not None else 'none'}, not {asked}: "
+                     "score into another folder")
+        results[key] = value
     results["_machine"] = f"{platform.processor() or platform.machine()}, torch threads " \
                           f"{torch.get_num_threads()}, device {a.device}"
     ensure_test_data(a.root, names)

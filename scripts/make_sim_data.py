@@ -19,11 +19,11 @@ against motion-compensated scans of the same streets (``docs/results.md``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
-import dataclasses
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 

@@ -45,6 +45,20 @@ def _real(folder, corrupt=False):
 HAVE_KISS = importlib.util.find_spec("kiss_icp") is not None
 
 
+def odometry_inits(monkeypatch, *keys) -> list:
+    """A list that gets, for every Odometry built from now on, the tuple of its keyword
+    arguments ``keys`` (None where not given)."""
+    from unpwc_svdlo import odometry
+    seen = []
+    real_init = odometry.Odometry.__init__
+
+    def spy(self, *args, **kw):
+        seen.append(tuple(kw.get(k) for k in keys))
+        real_init(self, *args, **kw)
+    monkeypatch.setattr(odometry.Odometry, "__init__", spy)
+    return seen
+
+
 def test_scores_every_method_on_the_same_frames(xd, tmp_path):
     real = _real(tmp_path / "real")
     out = tmp_path / "out"
@@ -134,14 +148,7 @@ def test_adapt_methods_fine_tune_on_the_sequence_and_role_val_scores_validation(
 def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
     """--refine-config sets the hybrid rows' RefineConfig fields (and only theirs); a field
     that is not one, or a bad value, is refused by name."""
-    from unpwc_svdlo import odometry
-    seen = []
-    real_init = odometry.Odometry.__init__
-
-    def spy(self, *args, **kw):
-        seen.append((kw.get("refine"), kw.get("refine_config")))
-        real_init(self, *args, **kw)
-    monkeypatch.setattr(odometry.Odometry, "__init__", spy)
+    seen = odometry_inits(monkeypatch, "refine", "refine_config")
     xd.main([str(tmp_path / "data"), str(tmp_path / "out"), "--methods", "lite,lite+p2pl",
              "--seqs", "test-a", "--threads", "1",
              "--refine-config", "max_frames=5,voxel_size=0.4,kernel=none"])
@@ -167,14 +174,7 @@ def test_refine_config_reaches_the_hybrid_rows(xd, tmp_path, monkeypatch):
 def test_deskew_modifier_reaches_odometry(xd, tmp_path, monkeypatch):
     """``NAME+deskew[+p2pl]`` runs ``Odometry(deskew=True)``; the plain rows do not deskew,
     and the deskewed poses differ from the raw ones (the scans are moved)."""
-    from unpwc_svdlo import odometry
-    seen = []
-    real_init = odometry.Odometry.__init__
-
-    def spy(self, *args, **kw):
-        seen.append((kw.get("refine"), kw.get("deskew")))
-        real_init(self, *args, **kw)
-    monkeypatch.setattr(odometry.Odometry, "__init__", spy)
+    seen = odometry_inits(monkeypatch, "refine", "deskew")
     assert xd.parse_learned("lite+adapt+deskew+p2pl@2") == ("lite", True, "p2pl", 2, True)
     out = tmp_path / "out"
     xd.main([str(tmp_path / "data"), str(out), "--methods", "lite,lite+deskew,lite+deskew+p2pl",

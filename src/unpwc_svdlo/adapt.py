@@ -230,7 +230,6 @@ def _trajectory(odo, frames, refine: str | None, progress: bool) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")     # bad frames were reported by the preprocessing
         traj = other.run(frames, progress=progress)
-    odo.model.eval()
     return np.asarray(traj.poses, dtype=np.float64)
 
 
