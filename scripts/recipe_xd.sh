@@ -9,6 +9,12 @@
 #                                          until DEADLINE s (default 560) after the start;
 #                                          OUT gets each epoch's weights (NAME_eNNN.pt,
 #                                          float16, the weight average) and the logs
+#   STAGE=sim scripts/recipe_xd.sh OUT     only what the train stage does before training
+#                                          (simulate train + val and the LEGACY_ streets,
+#                                          the CUDA tests beside), so that a train stage
+#                                          on the same machine trains for its whole
+#                                          DEADLINE: simulating all 80 streets takes about
+#                                          8 minutes on a 16-core machine
 #   STAGE=score scripts/recipe_xd.sh OUT   simulate val + test, score the shipped networks
 #                                          and every CANDS/*.pt through Odometry on the
 #                                          validation streets (OUT/val), choose the best
@@ -29,13 +35,14 @@
 # validation streets, so that the fine-tune does not forget them (decision 106): simulated
 # into LEGACY_DATA (default /tmp/legacy) and linked into DATA.
 set -uo pipefail
-OUT_DIR=${1:?usage: STAGE=train|score scripts/recipe_xd.sh OUT_DIR}
+OUT_DIR=${1:?usage: STAGE=sim|train|score scripts/recipe_xd.sh OUT_DIR}
 mkdir -p "$OUT_DIR" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
 DATA=${DATA:-/tmp/xd}; STAGE=${STAGE:-train}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
 RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}; DEVICE=${DEVICE:-cuda}
 STEPS=${STEPS:-400}; EPOCHS=${EPOCHS:-60}; TEST_METHODS=${TEST_METHODS:-D,L,D@2,L@2,D+adapt,L+adapt}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
+case $STAGE in sim|train|score) ;; *) echo "STAGE=$STAGE: not one of sim, train, score" >&2; exit 2;; esac
 if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT_DIR" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
 TRAIN=${TRAIN_SEQS:-$(role train)}; VAL=${VAL_SEQS:-$(role val)}; TEST=$(role test)
@@ -65,7 +72,7 @@ SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_d
       --set 'frame_gaps=[1,2]' --set max_steps_per_epoch="$STEPS" --set epochs="$EPOCHS" --set seed=5
       --set keep_epochs=true --set ema_decay=0.995)
 
-if [ "$STAGE" = train ]; then
+if [ "$STAGE" = sim ] || [ "$STAGE" = train ]; then
   if [ "${TESTS:-1}" = 1 ]; then
     timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > "$OUT_DIR/tests_cuda.log" 2>&1 &
     tests=$!
@@ -74,7 +81,16 @@ if [ "$STAGE" = train ]; then
   LT=${LEGACY_TRAIN:-}; LV=${LEGACY_VAL:-}
   add_legacy "$(echo "$LT,$LV" | sed 's/^,//; s/,$//')"   # one simulation for both lists
   TRAIN=$TRAIN${LT:+,$LT}; VAL=$VAL${LV:+,$LV}
-  budget=$(( DEADLINE - ($(date +%s) - t0) )); [ "$budget" -lt 30 ] && budget=30
+  if [ "$STAGE" = sim ]; then
+    if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi
+    exit 0
+  fi
+  budget=$(( DEADLINE - ($(date +%s) - t0) ))
+  if [ "$budget" -lt 60 ]; then   # the validation's preprocessing alone takes longer
+    echo "only $budget s of DEADLINE=$DEADLINE left after the simulation: not training;" \
+      "run the train stage again on this machine (the streets are kept)" >&2
+    exit 3
+  fi
   stamp "training budget $budget s"
   pids=()
   for n in $RUNS; do
