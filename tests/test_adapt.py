@@ -199,7 +199,13 @@ def test_adapting_shipped_weights_takes_their_recipe_and_never_writes_them(tmp_p
     odo = Odometry.from_pretrained(device="cpu", name="lite")
     s = odo.adapt(scans, steps=1, progress=False)
     recipe = TrainConfig.load(WEIGHTS_DIR / "lite_config.json")
-    assert s.recipe.endswith("lite_config.json") and s.lr == recipe.lr
+    # the recipe the file carries (an exported epoch holds its run's whole training
+    # configuration), else the one beside it: either way the run's, the same settings
+    assert s.recipe.endswith(("lite.pt (its training config)", "lite_config.json"))
+    assert s.lr == recipe.lr
+    saved = torch.load(WEIGHTS_DIR / "lite.pt", map_location="cpu", weights_only=True)["config"]
+    if set(saved) - {"model"}:
+        assert TrainConfig.from_dict(saved) == recipe
     assert recipe.ema_decay > 0                        # the recipe's average is not used
     train = sum(MIN_FRAMES - g for g in recipe.frame_gaps) - 1   # the recipe's gaps, one held
     assert (s.train_pairs, s.held_pairs, s.batch_size) == (train, 1, min(recipe.batch_size, train))
