@@ -36,13 +36,14 @@
 # into LEGACY_DATA (default /tmp/legacy) and linked into DATA.
 set -uo pipefail
 OUT_DIR=${1:?usage: STAGE=sim|train|score scripts/recipe_xd.sh OUT_DIR}
+STAGE=${STAGE:-train}
+case $STAGE in sim|train|score) ;; *) echo "STAGE=$STAGE: not one of sim, train, score" >&2; exit 2;; esac
 mkdir -p "$OUT_DIR" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=2
-DATA=${DATA:-/tmp/xd}; STAGE=${STAGE:-train}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
+DATA=${DATA:-/tmp/xd}; DEADLINE=${DEADLINE:-560}; W=src/unpwc_svdlo/weights
 RUNS=${RUNS:-default lite}; WORKERS=${WORKERS:-14}; DEVICE=${DEVICE:-cuda}
 STEPS=${STEPS:-400}; EPOCHS=${EPOCHS:-60}; TEST_METHODS=${TEST_METHODS:-D,L,D@2,L@2,D+adapt,L+adapt}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-case $STAGE in sim|train|score) ;; *) echo "STAGE=$STAGE: not one of sim, train, score" >&2; exit 2;; esac
 if [ "$DEVICE" = cpu ]; then TESTS=0; else source scripts/gpu_build.sh "$OUT_DIR" || exit 1; fi
 role() { python -c "from unpwc_svdlo.data.splits import names; print(','.join(names('cross-domain', '$1')))"; }
 TRAIN=${TRAIN_SEQS:-$(role train)}; VAL=${VAL_SEQS:-$(role val)}; TEST=$(role test)
