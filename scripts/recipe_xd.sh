@@ -73,6 +73,9 @@ SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_d
       --set 'frame_gaps=[1,2]' --set max_steps_per_epoch="$STEPS" --set epochs="$EPOCHS" --set seed=5
       --set keep_epochs=true --set ema_decay=0.995)
 
+# The CUDA tests started beside the simulation: wait for them and show their summary.
+wait_tests() { if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi; }
+
 if [ "$STAGE" = sim ] || [ "$STAGE" = train ]; then
   if [ "${TESTS:-1}" = 1 ]; then
     timeout 300 python -m pytest -q -p no:cacheprovider -m cuda tests > "$OUT_DIR/tests_cuda.log" 2>&1 &
@@ -83,7 +86,7 @@ if [ "$STAGE" = sim ] || [ "$STAGE" = train ]; then
   add_legacy "$(echo "$LT,$LV" | sed 's/^,//; s/,$//')"   # one simulation for both lists
   TRAIN=$TRAIN${LT:+,$LT}; VAL=$VAL${LV:+,$LV}
   if [ "$STAGE" = sim ]; then
-    if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi
+    wait_tests
     exit 0
   fi
   budget=$(( DEADLINE - ($(date +%s) - t0) ))
@@ -118,7 +121,7 @@ EOF
     cp "runs/$n/config.json" "$OUT_DIR/${n}_config.json"; cp "runs/$n/log.jsonl" "$OUT_DIR/${n}_log.jsonl"
   done
   ls -la "$OUT_DIR"
-  if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi
+  wait_tests
   exit 0
 fi
 
