@@ -25,7 +25,8 @@
 # Options (environment): INIT=DIR warm-starts a fresh train stage from DIR/NAME.pt (default
 # the shipped weights, src/unpwc_svdlo/weights); CANDS=DIR (default .carry/cands) holds the
 # candidates; TESTS=0 skips the CUDA tests beside the train stage's simulation; RUNS="default
-# lite"; DATA=/tmp/xd; WORKERS=14 simulation processes; DEVICE=cuda (cpu runs either stage
+# lite", a name NAME_aug training model NAME with the sensor-side augmentation (AUG) added, for
+# its ablation beside NAME; DATA=/tmp/xd; WORKERS=14 simulation processes; DEVICE=cuda (cpu runs either stage
 # on the CPU, the extension as installed); STEPS=400 steps an epoch; EPOCHS=60 at most;
 # TEST_METHODS (default: each chosen model alone, with two passes and adapted: "D,L,D@2,L@2,
 # D+adapt,L+adapt", D and L standing for the chosen default and lite); TRAIN_SEQS and
@@ -72,6 +73,11 @@ simulate() {
 SETS=(--set lr=0.00025 --set scale_max=1.5 --set turn_max_deg=4 --set tilt_max_deg=1
       --set 'frame_gaps=[1,2]' --set max_steps_per_epoch="$STEPS" --set epochs="$EPOCHS" --set seed=5
       --set keep_epochs=true --set ema_decay=0.995)
+# The sensor-side augmentation of a NAME_aug run (decision 120): up to half of a network
+# cloud's points dropped, up to 15 % more of its lowest points, 3 cm of range noise at 20 m,
+# the mounting height moved by up to 30 cm.
+AUG=(--set dropout_max=0.5 --set drop_lowest_extra_max=0.15 --set range_noise_m=0.03
+     --set height_max_m=0.3)
 
 # The CUDA tests started beside the simulation: wait for them and show their summary.
 wait_tests() { if [ -n "${tests:-}" ]; then wait "$tests"; tail -n 5 "$OUT_DIR/tests_cuda.log"; fi; }
@@ -99,7 +105,10 @@ if [ "$STAGE" = sim ] || [ "$STAGE" = train ]; then
   pids=()
   for n in $RUNS; do
     if [ -f "runs/$n/last.pt" ]; then args=(--resume)
-    else args=(--config "$W/${n}_config.json" "${SETS[@]}" --init "${INIT:-$W}/$n.pt"); fi
+    else
+      base=${n%_aug}; extra=(); [ "$base" = "$n" ] || extra=("${AUG[@]}")
+      args=(--config "$W/${base}_config.json" "${SETS[@]}" "${extra[@]}" --init "${INIT:-$W}/$base.pt")
+    fi
     python -m unpwc_svdlo.train "${args[@]}" --data "$DATA" --train-seqs "$TRAIN" \
       --val-seqs "$VAL" --out "runs/$n" --device "$DEVICE" --time-budget "$budget" \
       --preprocess-cache runs/.preprocessed > "$OUT_DIR/$n.log" 2>&1 &

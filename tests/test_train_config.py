@@ -76,7 +76,10 @@ def test_bad_files_and_values(tmp_path):
                {"ema_decay": 1.0}, {"ema_decay": -0.1}, {"ema_decay": "0.9"},
                {"scale_max": 0.5}, {"scale_max": 3.0}, {"turn_max_deg": 20.0},
                {"tilt_max_deg": -1.0}, {"tilt_max_deg": 11.0}, {"unchecked_kernels": 1},
-               {"unchecked_kernels": "true"}, {"keep_epochs": 1}, {"keep_epochs": "yes"}):
+               {"unchecked_kernels": "true"}, {"keep_epochs": 1}, {"keep_epochs": "yes"},
+               {"dropout_max": 0.95}, {"dropout_max": -0.1}, {"drop_lowest_extra_max": 0.6},
+               {"range_noise_m": 0.3}, {"range_noise_m": "0.01"}, {"height_max_m": -0.2},
+               {"height_max_m": 1.5}):
         with pytest.raises(ValueError, match=f"TrainConfig: {next(iter(kw))} must be"):
             TrainConfig(**kw)
 
@@ -99,6 +102,10 @@ def test_configs_without_frame_gaps_keep_consecutive_pairs(tmp_path):
     del d["tilt_max_deg"]                            # nor the tilt
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").tilt_max_deg == 0.0
+    del d["dropout_max"], d["drop_lowest_extra_max"], d["range_noise_m"], d["height_max_m"]
+    (tmp_path / "old.json").write_text(json.dumps(d))   # nor the sensor-side parts: off
+    old = TrainConfig.load(tmp_path / "old.json")
+    assert not old.augmentation.thins and old.height_max_m == 0.0
     del d["keep_epochs"]                             # nor the epoch files: none
     (tmp_path / "old.json").write_text(json.dumps(d))
     assert TrainConfig.load(tmp_path / "old.json").keep_epochs is False

@@ -466,3 +466,145 @@ def test_sequences_without_scan_files_are_not_cached(tmp_path):
     s = preprocessed_sequence("arrays", Frames(scans), PRE, 16, with_loss=False,
                               cache_dir=tmp_path / "c")
     assert len(s) == 2 and not (tmp_path / "c").exists()
+
+
+# The sensor-side augmentation: dropout, the extra U-drop, range noise, mounting height.
+
+def _rows(cloud: torch.Tensor) -> set:
+    return {tuple(r) for r in cloud.tolist()}
+
+
+def test_dropout_keeps_a_subset_of_the_points_repeated_as_a_sparse_scan_is(prepped):
+    """dropout_max: each network cloud's output rows are its own rows (each with its own
+    normal), the kept ones in their order and then repeated cyclically, fewer distinct
+    rows than the clean cloud; the loss clouds are untouched."""
+    ds, plain = pairs(prepped, dropout_max=0.6, seed=3), FramePairs(prepped)
+    fractions = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        for side in ("src", "tgt"):
+            pts, nrm = item[f"{side}_points"], item[f"{side}_normals"]
+            clean, clean_n = ref[f"{side}_points"], ref[f"{side}_normals"]
+            assert pts.shape == clean.shape
+            where = {tuple(r): j for j, r in enumerate(clean.tolist())}
+            idx = torch.tensor([where[tuple(r)] for r in pts.tolist()])
+            assert torch.equal(nrm, clean_n[idx])
+            m = len(set(idx.tolist()))
+            assert torch.equal(idx, idx[:m].repeat(len(idx) // m + 1)[:len(idx)])
+            assert bool((idx[1:m] > idx[:m - 1]).all())     # the kept rows in their order
+            fractions.append(1 - m / len(clean))
+        for key in ("src_loss", "tgt_loss", "tgt_loss_normals"):
+            assert torch.equal(item[key], ref[key])
+    assert all(0.0 <= f <= 0.75 for f in fractions)        # at most 0.6, plus chance
+    assert min(fractions) < 0.2 and max(fractions) > 0.3
+
+
+def test_extra_drop_removes_the_lowest_points_of_both_clouds(prepped):
+    """drop_lowest_extra_max: what is left of each network cloud lies above all it lost,
+    and it lost at most that fraction of its rows."""
+    ds, plain = pairs(prepped, drop_lowest_extra_max=0.4, seed=4), FramePairs(prepped)
+    lost_any = False
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        for side in ("src", "tgt"):
+            kept, clean = _rows(item[f"{side}_points"]), _rows(ref[f"{side}_points"])
+            lost = clean - kept
+            assert kept <= clean and len(lost) <= 0.4 * len(clean) + 1
+            if lost:
+                lost_any = True
+                assert min(r[2] for r in kept) >= max(r[2] for r in lost)
+    assert lost_any
+
+
+def test_range_noise_moves_points_along_their_rays_growing_with_range(prepped):
+    """range_noise_m: every network point stays on its ray, its range changed by noise of
+    standard deviation range_noise_m * r / 20; normals and loss clouds as they were."""
+    ds, plain = pairs(prepped, range_noise_m=0.05, seed=2), FramePairs(prepped)
+    z = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        for side in ("src", "tgt"):
+            got, clean = item[f"{side}_points"].double(), ref[f"{side}_points"].double()
+            r = clean.norm(dim=1)
+            cross = torch.linalg.cross(got, clean).norm(dim=1) / r
+            assert float(cross.max()) < 1e-4                  # on the ray
+            z.append((got.norm(dim=1) - r) / (0.05 * r / 20))
+            assert torch.equal(item[f"{side}_normals"], ref[f"{side}_normals"])
+        assert torch.equal(item["src_loss"], ref["src_loss"])
+    z = torch.cat(z)
+    assert abs(float(z.mean())) < 0.1 and 0.9 < float(z.std()) < 1.1   # 3584 draws of N(0, 1)
+
+
+def test_height_raises_every_cloud_of_a_pair_by_one_offset(root):
+    """height_max_m: the z of every cloud (network and loss) moved by h in [-h_max, h_max];
+    the pose that maps the raised source onto the raised target is (R, t + c - R c)."""
+    (name, seq), = open_sequences(root, ["00"])
+    s = PreprocessedSequence(name, seq, PRE, 16)
+    ds, plain = pairs([s], height_max_m=0.5, seed=9), FramePairs([s])
+    heights = []
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        h = item["height"]
+        assert 0 < abs(h) <= 0.5
+        heights.append(h)
+        for key in ("src_points", "tgt_points", "src_loss", "tgt_loss"):
+            torch.testing.assert_close(item[key], ref[key] + torch.tensor([0.0, 0.0, h]),
+                                       atol=1e-5, rtol=0)
+        for key in ("src_normals", "tgt_normals", "tgt_loss_normals"):
+            assert torch.equal(item[key], ref[key])
+    assert min(heights) < 0 < max(heights)
+    item = ds[0]
+    motion = torch.from_numpy(np.linalg.inv(s.poses[1]) @ s.poses[0])   # frame 0 -> frame 1
+    rot, c = motion[:3, :3], torch.tensor([0.0, 0.0, item["height"]], dtype=torch.float64)
+    want = s.points[0].double() @ rot.T + motion[:3, 3] + c
+    got = item["src_points"].double() @ rot.T + motion[:3, 3] + c - rot @ c
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+    assert collate_pairs([ds[0], plain[0]])["height"].tolist() == [item["height"], 0.0]
+
+
+def test_adding_the_sensor_side_draws_left_the_older_draws_as_they_were(prepped):
+    kw = dict(reverse_prob=0.5, yaw_max_deg=10.0, seed=7, scale_max=1.3, turn_max_deg=2.0,
+              tilt_max_deg=1.0)
+    old = pairs(prepped, **kw)
+    new = pairs(prepped, **kw, dropout_max=0.3, drop_lowest_extra_max=0.1, range_noise_m=0.02,
+                height_max_m=0.2)
+    keys = ("gap", "yaw", "scale", "turn", "tilt")
+    for i in range(len(old)):
+        assert [old[i][k] for k in keys] == [new[i][k] for k in keys]
+        assert old[i]["height"] == 0.0 != new[i]["height"]
+
+
+def test_sensor_side_draws_replay_and_change_with_the_epoch(prepped):
+    kw = dict(dropout_max=0.5, drop_lowest_extra_max=0.2, range_noise_m=0.05, seed=11)
+    a, b = pairs(prepped, **kw), pairs(prepped, **kw)
+    assert torch.equal(a[3]["src_points"], b[3]["src_points"])
+    first = a[3]["tgt_points"].clone()
+    a.set_epoch(2)
+    assert not torch.equal(a[3]["tgt_points"], first)
+    a.set_epoch(0)
+    assert torch.equal(a[3]["tgt_points"], first)
+
+
+def test_bad_sensor_side_values_are_refused(prepped):
+    for kw in ({"dropout_max": 0.95}, {"dropout_max": -0.01}, {"drop_lowest_extra_max": 0.7},
+               {"range_noise_m": 0.5}, {"range_noise_m": None}, {"height_max_m": 2.0},
+               {"height_max_m": False}):
+        with pytest.raises(ValueError, match=f"FramePairs: {next(iter(kw))} must be a number"):
+            pairs(prepped, **kw)
+
+
+@pytest.mark.cuda
+def test_sensor_side_draws_are_the_same_on_the_gpu(root):
+    """The draws come from a CPU generator: clouds kept on the GPU get the very same
+    dropout, extra drop and noise."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    (name, seq), = open_sequences(root, ["00"])
+    cpu = PreprocessedSequence(name, seq, PRE, 16)
+    gpu = PreprocessedSequence.from_state(name, cpu.state(), cpu.poses, "cuda")
+    kw = dict(dropout_max=0.5, drop_lowest_extra_max=0.2, range_noise_m=0.05,
+              height_max_m=0.3, seed=1)
+    a, b = pairs([cpu], **kw)[2], pairs([gpu], **kw)[2]
+    for key in ("src_points", "src_normals", "tgt_points", "tgt_loss"):
+        assert b[key].device.type == "cuda"
+        torch.testing.assert_close(b[key].cpu(), a[key], atol=1e-5, rtol=0)

@@ -41,7 +41,13 @@ class TrainConfig:
     [1/scale_max, scale_max], log-uniform, and the pair's translation with them;
     ``turn_max_deg`` (0, off, by default) adds one random yaw in +-turn_max_deg degrees to a
     pair's motion, split between its two clouds as on an arc, and ``tilt_max_deg`` (0, off)
-    the same about the sensor's y axis, a change of pitch. ``ema_decay`` (0, off, by
+    the same about the sensor's y axis, a change of pitch. The sensor-side augmentation
+    (each 0, off, by default) changes the network's input clouds only: ``dropout_max``
+    (points dropped at random, up to that fraction of a cloud), ``drop_lowest_extra_max``
+    (the lowest points dropped, up to that fraction: a larger U-drop), ``range_noise_m``
+    (noise along each ray, that standard deviation at 20 m, growing with range), and
+    ``height_max_m`` raises all of a pair's clouds by up to that many metres either way (a
+    mounting height). ``ema_decay`` (0, off, by
     default) keeps an exponential moving average of the weights, updated after every step
     with that decay; validation scores it and ``best.pt`` holds it. ``unchecked_kernels``
     (off by default) runs each training step's forward and loss under
@@ -77,6 +83,10 @@ class TrainConfig:
     scale_max: float = 1.0
     turn_max_deg: float = 0.0
     tilt_max_deg: float = 0.0
+    dropout_max: float = 0.0
+    drop_lowest_extra_max: float = 0.0
+    range_noise_m: float = 0.0
+    height_max_m: float = 0.0
     ema_decay: float = 0.0
     unchecked_kernels: bool = False
     keep_epochs: bool = False
@@ -120,11 +130,11 @@ class TrainConfig:
 
     @property
     def augmentation(self) -> Augmentation:
-        """The pair augmentation these settings describe (``reverse_prob``, ``yaw_max_deg``,
-        ``scale_max``, ``turn_max_deg``, ``tilt_max_deg``), for
+        """The pair augmentation these settings describe (the fields of
+        :class:`~unpwc_svdlo.train.augment.Augmentation`, by the same names), for
         :class:`~unpwc_svdlo.train.pairs.FramePairs`."""
-        return Augmentation(self.reverse_prob, self.yaw_max_deg, self.scale_max,
-                            self.turn_max_deg, self.tilt_max_deg)
+        return Augmentation(**{f.name: getattr(self, f.name)
+                               for f in dataclasses.fields(Augmentation)})
 
     # JSON -----------------------------------------------------------------------------
     def to_dict(self) -> dict:

@@ -227,7 +227,20 @@ class FramePairs(Dataset):
     (source +d/2, target -d/2 of pitch, d drawn uniformly from [-tilt_max_deg,
     tilt_max_deg]): the motion becomes (Ry(-d/2) R Ry(-d/2), Ry(-d/2) t), the same drive
     over a crest or a dip whose pitch changes by -d a frame, the chord following by half
-    of it. The draws are a function of
+    of it. The sensor-side parts come first, in this order, and change only the network
+    clouds (``src_points``, ``src_normals``, ``tgt_points``, ``tgt_normals``; the loss
+    clouds stay clean): ``drop_lowest_extra_max`` > 0 drops the lowest fraction q of each
+    network cloud's points by height, q drawn uniformly from [0, drop_lowest_extra_max]
+    once a pair; ``dropout_max`` > 0 then drops each remaining point with probability f,
+    drawn uniformly from [0, dropout_max] for each of the two clouds; the points left (at
+    least 3, in their order) are repeated cyclically up to the cloud's size with their
+    normals, as :func:`unpwc_svdlo.data.preprocess` fills a sparse scan's cloud;
+    ``range_noise_m`` > 0 then moves every network point along its ray by Gaussian noise of
+    standard deviation ``range_noise_m * r / 20`` (r its range in metres; normals kept).
+    ``height_max_m`` > 0 then adds one offset h, drawn uniformly from [-height_max_m,
+    height_max_m], to the z of every cloud of the pair (network and loss): the motion
+    (R, t) becomes (R, t + c - R c) with c = (0, 0, h), another mounting height. Then come
+    the yaw, the turn, the tilt and the scale. The draws are a function of
     (``seed``, the epoch set by :meth:`set_epoch`, the item index) only, so an epoch
     replays exactly on resume and in every DataLoader worker.
 
@@ -236,7 +249,7 @@ class FramePairs(Dataset):
     (M', 3); ``seq`` (int index into ``sequences``), ``frame`` (the source's index),
     ``gap`` (target index minus source index: g, or -g for a reversed pair), ``yaw``
     (radians, 0.0 without augmentation), ``scale`` (1.0 without it), ``turn`` and ``tilt``
-    (d, radians, 0.0 without them).
+    (d, radians, 0.0 without them), ``height`` (h, metres, 0.0 without it).
     """
 
     def __init__(self, sequences: list[PreprocessedSequence], gaps: tuple[int, ...] = (1,),
@@ -271,7 +284,7 @@ class FramePairs(Dataset):
     def __getitem__(self, i: int) -> dict:
         j, k, g = self.index[i]
         s = self.sequences[j]
-        a, b, yaw, scale, turn, tilt = k, k + g, 0.0, 1.0, 0.0, 0.0
+        a, b, yaw, scale, turn, tilt, height = k, k + g, 0.0, 1.0, 0.0, 0.0, 0.0
         aug = self.augmentation
         if aug.active:
             rng = np.random.default_rng([self.seed, self.epoch, i])
@@ -286,11 +299,26 @@ class FramePairs(Dataset):
             scale = aug.scale_max ** v if aug.scale_max > 1 else 1.0
             turn = math.radians(aug.turn_max_deg) * w if aug.turn_max_deg > 0 else 0.0
             tilt = math.radians(aug.tilt_max_deg) * x if aug.tilt_max_deg > 0 else 0.0
+            # The sensor-side draws, after the older ones so that those stay as they were.
+            h, q = rng.uniform(-1.0, 1.0), rng.uniform(0.0, 1.0)
+            drop_src, drop_tgt = rng.uniform(0.0, 1.0, size=2)
+            noise_seed = int(rng.integers(2 ** 62))
+            height = aug.height_max_m * h
         item = {"src_points": s.points[a], "src_normals": s.normals[a],
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
-                "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt}
+                "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt, "height": 0.0}
+        if aug.thins:
+            gen = torch.Generator().manual_seed(noise_seed)
+            for side, f in (("src", drop_src), ("tgt", drop_tgt)):
+                item[f"{side}_points"], item[f"{side}_normals"] = _thinned(
+                    item[f"{side}_points"], item[f"{side}_normals"],
+                    aug.drop_lowest_extra_max * q, aug.dropout_max * f, aug.range_noise_m, gen)
+        if height != 0.0:   # another mounting height: every cloud's z
+            item["height"] = height
+            for key in _POINT_KEYS:
+                item[key] = item[key] + item[key].new_tensor([0.0, 0.0, height])
         if yaw != 0.0:   # one turn about z for every cloud of the pair
             _turn(item, _CLOUD_KEYS, yaw)
         if turn != 0.0:  # the pair's yaw changes by -turn
@@ -307,6 +335,30 @@ _SRC_KEYS = ("src_points", "src_normals", "src_loss")
 _TGT_KEYS = ("tgt_points", "tgt_normals", "tgt_loss", "tgt_loss_normals")
 _CLOUD_KEYS = _SRC_KEYS + _TGT_KEYS
 _POINT_KEYS = ("src_points", "tgt_points", "src_loss", "tgt_loss")
+
+
+def _thinned(points: torch.Tensor, normals: torch.Tensor, lowest: float, dropout: float,
+             noise: float, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """One network cloud (C0, 3) and its normals as a sparser, noisier sensor would give
+    them: the lowest ``lowest`` fraction of points dropped by height, each other point
+    dropped with probability ``dropout`` (at least 3 kept), the rest repeated cyclically to
+    C0 rows, and every point moved along its ray by N(0, (noise * r / 20)^2). The random
+    numbers come from ``gen`` (a CPU generator), the same on every device."""
+    n, dev = points.shape[0], points.device
+    keep = torch.arange(n, device=dev)
+    if lowest > 0:
+        cut = min(int(n * lowest), n - 3)
+        keep = torch.sort(torch.argsort(points[:, 2], stable=True)[cut:]).values
+    if dropout > 0:
+        kept = keep[(torch.rand(keep.shape[0], generator=gen) >= dropout).to(dev)]
+        keep = kept if kept.shape[0] >= 3 else keep[:3]
+    if keep.shape[0] < n:
+        idx = keep[torch.arange(n, device=dev) % keep.shape[0]]
+        points, normals = points[idx], normals[idx]
+    if noise > 0:
+        step = torch.randn(n, 1, generator=gen).to(dev, points.dtype) * (noise / 20.0)
+        points = points + points * step      # r * step along the unit ray p / r
+    return points, normals
 
 
 def _turn(item: dict, keys: tuple[str, ...], angle: float, axis: int = 2) -> None:
@@ -330,8 +382,8 @@ def collate_pairs(items: list[dict]) -> dict:
     """Batch of B items: network clouds stacked (B, C0, 3); loss clouds padded by
     :func:`unpwc_svdlo.train.loss.pad_clouds` to ``src_loss`` (B, M, 3) with ``src_mask``
     (B, M) and ``tgt_loss``, ``tgt_loss_normals`` (B, N, 3) with ``tgt_mask`` (B, N);
-    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw``, ``scale``, ``turn`` and ``tilt``
-    (B,) float64."""
+    ``seq``, ``frame`` and ``gap`` as (B,) int64, ``yaw``, ``scale``, ``turn``, ``tilt`` and
+    ``height`` (B,) float64."""
     out = {key: torch.stack([it[key] for it in items])
            for key in ("src_points", "src_normals", "tgt_points", "tgt_normals")}
     out["src_loss"], out["src_mask"] = pad_clouds([it["src_loss"] for it in items])
@@ -347,4 +399,6 @@ def collate_pairs(items: list[dict]) -> dict:
                                dtype=torch.float64)
     out["tilt"] = torch.tensor([float(it.get("tilt", 0.0)) for it in items],
                                dtype=torch.float64)
+    out["height"] = torch.tensor([float(it.get("height", 0.0)) for it in items],
+                                 dtype=torch.float64)
     return out
