@@ -71,6 +71,7 @@ from bench_kernels import cpu_model  # noqa: E402
 from unpwc_svdlo import build_info  # noqa: E402
 from unpwc_svdlo import odometry as odo_mod  # noqa: E402
 from unpwc_svdlo.runners import StagedRunner, make_runner  # noqa: E402
+from unpwc_svdlo.localmap import parse_refine_config  # noqa: E402
 from unpwc_svdlo.data import SimConfig, open_sequence, simulate, simulate_sequence  # noqa
 from unpwc_svdlo.model import ModelConfig  # noqa: E402
 
@@ -90,11 +91,14 @@ def memory_mib() -> tuple[float, float]:
 
 
 def make_odometry(name: str, device: str, refine: str | None, batch_size: int | None = None,
-                  cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False):
+                  cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False,
+                  refine_config=None):
     """``(Odometry, weights note)``: the shipped weights when there, else random ones."""
     path = Path(odo_mod.WEIGHTS_DIR) / f"{name}.pt"
     kw = dict(device=device, refine=refine, cuda_graphs=cuda_graphs, passes=passes,
               deskew=deskew)
+    if refine_config is not None:
+        kw["refine_config"] = refine_config
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if path.is_file():
@@ -168,8 +172,9 @@ def throughput(args, device: str) -> list[dict]:
         for name, passes, workers in [(m, n, w) for m in args.models for n in args.passes
                                       for w in args.workers]:
             odo, note = make_odometry(name, device, args.refine, args.batch_size,
-                                      args.cuda_graphs, passes, args.deskew)
+                                      args.cuda_graphs, passes, args.deskew, args.refine_config)
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
+                (f" ({args.refine_text})" if args.refine_text else "") + \
                 (f", {passes} passes" if passes != 1 else "") + \
                 (", deskew" if args.deskew else "") + \
                 (f", {workers} workers" if workers is not None else "")
@@ -311,6 +316,8 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=60, help="throughput: frames of the drive")
     p.add_argument("--models", default="default,lite", help="throughput: comma-separated")
     p.add_argument("--refine", default=None, choices=["p2pl"], help="the hybrid mode")
+    p.add_argument("--refine-config", dest="refine_text", default="", metavar="KEY=VALUE,...",
+                   help="the hybrid mode's RefineConfig fields, e.g. map_every=2")
     p.add_argument("--no-kiss", dest="kiss", action="store_false", help="skip KISS-ICP")
     p.add_argument("--stream", type=int, default=None, nargs="?", const=10000,
                    help="long-stream mode over N frames (default 10000)")
@@ -354,6 +361,13 @@ def main(argv=None):
                         "mode on CUDA)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
+    try:
+        args.refine_config = parse_refine_config(args.refine_text)
+    except ValueError as err:
+        sys.exit(f"bench_odometry: --refine-config: {err}")
+    if args.refine_config is not None and args.refine is None:
+        sys.exit("bench_odometry: --refine-config sets the hybrid mode's refinement; "
+                 "add --refine p2pl")
     for opt in ("passes", "workers"):
         text = getattr(args, opt)
         if text is None:

@@ -116,29 +116,9 @@ def split_passes(method: str) -> tuple[str, int]:
 def refine_config(text: str):
     """``--refine-config key=value,...`` -> a :class:`RefineConfig` of those fields (None
     for an empty text); SystemExit naming a field that is not one, or a bad value."""
-    from unpwc_svdlo.localmap import RefineConfig
-    if not text:
-        return None
-    fields = {f.name: f for f in dataclasses.fields(RefineConfig)}
-    kw = {}
-    for item in text.split(","):
-        key, eq, value = item.partition("=")
-        if not eq or key not in fields:
-            sys.exit(f"cross_domain: --refine-config takes key=value of {', '.join(fields)}; "
-                     f"got {item!r}")
-        try:
-            if fields[key].type == "bool":
-                if value not in ("true", "false"):
-                    raise ValueError
-                kw[key] = value == "true"
-            else:
-                kw[key] = None if value == "none" else (int(value) if fields[key].type == "int"
-                                                         else float(value))
-        except ValueError:
-            sys.exit(f"cross_domain: --refine-config {key}: not a "
-                     f"{'true or false' if fields[key].type == 'bool' else 'number'}: {value!r}")
+    from unpwc_svdlo.localmap import parse_refine_config
     try:
-        return RefineConfig(**kw)
+        return parse_refine_config(text)
     except ValueError as err:
         sys.exit(f"cross_domain: --refine-config: {err}")
 

@@ -783,6 +783,73 @@ def test_local_map_recovers_a_known_motion(street):
     assert second.shape[0] <= lmap.cfg.max_points and second.dtype == torch.float32
 
 
+def _register_by_hand(lmap_cfg, scans, poses, guesses, built_at):
+    """The refinement's poses when the map used for frame k is the one built, from every
+    frame held, just before frame ``built_at[k]`` was registered (``icp`` called directly:
+    an independent reference for LocalMap's reuse of a built map)."""
+    from unpwc_svdlo.registration import icp
+    lmap, maps, out = LocalMap(lmap_cfg), {}, []
+    for k, (scan, pose) in enumerate(zip(scans, poses)):
+        pts = lmap.downsample(torch.from_numpy(scan))
+        if k and built_at[k] == k:
+            maps[k] = (lmap.build(), lmap.newest_pose())
+        if k:
+            (centres, normals), ref = maps[built_at[k]]
+            rel = icp(pts, centres, np.linalg.inv(ref) @ guesses[k], "po2pl", lmap._icp,
+                      tgt_normals=normals)
+            out.append(ref @ rel)
+        lmap.add(pts, pose)
+    return out
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_a_built_map_serves_map_every_frames(street, every, monkeypatch):
+    """map_every=1 builds the map for every frame (the refinement as it always was);
+    map_every=3 builds it for frames 1, 4, 7 and registers the two frames after each
+    against it; the poses are those of icp against the map built then."""
+    scans, poses, _ = street
+    cfg = RefineConfig(max_frames=4, map_every=every)
+    guesses = [q @ rigid(0.3, [0.1, -0.05, 0.02]) for q in poses]
+    lmap, got, builds = LocalMap(cfg), [], []
+    real_build = LocalMap.build
+    monkeypatch.setattr(LocalMap, "build", lambda self: builds.append(len(self)) or
+                        real_build(self))
+    for k, (scan, pose) in enumerate(zip(scans, poses)):
+        pts = lmap.downsample(torch.from_numpy(scan))
+        if k:
+            got.append(lmap.register(pts, guesses[k]))
+        lmap.add(pts, pose)
+    monkeypatch.undo()
+    built_at = [k if every == 1 else 1 + 3 * ((k - 1) // 3) for k in range(len(scans))]
+    assert builds == [min(k, 4) for k in sorted(set(built_at[1:]))]
+    want = _register_by_hand(cfg, scans, poses, guesses, built_at)
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
+    lmap.clear()
+    assert lmap._built is None
+
+
+def test_map_every_must_be_a_positive_count():
+    for bad in (0, -2):
+        with pytest.raises(ValueError, match="RefineConfig: map_every must be >= 1"):
+            RefineConfig(map_every=bad)
+
+
+def test_icp_refuses_an_index_of_another_cloud(street):
+    from unpwc_svdlo.registration import IcpConfig, RadiusIndex, icp
+    scans = street[0]
+    a = LocalMap().downsample(torch.from_numpy(scans[0]))
+    b = LocalMap().downsample(torch.from_numpy(scans[1]))
+    with pytest.raises(ValueError, match="icp: index must be a RadiusIndex of tgt"):
+        icp(b, a, np.eye(4), "po2pl", IcpConfig(), index=RadiusIndex(b, 1.0))
+    with pytest.raises(ValueError, match="icp: index must be a RadiusIndex of tgt"):
+        icp(b, a, np.eye(4), "po2pl", IcpConfig(max_correspondence=1.0),
+            index=RadiusIndex(a, 2.0))
+    cfg = IcpConfig(max_correspondence=1.0)
+    np.testing.assert_array_equal(icp(b, a, np.eye(4), "po2pl", cfg, index=RadiusIndex(a, 1.0)),
+                                  icp(b, a, np.eye(4), "po2pl", cfg))
+
+
 # -- weights ---------------------------------------------------------------------------------
 
 def save_checkpoint(path, model, config, half=False):

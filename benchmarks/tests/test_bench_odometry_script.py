@@ -58,3 +58,24 @@ def test_sim_dir_simulates_once_and_is_reused(tmp_path, capsys):
     assert (sim / "frames_4" / "done").is_file() and (sim / "frames_5" / "done").is_file()
     assert all(r["cuda_graphs"] is False for rows in outs for r in rows)
     assert outs[0][0]["frames"] == outs[1][0]["frames"] == 4 and outs[2][0]["frames"] == 5
+
+
+def test_refine_config_reaches_the_hybrid_mode_and_is_refused_by_name(tmp_path, monkeypatch):
+    """--refine-config sets the hybrid mode's RefineConfig (map_every here); without
+    --refine, or with a key that is not a field, it is refused in one line."""
+    mod = load()
+    seen = []
+    real = mod.make_odometry
+    monkeypatch.setattr(mod, "make_odometry", lambda *a, **kw: seen.append(a) or real(*a, **kw))
+    out = tmp_path / "o.json"
+    mod.main(["--quick", "--no-kiss", "--threads", "1", "--frames", "4", "--refine", "p2pl",
+              "--refine-config", "map_every=2,max_frames=5", "--json", str(out)])
+    cfg = seen[0][-1]
+    assert (cfg.map_every, cfg.max_frames) == (2, 5)
+    assert "map_every=2" in json.loads(out.read_text())["rows"][0]["method"]
+    with pytest.raises(SystemExit, match="add --refine p2pl"):
+        mod.main(["--quick", "--refine-config", "map_every=2"])
+    for bad, what in (("every=2", "takes key=value of"), ("map_every=0", "map_every must be >= 1"),
+                      ("map_every=x", "not a number")):
+        with pytest.raises(SystemExit, match=what):
+            mod.main(["--quick", "--refine", "p2pl", "--refine-config", bad])

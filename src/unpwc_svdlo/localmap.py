@@ -18,6 +18,7 @@ its ground points, which pin down height, roll and pitch.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from dataclasses import dataclass
 
@@ -26,9 +27,9 @@ import torch
 
 from unpwc_svdlo import ops
 from unpwc_svdlo.data.deskew import deskew
-from unpwc_svdlo.registration import IcpConfig, icp, to_device
+from unpwc_svdlo.registration import IcpConfig, RadiusIndex, icp, to_device
 
-__all__ = ["LocalMap", "MapRefinement", "RefineConfig"]
+__all__ = ["LocalMap", "MapRefinement", "RefineConfig", "parse_refine_config"]
 
 
 @dataclass
@@ -44,6 +45,7 @@ class RefineConfig:
     normal_k: int = 10               # neighbours of the map's plane fits
     kernel: float | None = None      # m, Geman-McClure scale of the ICP's residuals (None: off)
     deskew: bool = False             # deskew the refinement's points (see MapRefinement)
+    map_every: int = 1               # frames a built map serves (1: rebuilt for every frame)
 
     def __post_init__(self):
         for name in ("voxel_size", "max_range", "max_correspondence"):
@@ -55,10 +57,40 @@ class RefineConfig:
         if self.kernel is not None and not self.kernel > 0:
             raise ValueError(f"RefineConfig: kernel must be positive or None, got {self.kernel}")
         for name, low in (("max_frames", 1), ("max_points", 3), ("iterations", 1),
-                          ("normal_k", 3)):
+                          ("normal_k", 3), ("map_every", 1)):
             if int(getattr(self, name)) < low:
                 raise ValueError(f"RefineConfig: {name} must be >= {low}, got "
                                  f"{getattr(self, name)}")
+
+
+def parse_refine_config(text: str) -> RefineConfig | None:
+    """``"key=value,..."`` (fields of :class:`RefineConfig`: numbers, ``none`` for an
+    optional one, ``true``/``false`` for a flag) -> that config; None for an empty text.
+    ``ValueError`` naming a key that is not a field, a bad value or a setting out of
+    range."""
+    if not text:
+        return None
+    fields = {f.name: f for f in dataclasses.fields(RefineConfig)}
+    kw = {}
+    for item in text.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or key not in fields:
+            raise ValueError(f"refine config takes key=value of {', '.join(fields)}; "
+                             f"got {item!r}")
+        kind = fields[key].type
+        try:
+            if kind == "bool":
+                if value not in ("true", "false"):
+                    raise ValueError
+                kw[key] = value == "true"
+            else:
+                kw[key] = None if value == "none" else (int(value) if kind == "int"
+                                                         else float(value))
+        except ValueError:
+            raise ValueError(f"refine config {key}: not a "
+                             f"{'true or false' if kind == 'bool' else 'number'}: "
+                             f"{value!r}") from None
+    return RefineConfig(**kw)
 
 
 class LocalMap:
@@ -72,6 +104,12 @@ class LocalMap:
     the drive: once the newest frame is more than :attr:`REANCHOR` metres from it, the held
     clouds move to the newest frame's coordinates, which keeps float32 as precise as in
     the newest frame's own.
+
+    A built map (its points, normals and correspondence index, in the coordinates of the
+    newest frame it was built at) serves ``cfg.map_every`` frames: 1 (the default) builds
+    it again for every frame from all frames held; N > 1 registers the next N frames
+    against it, the frames added meanwhile joining the next one built (a cheaper
+    refinement, the map up to N - 1 frames older).
     """
 
     REANCHOR = 100.0     # m from the anchor at which the held clouds move to a new one
@@ -91,6 +129,10 @@ class LocalMap:
         self._frames: deque[tuple[np.ndarray, int]] = deque()   # (pose, points held)
         self._anchor = np.eye(4)
         self._cloud: torch.Tensor | None = None    # (P, 3) float32, in the anchor's frame
+        # The map last built: (points, normals, RadiusIndex, the pose it is in), and the
+        # frames added since.
+        self._built: tuple | None = None
+        self._since = 0
 
     def downsample(self, points: torch.Tensor) -> torch.Tensor:
         """A scan's finite points (N, >=3) -> voxel means (V, 3) float32 on the scan's device
@@ -134,6 +176,7 @@ class LocalMap:
         new = self._moved(points.to(torch.float32), np.linalg.inv(self._anchor) @ pose)
         self._cloud = torch.cat([kept, new])
         self._frames.append((pose, points.shape[0]))
+        self._since += 1
 
     def newest_pose(self) -> np.ndarray | None:
         """The (4, 4) pose of the newest frame held (None while the map is empty)."""
@@ -168,15 +211,28 @@ class LocalMap:
         point-to-plane solve keeps the guess.
         """
         guess = np.asarray(guess, dtype=np.float64)
-        built = self.build()
+        built = self._current()
         if built is None or points.shape[0] < 6:
             return guess
-        ref = self._frames[-1][0]
-        init = np.linalg.inv(ref) @ guess          # the scan's pose in the newest frame
-        rel = icp(points, built[0], init, "po2pl", self._icp, tgt_normals=built[1])
+        centres, normals, index, ref = built
+        init = np.linalg.inv(ref) @ guess          # the scan's pose in the map's frame
+        rel = icp(points, centres, init, "po2pl", self._icp, tgt_normals=normals,
+                  index=index)
         if not np.all(np.isfinite(rel)):
             return guess
         return ref @ rel
+
+    def _current(self) -> tuple | None:
+        """The map to register against: the one last built while it has served fewer than
+        ``map_every`` frames, else one built now (None while too few points are held)."""
+        if self._built is None or self._since >= self.cfg.map_every:
+            built = self.build()
+            if built is None:
+                self._built = None
+                return None
+            index = RadiusIndex(built[0], self.cfg.max_correspondence)
+            self._built, self._since = (*built, index, self._frames[-1][0]), 0
+        return self._built
 
 
 class MapRefinement:

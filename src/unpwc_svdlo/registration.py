@@ -105,13 +105,16 @@ def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig
 
 
 def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
-        cfg: IcpConfig, tgt_normals: torch.Tensor | None = None) -> np.ndarray:
+        cfg: IcpConfig, tgt_normals: torch.Tensor | None = None,
+        index: "RadiusIndex | None" = None) -> np.ndarray:
     """The (4, 4) transform mapping src (N, 3) onto tgt (M, 3), refined from ``init``.
 
     Runs on the clouds' device. Correspondences are each moved source point's nearest
     target point closer than ``cfg.max_correspondence``, from a :class:`RadiusIndex` of the
     target (the neighbours of ``ops.knn`` with the distance test, bit for bit, without a
-    search of the whole target per point)."""
+    search of the whole target per point); ``index``: that index, built once by the caller
+    (``RadiusIndex(tgt, cfg.max_correspondence)``) for a target registered against more
+    than once."""
     if method not in METHODS:
         raise ValueError(f"icp: method must be one of {METHODS}, got {method!r}")
     if method == "gicp":
@@ -128,7 +131,11 @@ def icp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, method: str,
     # so that no step waits for the device to learn how many there are.
     pose = torch.from_numpy(np.asarray(init, dtype=np.float64))
     src64 = src.double()
-    index = RadiusIndex(tgt, cfg.max_correspondence)
+    if index is None:
+        index = RadiusIndex(tgt, cfg.max_correspondence)
+    elif index.points is not tgt or index.radius != float(cfg.max_correspondence):
+        raise ValueError("icp: index must be a RadiusIndex of tgt with radius "
+                         "cfg.max_correspondence")
     r2 = cfg.max_correspondence ** 2
     for _ in range(cfg.max_iterations):
         p = to_device(pose, dev)               # one copy of the pose a step
