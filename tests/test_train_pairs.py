@@ -597,8 +597,6 @@ def test_bad_sensor_side_values_are_refused(prepped):
 def test_sensor_side_draws_are_the_same_on_the_gpu(root):
     """The draws come from a CPU generator: clouds kept on the GPU get the very same
     dropout, extra drop and noise."""
-    if not torch.cuda.is_available():
-        pytest.skip("no CUDA device")
     (name, seq), = open_sequences(root, ["00"])
     cpu = PreprocessedSequence(name, seq, PRE, 16)
     gpu = PreprocessedSequence.from_state(name, cpu.state(), cpu.poses, "cuda")

@@ -308,7 +308,7 @@ class FramePairs(Dataset):
                 "tgt_points": s.points[b], "tgt_normals": s.normals[b],
                 "src_loss": s.loss_points[a], "tgt_loss": s.loss_points[b],
                 "tgt_loss_normals": s.loss_normals[b], "seq": j, "frame": a, "gap": g,
-                "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt, "height": 0.0}
+                "yaw": yaw, "scale": scale, "turn": turn, "tilt": tilt, "height": height}
         if aug.thins:
             gen = torch.Generator().manual_seed(noise_seed)
             for side, f in (("src", drop_src), ("tgt", drop_tgt)):
@@ -316,7 +316,6 @@ class FramePairs(Dataset):
                     item[f"{side}_points"], item[f"{side}_normals"],
                     aug.drop_lowest_extra_max * q, aug.dropout_max * f, aug.range_noise_m, gen)
         if height != 0.0:   # another mounting height: every cloud's z
-            item["height"] = height
             for key in _POINT_KEYS:
                 item[key] = item[key] + item[key].new_tensor([0.0, 0.0, height])
         if yaw != 0.0:   # one turn about z for every cloud of the pair
