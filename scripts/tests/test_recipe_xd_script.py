@@ -47,12 +47,17 @@ exec {sys.executable} "$@"
                RUNS="default default_aug", TRAIN_SEQS="a", VAL_SEQS="b",
                PATH=f"{fake.parent}:{os.environ['PATH']}")
     assert r.returncode == 0, r.stderr
-    plain, aug = calls.read_text().splitlines()
-    for line, name in ((plain, "default"), (aug, "default_aug")):
+    # the runs train side by side, so the order of the recorded lines is not fixed
+    by_out = {}
+    for line in calls.read_text().splitlines():
+        args = line.split()
+        by_out[args[args.index("--out") + 1]] = line
+    assert sorted(by_out) == ["runs/default", "runs/default_aug"]
+    plain, aug = by_out["runs/default"], by_out["runs/default_aug"]
+    for line in (plain, aug):
         args = line.split()
         assert args[args.index("--config") + 1] == "src/unpwc_svdlo/weights/default_config.json"
         assert args[args.index("--init") + 1] == "src/unpwc_svdlo/weights/default.pt"
-        assert args[args.index("--out") + 1] == f"runs/{name}"
         assert args[args.index("--train-seqs") + 1] == "a"
     extra = ["dropout_max=0.5", "drop_lowest_extra_max=0.15", "range_noise_m=0.03",
              "height_max_m=0.3"]
