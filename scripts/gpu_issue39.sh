@@ -6,7 +6,8 @@
 #   1. the CUDA tests (pytest -m cuda tests), summary in the log;          TESTS_S (240)
 #   2. the network alone, eager, 1 and 2 preparing threads, 3 runs each;   NET_S (150)
 #   3. the same with CUDA graphs for every batch (2 threads);              GRAPHS_S (120)
-#   4. the hybrid mode, the network thread on and off (60 frames);         HYBRID_S (80 each)
+#   4. the hybrid mode: network thread on, with and without the timeline,
+#      and off (60 frames);                                               HYBRID_S (80 each)
 #   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
 #   6. adapt on the default model (bench_adapt.py, 100 frames);             ADAPT_S (150)
 # A step's limit of 0 skips it.
@@ -36,10 +37,14 @@ step "network alone, eager" "${NET_S:-150}" python benchmarks/bench_odometry.py 
 step "network alone, graphs" "${GRAPHS_S:-120}" python benchmarks/bench_odometry.py \
   --device cuda --frames 200 --models default,lite --no-kiss --repeat 3 --workers 2 \
   --cuda-graphs $SIM --json "$OUT_DIR/net_graphs.json"
-for way in network-thread no-network-thread; do
+# The per-stage timeline's own cost on the hybrid rows: the same run with and without it
+# (the third row, the network thread off, goes to the log only: eight files at most).
+for way in "network-thread" "network-thread --breakdown" "no-network-thread --breakdown"; do
+  tag=${way//--/}; tag=${tag// /_}
+  json=(--json "$OUT_DIR/hybrid_${tag//-/_}.json"); [ "${way%% *}" = network-thread ] || json=()
   step "hybrid, --$way" "${HYBRID_S:-80}" python benchmarks/bench_odometry.py --device cuda \
-    --frames 60 --models default,lite --refine p2pl --no-kiss --repeat 2 --$way --breakdown \
-    $SIM --json "$OUT_DIR/hybrid_${way//-/_}.json"
+    --frames 60 --models default,lite --refine p2pl --no-kiss --repeat 2 --$way \
+    $SIM "${json[@]}"
 done
 step "refinement profile" "${PROF_S:-40}" python benchmarks/profile_refine.py --device cuda \
   --frames 30 --json "$OUT_DIR/refine.json"
