@@ -46,6 +46,21 @@ def test_cross_domain_test_sequences_are_unseen_in_training_and_validation():
     assert len(trained) == len(splits.TRAIN_SCENES) * len(splits.TRAIN_SENSORS)
 
 
+def test_every_seen_family_and_sensor_has_one_validation_drive_and_the_test_seeds_stay():
+    xd = splits.split("cross-domain")
+    val = [xd[s] for s in splits.names("cross-domain", "val")]
+    pairs = sorted((s.scene, s.sensor) for s in val)
+    assert pairs == sorted((f, s) for f in splits.TRAIN_SCENES if f != "tunnel"
+                           for s in splits.TRAIN_SENSORS)
+    # the second round of validation drives was drawn after everything else: the test
+    # drives (and every sequence before them) keep the seeds of their first release
+    assert {s: xd[s].seed for s in splits.names("cross-domain", "test")} == {
+        "test-suburban-hdl64-00": 1599425941, "test-suburban-vlp16-00": 1996392176,
+        "test-suburban-os128-00": 812872917, "test-urban-hdl32-00": 2094482558,
+        "test-rural-hdl32-00": 1702948192, "test-highway-hdl32-00": 1393542388,
+        "test-suburban-hdl32-00": 1168428499}
+
+
 def test_every_cross_domain_test_drive_is_long_enough_for_the_kitti_metric():
     from unpwc_svdlo.data.simulate import drive_metres
 

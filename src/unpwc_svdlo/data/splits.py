@@ -10,8 +10,8 @@ scene family and a sensor that no training or validation sequence uses:
 
 - held-out family: ``suburban``; held-out sensor: ``hdl32``;
 - train: the other five families with the other four sensors, many short drives;
-- val: the same families and sensors with their own seeds (choose checkpoints and
-  settings here, never on test);
+- val: every seen family but the tunnel with every seen sensor, one drive each, with their
+  own seeds (choose checkpoints and settings here, never on test);
 - test: the held-out family with seen sensors (leave one family out), seen families with
   the held-out sensor (leave one sensor out), and both held out at once; every test drive is
   at least 200 m so that the KITTI metric applies. The tunnel's test drive is scored apart.
@@ -78,7 +78,8 @@ _LONGER = {"test-suburban-hdl64-00": 364, "test-urban-hdl32-00": 463,
            # validation drives of 130 m or more, so that their KITTI figures are segment
            # ones (a short, slow drive's frame-to-frame t_rel divides by millimetres)
            "val-urban-vlp16-00": 350, "val-urban-hdl64-01": 264, "val-parking-os128-00": 264,
-           "val-parking-vlp16-01": 403}
+           "val-parking-vlp16-01": 403, "val-urban-os64-02": 280,
+           "val-parking-hdl64-02": 340, "val-parking-os64-03": 320}
 # Mean distance of one drive of each family at its frame count (for the training mix).
 _TRAIN_FRAMES = {"urban": 120, "highway": 80, "rural": 100, "parking": 150, "tunnel": 80}
 
@@ -110,6 +111,12 @@ def _cross_domain() -> dict:
         add("test", scene, HELD_OUT_SENSOR, _TEST_FRAMES[scene], 0)
     add("test", HELD_OUT_SCENE, HELD_OUT_SENSOR, _TEST_FRAMES[HELD_OUT_SCENE], 0)
     add("other", "tunnel", HELD_OUT_SENSOR, _TEST_FRAMES["tunnel"], 0)
+    # Val, second round: each of those families with the two sensors the first round left
+    # out, so that every seen family (but the tunnel) and seen sensor has one validation
+    # drive; drawn last, so that every earlier sequence keeps its seed.
+    for j, scene in enumerate(TRAIN_SCENES[:4]):
+        for k in range(2, 4):
+            add("val", scene, TRAIN_SENSORS[(j + k) % 4], 150, k)
     return out
 
 
