@@ -40,6 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cross_domain import real_scans  # noqa: E402
+import realism_check  # noqa: E402
 from realism_check import plan, seed_of  # noqa: E402
 
 METHODS = ("kiss", "po2pl")
@@ -90,10 +91,9 @@ def thin(scans, rings, keep: int) -> list:
 def motion_difference(ref: np.ndarray, est: np.ndarray) -> np.ndarray:
     """(K-1, 6) per-frame ``inv(rel_ref) @ rel_est`` as x, y, z (m) and small-angle rotation
     about x, y, z (deg)."""
-    ref, est = np.asarray(ref, dtype=np.float64), np.asarray(est, dtype=np.float64)
-    rel_r = np.linalg.inv(ref[:-1]) @ ref[1:]
-    rel_e = np.linalg.inv(est[:-1]) @ est[1:]
-    d = np.linalg.inv(rel_r) @ rel_e
+    from unpwc_svdlo.eval.kitti_metric import frame_error_transforms
+
+    d = frame_error_transforms(ref, est)
     r = d[:, :3, :3]
     rot = np.c_[r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]] / 2
     return np.c_[d[:, :3, 3], np.degrees(rot)]
@@ -109,11 +109,8 @@ def _stats(diff: np.ndarray) -> dict:
 
 
 def run_method(method: str, scans) -> np.ndarray:
-    from unpwc_svdlo.eval.baselines import run_icp_odometry, run_kiss_icp
-
-    if method == "kiss":
-        return np.asarray(run_kiss_icp(iter(scans), threads=1)[0])
-    return np.asarray(run_icp_odometry(iter(scans), "po2pl")[0])
+    """The method's poses of ``scans``, run as the realism check runs it."""
+    return np.asarray(realism_check.run_method(method, scans)[0])
 
 
 def _real(folder: Path, work: Path):

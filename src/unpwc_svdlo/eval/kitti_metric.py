@@ -162,17 +162,22 @@ def kitti_metrics_multi(sequences: dict) -> dict:
     }
 
 
+def frame_error_transforms(a, b) -> np.ndarray:
+    """(K-1, 4, 4) ``inv(rel_a) @ rel_b`` for every consecutive pair of two trajectories of
+    the same K frames, where ``rel = inv(pose_k) @ pose_k+1``: what :func:`frame_errors`
+    measures, as transforms."""
+    a, b = _as_poses("a", a), _as_poses("b", b)
+    if a.shape != b.shape:
+        raise ValueError(f"frame_errors: {len(a)} poses against {len(b)}")
+    return _inv(_inv(a[:-1]) @ a[1:]) @ (_inv(b[:-1]) @ b[1:])
+
+
 def frame_errors(a, b) -> tuple[np.ndarray, np.ndarray]:
     """Frame-to-frame disagreement of two trajectories of the same K frames: for every
     consecutive pair, the translation (m) and rotation (deg) of ``inv(rel_a) @ rel_b`` where
     ``rel = inv(pose_k) @ pose_k+1``; (K-1,) each. Against ground truth it is the per-frame
     error; between two estimates it is how far they agree (no ground truth needed)."""
-    a, b = _as_poses("a", a), _as_poses("b", b)
-    if a.shape != b.shape:
-        raise ValueError(f"frame_errors: {len(a)} poses against {len(b)}")
-    rel_a = _inv(a[:-1]) @ a[1:]
-    rel_b = _inv(b[:-1]) @ b[1:]
-    e = _inv(rel_a) @ rel_b
+    e = frame_error_transforms(a, b)
     r = e[:, :3, :3]
     skew = np.linalg.norm(r - np.swapaxes(r, 1, 2), axis=(1, 2)) / (2.0 * math.sqrt(2.0))
     angle = np.arctan2(skew, (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0)
