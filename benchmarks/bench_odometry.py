@@ -7,6 +7,7 @@ flat.
                                         [--prefetch N] [--repeat R] [--json out.json]
                                         [--breakdown] [--passes 1,2,3] [--deskew]
                                         [--workers 1,2,3] [--[no-]network-thread]
+                                        [--shared-encoder on,off] [--device-timeline]
     python benchmarks/bench_odometry.py --stream 10000 [--model lite] [--device cpu|cuda]
                                         [--via step|run]
 
@@ -39,6 +40,11 @@ every row with ``Odometry(deskew=True)``. ``--workers 1,2,3``: each model runs o
 number of preparing threads of the staged runner (``StagedRunner(workers=W)``; without the
 option, the runner's default); ``--[no-]network-thread`` sets the staged runner's network
 thread (``StagedRunner(network_thread=...)``; default: on in the hybrid mode on CUDA).
+``--shared-encoder on,off``: each model runs with a batch's consecutive pairs encoded as one
+chain (on, ``Odometry``'s way: each cloud through the encoder once) and as separate pairs
+(off), the same poses either way. ``--device-timeline`` (CUDA): one more pipelined run per
+model under torch.profiler, saying how long the GPU ran kernels, per stream, and which
+kernels took the most of it (the profiler slows the host: a diagnosis, not a speed).
 
 Stream: a handful of simulated scans are replayed back and forth, each with a small random
 rigid perturbation (so 10k frames need no 10k ray casts), through ``Odometry.step`` (or, with
@@ -54,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import sys
 import tempfile
@@ -149,6 +156,49 @@ def breakdown(odo, seq, runner) -> dict:
     return out
 
 
+def _union_s(spans) -> float:
+    """Seconds covered by the union of (start, end) spans in microseconds."""
+    total, end = 0.0, -math.inf
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total * 1e-6
+
+
+def device_timeline(odo, seq, runner, top: int = 8) -> dict:
+    """One pipelined run of ``odo`` over ``seq`` under torch.profiler (CUDA activity, every
+    thread's kernels): the wall time, the seconds the GPU ran at least one kernel of the run
+    (the union of the kernels' spans), each stream's, and the kernels taking the most GPU
+    time. The profiler slows the host down, so the wall time is longer than an unprofiled
+    run's; the busy share says whether the GPU or the host is the bound."""
+    acts = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with torch.profiler.profile(activities=acts) as prof:
+            t0 = time.perf_counter()
+            odo.run(seq, progress=False, **runner)
+            torch.cuda.synchronize()
+            wall = time.perf_counter() - t0
+    kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    spans = [(e.time_range.start, e.time_range.end) for e in kernels]
+    streams, names = defaultdict(list), defaultdict(float)
+    for e, sp in zip(kernels, spans):
+        streams[e.device_resource_id].append(sp)
+        names[e.name[:80]] += (sp[1] - sp[0]) * 1e-6
+    busy = _union_s(spans)
+    first = min((a for a, _ in spans), default=0.0)
+    last = max((b for _, b in spans), default=0.0)
+    out = {"wall_s": round(wall, 3), "frames": len(seq), "kernels": len(kernels),
+           "gpu_busy_s": round(busy, 3), "gpu_span_s": round((last - first) * 1e-6, 3),
+           "kernel_time_s": round(sum(b - a for a, b in spans) * 1e-6, 3),
+           "streams": {str(k): {"kernels": len(v), "busy_s": round(_union_s(v), 3)}
+                       for k, v in sorted(streams.items(), key=lambda kv: -len(kv[1]))},
+           "top_kernels_s": {k: round(v, 4) for k, v in
+                             sorted(names.items(), key=lambda kv: -kv[1])[:top]}}
+    return out
+
+
 def throughput(args, device: str) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_odometry_") as tmp:
@@ -169,15 +219,18 @@ def throughput(args, device: str) -> list[dict]:
             pass
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
-        for name, passes, workers in [(m, n, w) for m in args.models for n in args.passes
-                                      for w in args.workers]:
+        for name, passes, workers, shared in [(m, n, w, s) for m in args.models
+                                              for n in args.passes for w in args.workers
+                                              for s in args.shared]:
             odo, note = make_odometry(name, device, args.refine, args.batch_size,
                                       args.cuda_graphs, passes, args.deskew, args.refine_config)
+            odo.estimator.shared_encoder = shared
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
                 (f" ({args.refine_text})" if args.refine_text else "") + \
                 (f", {passes} passes" if passes != 1 else "") + \
                 (", deskew" if args.deskew else "") + \
-                (f", {workers} workers" if workers is not None else "")
+                (f", {workers} workers" if workers is not None else "") + \
+                ("" if shared else ", pairs encoded apart")
             kw = pipelined(args, workers)
             runner = kw["runner"] if not isinstance(kw["runner"], (str, type(None))) else \
                 make_runner(args.runner, args.prefetch, odo.device)
@@ -211,7 +264,7 @@ def throughput(args, device: str) -> list[dict]:
                                  network_thread=(runner.batches_ahead(odo.estimator)
                                                  if pf and hasattr(runner, "batches_ahead")
                                                  else None),
-                                 passes=passes, deskew=args.deskew,
+                                 passes=passes, deskew=args.deskew, shared_encoder=shared,
                                  workers=getattr(runner, "workers", None) if pf else None,
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
@@ -230,6 +283,13 @@ def throughput(args, device: str) -> list[dict]:
                         for k, v in parts.items():
                             if k not in ("wall_s", "frames", "runner"):
                                 print(f"    {k:34s} {v:7.3f} s  {v / parts['wall_s']:6.1%}")
+                    if args.device_timeline and device == "cuda":
+                        dt = device_timeline(odo, seq, kw)
+                        rows[-1]["device_timeline"] = dt
+                        print(f"  {label}, the GPU under the profiler: busy "
+                              f"{dt['gpu_busy_s']:.3f} s of {dt['wall_s']:.3f} s wall "
+                              f"({dt['gpu_busy_s'] / dt['wall_s']:.1%}), {dt['kernels']} "
+                              f"kernels on {len(dt['streams'])} streams", flush=True)
                 print(json.dumps(rows[-1]), flush=True)
         if args.kiss:
             from unpwc_svdlo.eval.baselines import run_kiss_icp
@@ -359,6 +419,13 @@ def main(argv=None):
                    help="throughput: the staged runner's network thread (StagedRunner("
                         "network_thread=...); default: its own choice, on in the hybrid "
                         "mode on CUDA)")
+    p.add_argument("--shared-encoder", dest="shared_text", default="on", metavar="on,off",
+                   help="throughput: consecutive pairs of a batch share their clouds' "
+                        "encoding (on, Odometry's way) or are encoded apart (off); "
+                        "'on,off' runs both")
+    p.add_argument("--device-timeline", action="store_true",
+                   help="CUDA: one more pipelined run per model under torch.profiler: how "
+                        "long the GPU was busy, per stream, and its costliest kernels")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     try:
@@ -393,6 +460,11 @@ def main(argv=None):
         args.frames, args.models = min(args.frames, 10), ["lite"]
     if any(m not in ("default", "lite") for m in args.models):
         sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
+    shared = [w.strip() for w in args.shared_text.split(",") if w.strip()]
+    if not shared or any(w not in ("on", "off") for w in shared):
+        sys.exit(f"bench_odometry: --shared-encoder takes on, off or on,off, got "
+                 f"{args.shared_text!r}")
+    args.shared = [w == "on" for w in shared]
     if args.frames < 4:
         sys.exit("bench_odometry: --frames must be at least 4")
     if args.prefetch is not None and args.prefetch < 1:

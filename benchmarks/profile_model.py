@@ -4,8 +4,9 @@
                                        [--json out.json] [--top 25]
 
 For each model (the shipped weights): the median forward time of a batch of frame pairs
-(the batch ``Odometry.run`` sends on CUDA; on CUDA also with the kernels' data checks off and
-replayed from a CUDA graph, as ``Odometry`` runs it), then one profiled forward with the ops ranked by
+(the batch ``Odometry.run`` sends on CUDA; on CUDA also with the kernels' data checks off,
+as one chain of consecutive clouds (``forward_chain``, each cloud encoded once, as
+``Odometry.run`` sends its batches) and replayed from a CUDA graph), then one profiled forward with the ops ranked by
 their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
 forward with TF32 matmuls and under bf16 autocast timed beside it, each with its largest
 pose difference from float32 (whether reduced precision is a road to issue 6's 200
@@ -38,7 +39,9 @@ def max_dT(a, b) -> float:
 def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
     odo = Odometry.from_pretrained(device=device, name=name)
     model = odo.model
-    args = pair_batch(frames(batch + 1, odo.config.num_points[0], device)[0], batch)
+    net = frames(batch + 1, odo.config.num_points[0], device)[0]
+    args = pair_batch(net, batch)
+    chain = [torch.stack([f[j] for f in net[:batch + 1]]) for j in (0, 1)]
 
     def forward():
         with torch.inference_mode():
@@ -58,6 +61,13 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
             with torch.inference_mode():
                 return graphed(*args)
         extra["unchecked_ms"] = round(median_ms(forward_unchecked, device, reps, warmup=2), 2)
+
+        def chain_unchecked():   # the same pairs as one chain of batch + 1 clouds
+            with torch.inference_mode(), ops.unchecked():
+                return model.forward_chain(*chain)
+        extra["chain_unchecked_ms"] = round(median_ms(chain_unchecked, device, reps,
+                                                      warmup=2), 2)
+        extra["chain_max_dT_m"] = max_dT(ref, chain_unchecked())
         extra["graphed_ms"] = round(median_ms(forward_graphed, device, reps, warmup=3), 2)
         extra["graphed_max_dT_m"] = max_dT(ref, forward_graphed())
         extra["graph_replays"] = graphed.replays
@@ -96,7 +106,8 @@ def profile_one(name: str, device, batch: int, reps: int, top: int) -> dict:
     except Exception as err:   # noqa: BLE001  (a diagnosis: report why it failed, go on)
         row["bf16_error"] = f"{type(err).__name__}: {err}"[:300]
     print(f"== {name}: batch {row['batch']}, {row['fp32_ms']} ms a forward "
-          f"({row['ms_per_pair']} ms a pair); unchecked {row.get('unchecked_ms')}; graphed "
+          f"({row['ms_per_pair']} ms a pair); unchecked {row.get('unchecked_ms')}; as a chain "
+          f"{row.get('chain_unchecked_ms')}; graphed "
           f"{row.get('graphed_ms')}; tf32 {row.get('tf32_ms')}; bf16 autocast "
           f"{row.get('bf16_ms', row.get('bf16_error'))}")
     print(table)

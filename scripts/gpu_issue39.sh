@@ -3,8 +3,12 @@
 # its own time limit so that a call cut short keeps what it measured. At most eight files
 # come back: OUT_DIR/log.txt (everything printed), OUT_DIR/_C.so (the build, to keep as
 # .carry/_C.so for the next fresh machine) and one JSON a benchmark:
-#   1. the CUDA tests (pytest -m cuda tests), summary in the log;          TESTS_S (240)
-#   2. the network alone, eager, 1 and 2 preparing threads, 3 runs each;   NET_S (150)
+#   1. the CUDA tests (pytest -m cuda $TEST_PATHS, default tests), summary in the log;
+#                                                                           TESTS_S (240)
+#   2. the network alone, eager, 1 and 2 preparing threads ($NET_WORKERS), each with the
+#      batch's pairs sharing their encoding and encoded apart, 3 runs each, then one run
+#      under the profiler (the GPU's busy time);                           NET_S (150)
+#   2b. one batched forward of each model profiled (profile_model.py), log only; PROFILE_S (60)
 #   3. the same with CUDA graphs for every batch (2 threads);              GRAPHS_S (120)
 #   4. the hybrid mode: network thread on, with and without the timeline,
 #      and off (60 frames);                                               HYBRID_S (80 each)
@@ -26,14 +30,17 @@ stamp built
 step() {   # step NAME LIMIT COMMAND...: run COMMAND under LIMIT seconds unless LIMIT is 0
   local name=$1 limit=$2; shift 2
   [ "$limit" -gt 0 ] || return 0
-  timeout "$limit" "$@" 2>&1 | grep -E "^\| |^    |^\{|passed|failed|error|frames/s|ms a frame|steps in" >> "$LOG"
+  timeout "$limit" "$@" 2>&1 | grep -E "^\| |^    |^  |^\{|^==|passed|failed|error|frames/s|ms a frame|steps in" >> "$LOG"
   stamp "$name (exit ${PIPESTATUS[0]})"
 }
 SIM="--sim-dir /tmp/gpu_issue39_sim"
-step "cuda tests" "${TESTS_S:-240}" python -m pytest -q -p no:cacheprovider -m cuda tests
+step "cuda tests" "${TESTS_S:-240}" python -m pytest -q -p no:cacheprovider -m cuda \
+  ${TEST_PATHS:-tests}
 step "network alone, eager" "${NET_S:-150}" python benchmarks/bench_odometry.py --device cuda \
-  --frames 200 --models default,lite --no-kiss --repeat 3 --workers 1,2 --breakdown $SIM \
-  --json "$OUT_DIR/net_eager.json"
+  --frames 200 --models default,lite --no-kiss --repeat 3 --workers "${NET_WORKERS:-1,2}" \
+  --shared-encoder on,off --breakdown --device-timeline $SIM --json "$OUT_DIR/net_eager.json"
+step "model profile" "${PROFILE_S:-60}" python benchmarks/profile_model.py --device cuda \
+  --models default,lite --batch 16 --top 12
 step "network alone, graphs" "${GRAPHS_S:-120}" python benchmarks/bench_odometry.py \
   --device cuda --frames 200 --models default,lite --no-kiss --repeat 3 --workers 2 \
   --cuda-graphs $SIM --json "$OUT_DIR/net_graphs.json"

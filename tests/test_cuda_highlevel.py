@@ -116,6 +116,31 @@ def test_graphed_forward_replays_the_eager_forward(street):
         GraphedForward(model, max_graphs=0)
 
 
+def test_graphed_chain_replays_the_eager_chain(street):
+    """GraphedForward.chain (consecutive clouds, each encoded once) is captured and replayed
+    like the pair forward, under keys of its own, and gives the eager pairs' values; a
+    model without forward_chain has no chain."""
+    from unpwc_svdlo import ops
+    from unpwc_svdlo.data.preprocess import preprocess
+    from unpwc_svdlo.model.graphed import GraphedForward
+    torch.manual_seed(0)
+    model = UnPWCSVDLO(TINY).cuda().eval()
+    preps = [preprocess(torch.from_numpy(s).cuda(), PRE) for s in street[0][:4]]
+    p, n = (torch.stack([q[j] for q in preps]) for j in (0, 1))
+    gf = GraphedForward(model)
+    with torch.inference_mode():
+        with ops.unchecked():
+            want = model(p[:-1], n[:-1], p[1:], n[1:])
+        for i in range(3):
+            got = gf.chain(p, n)
+            for x, y in zip([got.R, got.T, *got.flows], [want.R, want.T, *want.flows]):
+                torch.testing.assert_close(x, y, atol=1e-6, rtol=0)
+            assert (gf.captures, gf.replays) == (int(i >= 1), max(0, i - 1))
+        gf(p[:-1], n[:-1], p[1:], n[1:])           # the pair forward: a key of its own
+        assert (gf.captures, gf.replays) == (1, 2)
+    assert GraphedForward(torch.nn.Identity()).chain is None
+
+
 def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
     """Odometry(cuda_graphs=True) on CUDA replays graphs (batches of the same size from the
     second on); its trajectory is the eager one's; by default only one-pair forwards

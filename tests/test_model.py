@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from torch import nn
 
 from conftest import HAS_CUDA
@@ -86,6 +88,69 @@ def test_bad_inputs_raise_clearly():
         ModelConfig(head="svd")
     with pytest.raises(ValueError, match="non-increasing"):
         ModelConfig(num_points=(64, 128, 32, 16))
+
+
+def _chain(clouds: int, seed: int):
+    """``clouds`` consecutive frames of the room, each moved a little more."""
+    pts, nrm = [], []
+    for j in range(clouds):
+        src, sn, tgt, tn, _, _ = pair(rot_deg=(0.3 * j, -0.2 * j, 1.5 * j),
+                                      t=(0.5 * j, 0.1 * j, 0.0))
+        g = torch.Generator().manual_seed(seed + j)
+        pts.append(tgt + 0.02 * torch.randn(tgt.shape, generator=g))
+        nrm.append(tn)
+    return torch.stack(pts), torch.stack(nrm)
+
+
+@settings(max_examples=6, deadline=None)
+@given(clouds=st.integers(2, 5), seed=st.integers(0, 1000),
+       head=st.sampled_from(["multi_svd_refine", "svd_po2pl", "mlp"]))
+def test_chain_equals_its_pairs(clouds, seed, head):
+    """forward_chain on B+1 consecutive clouds gives what forward gives on their B pairs:
+    the encoder sees each cloud alone, so encoding it once changes no value."""
+    torch.manual_seed(seed)
+    model = UnPWCSVDLO(ModelConfig(head=head, **TINY)).eval()
+    p, n = _chain(clouds, seed)
+    with torch.no_grad():
+        got = model.forward_chain(p, n)
+        want = model(p[:-1], n[:-1], p[1:], n[1:])
+    assert got.levels == want.levels
+    for x, y in zip([*got.rotations, *got.translations, *got.flows, *got.points],
+                    [*want.rotations, *want.translations, *want.flows, *want.points]):
+        assert x.shape[0] == clouds - 1
+        torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-6)
+
+
+def test_chain_gradients_reach_every_parameter_like_pairs():
+    """A chain trains like its pairs: the same loss, the same gradients (each cloud's
+    encoding gets the gradient of both pairs it is in)."""
+    torch.manual_seed(0)
+    model = UnPWCSVDLO(ModelConfig(**TINY))
+    p, n = _chain(3, 1)
+    grads = []
+    for call in (lambda: model.forward_chain(p, n), lambda: model(p[:-1], n[:-1], p[1:], n[1:])):
+        model.zero_grad()
+        out = call()
+        (sum(t.square().sum() for t in out.translations) + out.flows[0].square().mean()).backward()
+        grads.append({k: v.grad.clone() for k, v in model.named_parameters()
+                      if v.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) == \
+        sum(1 for _ in model.parameters())
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], atol=1e-5, rtol=1e-4)
+
+
+def test_chain_bad_inputs_raise_clearly():
+    model = UnPWCSVDLO(ModelConfig(**TINY))
+    p, n = _chain(3, 0)
+    with pytest.raises(ValueError, match="at least 2 clouds, got 1"):
+        model.forward_chain(p[:1], n[:1])
+    with pytest.raises(ValueError, match=r"points must have shape \(B, 256, 3\)"):
+        model.forward_chain(p[:, :100], n[:, :100])
+    with pytest.raises(ValueError, match="all 2 inputs need the same batch size"):
+        model.forward_chain(p, n[:2])
+    with pytest.raises(TypeError, match="normals must be a torch tensor"):
+        model.forward_chain(p, n.numpy())
 
 
 class ExactFlow(nn.Module):

@@ -636,14 +636,14 @@ def test_hybrid_refine_beats_a_poor_guess(street):
 
 def test_hybrid_run_batches_the_network_and_equals_stepping(street):
     """The refinement goes frame by frame, the network does not have to: run() sends the
-    hybrid mode's pairs through the network in batches, and the poses are those of
-    stepping one frame at a time."""
+    hybrid mode's pairs through the network in batches (a batch of 4 consecutive pairs: 5
+    clouds through the encoder), and the poses are those of stepping one frame at a time."""
     scans = street[0]
     sizes = []
     model = tiny_model()
-    model.register_forward_hook(lambda mod, args, out: sizes.append(args[0].shape[0]))
+    model.encoder.register_forward_hook(lambda mod, args, out: sizes.append(args[0].shape[0]))
     batched = make_odo(model=model, refine="p2pl", batch_size=4).run(scans, progress=False)
-    assert max(sizes) == 4
+    assert max(sizes) == 5
     stepper = make_odo(refine="p2pl")
     stepped = np.stack([stepper.step(s) for s in scans])
     np.testing.assert_allclose(batched.poses, stepped, atol=1e-5)

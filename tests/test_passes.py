@@ -186,3 +186,29 @@ def test_validation_guesses_through_a_pair_the_network_cannot_estimate(setup):
         assert skipped == [2]
         # frame 2 is the constant-velocity guess; frame 3 is measured against frame 1
         np.testing.assert_allclose(poses[:, 0, 3], [0, -1, -2, -3], atol=1e-12)
+
+
+@pytest.mark.parametrize("passes", [1, 2])
+def test_shared_encoder_gives_the_poses_of_separate_pairs(drive, passes):
+    """A batch of consecutive pairs goes through the encoder as one chain (each cloud once:
+    batch + 1 clouds where separate pairs take 2 * batch); the poses, scores and flags are
+    those of the pairs encoded apart, bit for bit, with a bad frame among them too."""
+    scans = list(drive) + [drive[2].copy()]
+    scans[3] = np.full_like(scans[3], np.nan)          # a bad frame: the pairs skip it
+    runs, sizes = [], []
+    for shared in (True, False):
+        odo = _odometry(passes=passes, batch_size=3)
+        odo.estimator.shared_encoder = shared
+        sizes.append([])
+        hook = odo.model.encoder.register_forward_hook(
+            lambda mod, args, out, s=sizes[-1]: s.append(args[0].shape[0]))
+        with pytest.warns(UserWarning, match="frame 3"):
+            runs.append(odo.run(scans, progress=False, prefetch=0))
+        hook.remove()
+    on, off = runs
+    assert np.array_equal(on.poses, off.poses) and on.skipped.tolist() == off.skipped.tolist()
+    assert np.array_equal(on.score, off.score, equal_nan=True) and on.skipped[3]
+    # Chunks of 3 frames: [0 1 2] -> pairs (0,1), (1,2); [3 4 5] -> (2,4), (4,5); the later
+    # passes run on moved sources, as separate pairs.
+    assert sizes[0][0] == 3 and sizes[1][0] == 4
+    assert sum(sizes[0]) < sum(sizes[1])

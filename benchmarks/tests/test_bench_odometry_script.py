@@ -79,3 +79,19 @@ def test_refine_config_reaches_the_hybrid_mode_and_is_refused_by_name(tmp_path, 
                       ("map_every=x", "not a number")):
         with pytest.raises(SystemExit, match=what):
             mod.main(["--quick", "--refine", "p2pl", "--refine-config", bad])
+
+
+def test_shared_encoder_rows_and_the_union_of_kernel_spans(tmp_path):
+    """--shared-encoder on,off gives a row pair for each way (the off rows say so); a bad
+    value is refused in one line; the device timeline's busy time is the union of spans."""
+    mod = load()
+    out = tmp_path / "o.json"
+    mod.main(["--quick", "--no-kiss", "--threads", "1", "--frames", "4", "--shared-encoder",
+              "on,off", "--json", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["shared_encoder"] for r in rows] == [True, True, False, False]
+    assert "pairs encoded apart" in rows[2]["method"] and "apart" not in rows[0]["method"]
+    with pytest.raises(SystemExit, match="--shared-encoder takes on, off or on,off"):
+        mod.main(["--quick", "--shared-encoder", "yes"])
+    assert mod._union_s([(0, 2e6), (1e6, 3e6), (5e6, 6e6), (5.5e6, 5.6e6)]) == pytest.approx(4.0)
+    assert mod._union_s([]) == 0.0

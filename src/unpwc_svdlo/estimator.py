@@ -122,7 +122,9 @@ class Estimator:
     Args:
         forward: the network's call, ``forward(src_points, src_normals, tgt_points,
             tgt_normals)`` on (B, C0, 3) clouds, returning an output with ``R`` (B, 3, 3),
-            ``T`` (B, 3) and, for the point-to-plane heads, ``eigvals`` (B, 6).
+            ``T`` (B, 3) and, for the point-to-plane heads, ``eigvals`` (B, 6). If it has a
+            ``chain(points, normals)`` (B+1 consecutive clouds -> the same output for their
+            B pairs), a batch of consecutive pairs goes through that.
         preprocess_config: the scans' :class:`PreprocessConfig` (None for an estimator
             that only gets prepared scans, :class:`PreparedScan`).
         device: the network's device; scans are moved there.
@@ -152,6 +154,10 @@ class Estimator:
         self.degeneracy_threshold = float(degeneracy_threshold)
         self.deskew = bool(deskew)
         self.post_steps = tuple(post_steps)
+        # Consecutive pairs of a batch share their clouds' encoding when the forward has a
+        # ``chain`` (UnPWCSVDLO.forward_chain); False runs every batch as separate pairs
+        # (the benchmark's peer row).
+        self.shared_encoder = True
         self._forward_lock = threading.Lock()
         self.reset()
 
@@ -229,15 +235,25 @@ class Estimator:
                  ) -> list[Estimate]:
         """The motions of the pairs ``(prevs[j], curs[j])`` in one batch (no state used or
         changed)."""
-        sp = torch.stack([p.points for p in prevs])
-        sn = torch.stack([p.normals for p in prevs])
-        tp = torch.stack([c.points for c in curs])
-        tn = torch.stack([c.normals for c in curs])
+        chain = getattr(self.forward, "chain", None) if self.shared_encoder else None
+        if chain is not None and len(prevs) > 1 and \
+                all(prevs[j + 1] is curs[j] for j in range(len(prevs) - 1)):
+            # Consecutive pairs (what lookahead forms): each cloud through the encoder once.
+            cp = torch.stack([prevs[0].points] + [c.points for c in curs])
+            cn = torch.stack([prevs[0].normals] + [c.normals for c in curs])
+            sp, sn, tp, tn = cp[:-1], cn[:-1], cp[1:], cn[1:]
+        else:
+            chain = None
+            sp = torch.stack([p.points for p in prevs])
+            sn = torch.stack([p.normals for p in prevs])
+            tp = torch.stack([c.points for c in curs])
+            tn = torch.stack([c.normals for c in curs])
         # One forward at a time, its outputs read before the next (a runner's network thread
         # and advance's own pairs; a replayed CUDA graph's output is overwritten by the
         # next replay of its shape).
         with self._forward_lock:
-            mats, ok_pose, ok_eig, eig = self._forward_pairs(sp, sn, tp, tn)
+            first = chain(cp, cn) if chain is not None else None
+            mats, ok_pose, ok_eig, eig = self._forward_pairs(sp, sn, tp, tn, first)
         res = []
         for j in range(len(prevs)):
             if not bool(ok_pose[j]):
@@ -250,10 +266,11 @@ class Estimator:
                                     degeneracy_score(eig[j], sp.shape[1])))
         return res
 
-    def _forward_pairs(self, sp, sn, tp, tn):
-        """The network on stacked pairs: host copies of the (B, 4, 4) motions, the finite
-        flags of the poses and of the eigenvalues, and the eigenvalues."""
-        R, T, out = network_passes(self.forward, sp, sn, tp, tn, self.passes)
+    def _forward_pairs(self, sp, sn, tp, tn, first=None):
+        """The network on stacked pairs (``first``: its first pass's output, when made
+        already): host copies of the (B, 4, 4) motions, the finite flags of the poses and of
+        the eigenvalues, and the eigenvalues."""
+        R, T, out = network_passes(self.forward, sp, sn, tp, tn, self.passes, first)
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)
         if eig is None:   # heads without a point-to-plane system: the same geometry's

@@ -55,6 +55,8 @@ class GraphedForward:
         if max_batch is not None:
             _positive_int("max_batch", max_batch)
         self.model = model
+        if not hasattr(model, "forward_chain"):
+            self.chain = None      # a model without chains: the estimator runs pairs
         self.max_graphs = max_graphs
         self.max_batch = max_batch
         self.enabled = True
@@ -67,24 +69,33 @@ class GraphedForward:
     def _key(args):
         return tuple((tuple(a.shape), a.dtype, a.device) for a in args)
 
-    def _eager(self, args):
+    def _eager(self, args, chain=False):
         with ops.unchecked():
-            return self.model(*args)
+            return self.model.forward_chain(*args) if chain else self.model(*args)
 
     def __call__(self, *args: torch.Tensor):
+        return self._run(args, False)
+
+    def chain(self, points: torch.Tensor, normals: torch.Tensor):
+        """``model.forward_chain(points, normals)`` (B+1 consecutive clouds, B pairs), from a
+        graph of its own per shape as the pair forward's, for the same ``max_batch`` pairs."""
+        return self._run((points, normals), True)
+
+    def _run(self, args, chain: bool):
         cuda = all(isinstance(a, torch.Tensor) and a.is_cuda for a in args) and len(args) > 0
-        too_big = self.max_batch is not None and cuda and args[0].shape[0] > self.max_batch
+        pairs = args[0].shape[0] - 1 if chain else args[0].shape[0]
+        too_big = self.max_batch is not None and cuda and pairs > self.max_batch
         if not (self.enabled and cuda) or torch.is_grad_enabled() or too_big:
-            return self._eager(args)
-        key = self._key(args)
+            return self._eager(args, chain)
+        key = (chain,) + self._key(args)
         entry = self._graphs.get(key)
         if entry is None:
             if key not in self._seen:              # first sight: eager (and warm)
                 self._seen.add(key)
-                return self._eager(args)
-            entry = self._capture(key, args)
+                return self._eager(args, chain)
+            entry = self._capture(key, args, chain)
             if entry is None:
-                return self._eager(args)
+                return self._eager(args, chain)
         graph, static_in, static_out = entry
         for s, a in zip(static_in, args):
             s.copy_(a)
@@ -92,20 +103,20 @@ class GraphedForward:
         self.replays += 1
         return static_out
 
-    def _capture(self, key, args):
+    def _capture(self, key, args, chain=False):
         try:
             static_in = [a.clone() for a in args]
             # torch's recipe: warm up on a side stream before capturing.
             side = torch.cuda.Stream(args[0].device)
             side.wait_stream(torch.cuda.current_stream(args[0].device))
             with torch.cuda.stream(side):
-                self._eager(static_in)
+                self._eager(static_in, chain)
             torch.cuda.current_stream(args[0].device).wait_stream(side)
             graph = torch.cuda.CUDAGraph()
             # thread_local: Odometry's stage thread keeps using the GPU (and synchronising)
             # on its own stream while this thread captures.
             with torch.cuda.graph(graph, capture_error_mode="thread_local"):
-                static_out = self._eager(static_in)
+                static_out = self._eager(static_in, chain)
         except Exception as err:   # noqa: BLE001  (any failure: eager from now on)
             self.enabled = False
             self._graphs.clear()
@@ -130,4 +141,9 @@ def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool
     def eager(*args):
         with ops.unchecked():
             return model(*args)
+    if hasattr(model, "forward_chain"):
+        def chain(points, normals):
+            with ops.unchecked():
+                return model.forward_chain(points, normals)
+        eager.chain = chain
     return eager

@@ -142,10 +142,10 @@ class UnPWCSVDLO(nn.Module):
         self.predictors = nn.ModuleList(preds)
         self.mlp_head = MLPPoseHead(w) if cfg.head == "mlp" else None
 
-    def _check(self, *clouds):
+    def _check(self, *clouds, names=("src_pts", "src_nrm", "tgt_pts", "tgt_nrm")):
         c0 = self.cfg.num_points[0]
         first = clouds[0]
-        for name, t in zip(("src_pts", "src_nrm", "tgt_pts", "tgt_nrm"), clouds):
+        for name, t in zip(names, clouds):
             if not isinstance(t, torch.Tensor):
                 raise TypeError(f"UnPWCSVDLO: {name} must be a torch tensor, got "
                                 f"{type(t).__name__}")
@@ -153,8 +153,8 @@ class UnPWCSVDLO(nn.Module):
                 raise ValueError(f"UnPWCSVDLO: {name} must have shape (B, {c0}, 3) "
                                  f"(num_points[0] = {c0}), got {tuple(t.shape)}")
             if t.shape[0] != first.shape[0] or t.device != first.device:
-                raise ValueError("UnPWCSVDLO: all four inputs need the same batch size and "
-                                 "device")
+                raise ValueError(f"UnPWCSVDLO: all {len(clouds)} inputs need the same batch "
+                                 f"size and device")
             if t.dtype != torch.float32:
                 raise ValueError(f"UnPWCSVDLO: {name} must be float32, got {t.dtype}")
 
@@ -163,13 +163,32 @@ class UnPWCSVDLO(nn.Module):
         b = src_pts.shape[0]
         both = self.encoder(torch.cat([src_pts, tgt_pts]).contiguous(),
                             torch.cat([src_nrm, tgt_nrm]).contiguous())
-        split = lambda ts: [(t[:b], t[b:]) for t in ts]   # noqa: E731
-        pts, nrm, ctx = split(both.points), split(both.normals), split(both.context)
-        feats = [t[:b] for t in both.feats]
-        cost_idx = [t[:b, :, :self.cfg.cost_k].contiguous() for t in both.idx]
-        pred_idx = [t[:b, :, :self.cfg.predictor_k].contiguous() for t in both.idx]
+        return self._decode(both, slice(0, b), slice(b, 2 * b))
+
+    def forward_chain(self, points, normals) -> ModelOutput:
+        """The pairs of B+1 consecutive clouds, ``(points[j], points[j+1])`` for j < B, each
+        cloud encoded once: the same output as ``forward(points[:-1], normals[:-1],
+        points[1:], normals[1:])`` (the encoder works on each cloud alone) for about half
+        of the encoder's work. points, normals: (B+1, C0, 3) float32, B+1 >= 2."""
+        self._check(points, normals, names=("points", "normals"))
+        if points.shape[0] < 2:
+            raise ValueError(f"UnPWCSVDLO.forward_chain: a chain needs at least 2 clouds, got "
+                             f"{points.shape[0]}")
+        n = points.shape[0]
+        pyramid = self.encoder(points.contiguous(), normals.contiguous())
+        return self._decode(pyramid, slice(0, n - 1), slice(1, n))
+
+    def _decode(self, pyr: Pyramid, src: slice, tgt: slice) -> ModelOutput:
+        """Flows and poses of the pairs (pyramid rows ``src``, pyramid rows ``tgt``)."""
+        split = lambda ts: [(t[src], t[tgt]) for t in ts]   # noqa: E731
+        pts, nrm, ctx = split(pyr.points), split(pyr.normals), split(pyr.context)
+        src_pts = pts[0][0]
+        b = src_pts.shape[0]
+        feats = [t[src] for t in pyr.feats]
+        cost_idx = [t[src, :, :self.cfg.cost_k].contiguous() for t in pyr.idx]
+        pred_idx = [t[src, :, :self.cfg.predictor_k].contiguous() for t in pyr.idx]
         # The source's level i+1 -> i interpolation, shared with the encoder's context.
-        interp = [(w_idx[:b], w[:b]) for w_idx, w in both.interp]
+        interp = [(w_idx[src], w[src]) for w_idx, w in pyr.interp]
         head = self.cfg.head
         refine = head == "multi_svd_refine"
         per_level = head in ("multi_svd", "multi_svd_refine")

@@ -33,18 +33,20 @@ def finite_or_identity(R: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, 
 
 
 def iterate_passes(model: torch.nn.Module, src_points: torch.Tensor, src_normals: torch.Tensor,
-                   tgt_points: torch.Tensor, tgt_normals: torch.Tensor, passes: int
-                   ) -> Iterator[tuple[torch.Tensor, torch.Tensor, object]]:
+                   tgt_points: torch.Tensor, tgt_normals: torch.Tensor, passes: int,
+                   first=None) -> Iterator[tuple[torch.Tensor, torch.Tensor, object]]:
     """After each of ``passes`` network calls: the composed pose ``(R, T)`` (float64, (B, 3, 3)
     and (B, 3), mapping source points into the target frame) and that call's output.
 
     Pass n runs on the source (points and normals) moved by the pose of passes 1..n-1, and
     its pose (dR, dT) is composed onto it: R = dR R, T = dR T + dT. A row whose pose is not
     finite stays so (it is composed as it is) but the next pass sees that row's source
-    unmoved, so the network never gets a non-finite cloud from a bad pass.
+    unmoved, so the network never gets a non-finite cloud from a bad pass. ``first``: the
+    first pass's output when the caller has it already (a chain's forward,
+    :meth:`UnPWCSVDLO.forward_chain`), else None.
     """
     check_passes(passes, "iterate_passes")
-    out = model(src_points, src_normals, tgt_points, tgt_normals)
+    out = model(src_points, src_normals, tgt_points, tgt_normals) if first is None else first
     R, T = out.R.double(), out.T.double()
     yield R, T, out
     if passes == 1:
@@ -60,10 +62,11 @@ def iterate_passes(model: torch.nn.Module, src_points: torch.Tensor, src_normals
 
 
 def network_passes(model: torch.nn.Module, src_points: torch.Tensor, src_normals: torch.Tensor,
-                   tgt_points: torch.Tensor, tgt_normals: torch.Tensor, passes: int = 1
-                   ) -> tuple[torch.Tensor, torch.Tensor, object]:
+                   tgt_points: torch.Tensor, tgt_normals: torch.Tensor, passes: int = 1,
+                   first=None) -> tuple[torch.Tensor, torch.Tensor, object]:
     """The composed pose after ``passes`` passes and the last call's output (see
     :func:`iterate_passes`); ``passes=1`` is one plain call, its pose in float64."""
-    for step in iterate_passes(model, src_points, src_normals, tgt_points, tgt_normals, passes):
+    for step in iterate_passes(model, src_points, src_normals, tgt_points, tgt_normals, passes,
+                               first):
         pass
     return step
