@@ -5,7 +5,7 @@ sequence's ground truth, to t_rel): unsupervised fine-tuning on a simulated or g
                                      [--data ROOT --seq NAME] [--scene urban] [--sensor hdl64]
                                      [--seed 0] [--sim-dir DIR] [--steps N] [--time-budget S]
                                      [--azimuth-steps N]
-                                     [--threads N] [--score] [--json out.json]
+                                     [--threads N] [--score] [--profile N] [--json out.json]
 
 Targets (docs/benchmarks.md): the default model adapts on 1000 frames in at most 2 minutes on
 one H100; lite on 200 frames in at most 10 minutes on 2 CPU cores, each with adapt's default
@@ -17,7 +17,10 @@ than a target names prints, beside what it measured, the time the target's frame
 take by scaling its preprocessing and its steps linearly with the frames (adapt's default
 steps grow with the pairs), marked as extrapolated. ``--score`` runs the odometry over the
 drive before and after and prints t_rel against the ground truth (not counted in the time).
-The shipped weights are adapted in memory only; nothing is written.
+The shipped weights are adapted in memory only; nothing is written. ``--profile N`` (CUDA):
+after the timed run, N more steps of adapt under torch.profiler, printing the ops by their
+own CUDA time and by their own CPU time and how long the GPU was busy (a diagnosis of where
+a step's time goes, not a speed).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _gpu_timeline import activities, kernel_summary  # noqa: E402
 from bench_kernels import cpu_model  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
@@ -70,6 +74,25 @@ def sequence(args, tmp: str):
     return open_sequence(root, "00")
 
 
+def profile_steps(odo, seq, steps: int, top: int = 15) -> dict:
+    """``steps`` more steps of ``odo.adapt`` on ``seq`` under torch.profiler (the frames'
+    preprocessing included, as adapt does it): the ops by own CUDA and own CPU time, printed,
+    and the GPU's busy time."""
+    with torch.profiler.profile(activities=activities()) as prof:
+        t0 = time.perf_counter()
+        s = odo.adapt(seq, steps=steps, progress=False)
+        torch.cuda.synchronize()
+        wall = time.perf_counter() - t0
+    avg = prof.key_averages()
+    for key in ("self_cuda_time_total", "self_cpu_time_total"):
+        print(avg.table(sort_by=key, row_limit=top), flush=True)
+    out = {"steps": s.steps, "wall_s": round(wall, 3), "preprocess_s": s.preprocess_seconds,
+           **kernel_summary(prof)}
+    print(f"profiled adapt: {s.steps} steps, {wall:.2f} s wall (preprocessing "
+          f"{s.preprocess_seconds:.2f} s), the GPU busy {out['gpu_busy_s']:.2f} s", flush=True)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -88,6 +111,8 @@ def main(argv=None):
     p.add_argument("--time-budget", type=float, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--score", action="store_true", help="t_rel before and after")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="CUDA: N more adapt steps under torch.profiler, ops ranked")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if (args.data is None) != (args.seq is None):
@@ -96,6 +121,8 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     if args.device == "cuda" and not (torch.cuda.is_available() and build_info()["cuda"]):
         sys.exit("bench_adapt: --device cuda needs a GPU and a build with CUDA kernels")
+    if args.profile < 0 or (args.profile and args.device != "cuda"):
+        sys.exit("bench_adapt: --profile takes a number of steps >= 0, on --device cuda")
     machine = torch.cuda.get_device_name() if args.device == "cuda" else cpu_model()
     print(f"{machine}, {torch.get_num_threads()} threads, torch {torch.__version__}",
           flush=True)
@@ -107,6 +134,7 @@ def main(argv=None):
             torch.cuda.synchronize()
         s = odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False)
         after = t_rel(odo, seq) if args.score else None
+        profiled = profile_steps(odo, seq, args.profile) if args.profile else None
     train_s = s.seconds - s.preprocess_seconds
     row = dict(machine=machine, threads=torch.get_num_threads(), device=args.device,
                model=args.model, frames=s.frames, steps=s.steps, batch=s.batch_size,
@@ -126,6 +154,8 @@ def main(argv=None):
         row["target_estimate_s" if scale != 1 else "target_measured_s"] = round(est, 1)
         note = "measured" if scale == 1 else f"extrapolated linearly from {s.frames} frames"
         row["target_note"] = f"{est:.0f} s ({note}): " + ("met" if est <= limit else "missed")
+    if profiled is not None:
+        row["profile"] = profiled
     print(json.dumps(row), flush=True)
     print(f"\n{s.message}")
     if "target_note" in row:

@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import resource
 import sys
 import tempfile
@@ -73,6 +72,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _gpu_timeline import activities, kernel_summary  # noqa: E402
 from bench_kernels import cpu_model  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
@@ -156,47 +156,20 @@ def breakdown(odo, seq, runner) -> dict:
     return out
 
 
-def _union_s(spans) -> float:
-    """Seconds covered by the union of (start, end) spans in microseconds."""
-    total, end = 0.0, -math.inf
-    for a, b in sorted(spans):
-        if b > end:
-            total += b - max(a, end)
-            end = b
-    return total * 1e-6
-
-
 def device_timeline(odo, seq, runner, top: int = 8) -> dict:
     """One pipelined run of ``odo`` over ``seq`` under torch.profiler (CUDA activity, every
     thread's kernels): the wall time, the seconds the GPU ran at least one kernel of the run
     (the union of the kernels' spans), each stream's, and the kernels taking the most GPU
     time. The profiler slows the host down, so the wall time is longer than an unprofiled
     run's; the busy share says whether the GPU or the host is the bound."""
-    acts = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with torch.profiler.profile(activities=acts) as prof:
+        with torch.profiler.profile(activities=activities()) as prof:
             t0 = time.perf_counter()
             odo.run(seq, progress=False, **runner)
             torch.cuda.synchronize()
             wall = time.perf_counter() - t0
-    kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
-    spans = [(e.time_range.start, e.time_range.end) for e in kernels]
-    streams, names = defaultdict(list), defaultdict(float)
-    for e, sp in zip(kernels, spans):
-        streams[e.device_resource_id].append(sp)
-        names[e.name[:80]] += (sp[1] - sp[0]) * 1e-6
-    busy = _union_s(spans)
-    first = min((a for a, _ in spans), default=0.0)
-    last = max((b for _, b in spans), default=0.0)
-    out = {"wall_s": round(wall, 3), "frames": len(seq), "kernels": len(kernels),
-           "gpu_busy_s": round(busy, 3), "gpu_span_s": round((last - first) * 1e-6, 3),
-           "kernel_time_s": round(sum(b - a for a, b in spans) * 1e-6, 3),
-           "streams": {str(k): {"kernels": len(v), "busy_s": round(_union_s(v), 3)}
-                       for k, v in sorted(streams.items(), key=lambda kv: -len(kv[1]))},
-           "top_kernels_s": {k: round(v, 4) for k, v in
-                             sorted(names.items(), key=lambda kv: -kv[1])[:top]}}
-    return out
+    return {"wall_s": round(wall, 3), "frames": len(seq), **kernel_summary(prof, top)}
 
 
 def throughput(args, device: str) -> list[dict]:

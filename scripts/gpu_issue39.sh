@@ -13,7 +13,8 @@
 #   4. the hybrid mode: network thread on, with and without the timeline,
 #      and off (60 frames);                                               HYBRID_S (80 each)
 #   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
-#   6. adapt on the default model (bench_adapt.py, 100 frames);             ADAPT_S (150)
+#   6. adapt on the default model (bench_adapt.py, 100 frames), then $ADAPT_PROFILE (10)
+#      steps of it profiled;                                                ADAPT_S (150)
 # A step's limit of 0 skips it.
 #   bash scripts/gpu_issue39.sh OUT_DIR
 set -uo pipefail
@@ -56,5 +57,5 @@ done
 step "refinement profile" "${PROF_S:-40}" python benchmarks/profile_refine.py --device cuda \
   --frames 30 --json "$OUT_DIR/refine.json"
 step "adapt" "${ADAPT_S:-150}" python benchmarks/bench_adapt.py --device cuda --model default \
-  --frames 100 --json "$OUT_DIR/adapt.json"
+  --frames 100 --profile "${ADAPT_PROFILE:-10}" --json "$OUT_DIR/adapt.json"
 cat "$LOG"

@@ -28,6 +28,13 @@ def test_bench_adapt_measures_and_extrapolates(tmp_path, capsys):
     assert "held-back loss" in capsys.readouterr().out
 
 
+def test_bench_adapt_profile_is_for_cuda_and_counts_steps():
+    mod = load_script("bench_adapt", BENCHMARKS)
+    for bad in (["--profile", "-1"], ["--profile", "3", "--device", "cpu"]):
+        with pytest.raises(SystemExit, match="--profile takes a number of steps"):
+            mod.main(bad)
+
+
 def test_bench_deskew_runs_the_three_ways(tmp_path):
     out = tmp_path / "d.json"
     load_script("bench_deskew", BENCHMARKS).main(

@@ -93,5 +93,6 @@ def test_shared_encoder_rows_and_the_union_of_kernel_spans(tmp_path):
     assert "pairs encoded apart" in rows[2]["method"] and "apart" not in rows[0]["method"]
     with pytest.raises(SystemExit, match="--shared-encoder takes on, off or on,off"):
         mod.main(["--quick", "--shared-encoder", "yes"])
-    assert mod._union_s([(0, 2e6), (1e6, 3e6), (5e6, 6e6), (5.5e6, 5.6e6)]) == pytest.approx(4.0)
-    assert mod._union_s([]) == 0.0
+    from _gpu_timeline import union_s    # on the path once the benchmark is loaded
+    assert union_s([(0, 2e6), (1e6, 3e6), (5e6, 6e6), (5.5e6, 5.6e6)]) == pytest.approx(4.0)
+    assert union_s([]) == 0.0
