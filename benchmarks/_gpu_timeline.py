@@ -29,8 +29,15 @@ def union_s(spans) -> float:
 def kernel_summary(prof, top: int = 8) -> dict:
     """The GPU kernels of a finished ``torch.profiler.profile``: their count, busy seconds
     (union of spans), summed seconds, first-to-last span, per stream, and the ``top``
-    kernel names by summed time."""
-    kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    kernel names by summed time; and the host's CUDA runtime calls (launches, copies,
+    synchronisations) by summed seconds, with the threads that made them."""
+    events = prof.events()
+    kernels = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA]
+    calls, threads = defaultdict(float), defaultdict(set)
+    for e in events:
+        if e.device_type == torch.autograd.DeviceType.CPU and e.name.startswith("cuda"):
+            calls[e.name] += (e.time_range.end - e.time_range.start) * 1e-6
+            threads[e.name].add(e.thread)
     spans = [(e.time_range.start, e.time_range.end) for e in kernels]
     streams, names = defaultdict(list), defaultdict(float)
     for e, sp in zip(kernels, spans):
@@ -44,4 +51,6 @@ def kernel_summary(prof, top: int = 8) -> dict:
             "streams": {str(k): {"kernels": len(v), "busy_s": round(union_s(v), 3)}
                         for k, v in sorted(streams.items(), key=lambda kv: -len(kv[1]))},
             "top_kernels_s": {k: round(v, 4) for k, v in
-                              sorted(names.items(), key=lambda kv: -kv[1])[:top]}}
+                              sorted(names.items(), key=lambda kv: -kv[1])[:top]},
+            "runtime_calls_s": {k: {"s": round(v, 4), "threads": len(threads[k])} for k, v in
+                                sorted(calls.items(), key=lambda kv: -kv[1])[:top]}}

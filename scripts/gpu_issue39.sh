@@ -31,7 +31,7 @@ stamp built
 step() {   # step NAME LIMIT COMMAND...: run COMMAND under LIMIT seconds unless LIMIT is 0
   local name=$1 limit=$2; shift 2
   [ "$limit" -gt 0 ] || return 0
-  timeout "$limit" "$@" 2>&1 | grep -E "^\| |^    |^  |^\{|^==|passed|failed|error|frames/s|ms a frame|steps in|profiled" >> "$LOG"
+  timeout "$limit" "$@" 2>&1 | grep -E "^\| |^E  |^>  |^    |^  |^\{|^==|passed|failed|error|frames/s|ms a frame|steps in|profiled" >> "$LOG"
   stamp "$name (exit ${PIPESTATUS[0]})"
 }
 SIM="--sim-dir /tmp/gpu_issue39_sim"

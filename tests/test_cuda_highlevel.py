@@ -118,8 +118,10 @@ def test_graphed_forward_replays_the_eager_forward(street):
 
 def test_graphed_chain_replays_the_eager_chain(street):
     """GraphedForward.chain (consecutive clouds, each encoded once) is captured and replayed
-    like the pair forward, under keys of its own, and gives the eager pairs' values; a
-    model without forward_chain has no chain."""
+    like the pair forward, under keys of its own, and gives the eager chain's values; those
+    are the eager pairs' up to float rounding (cuBLAS may pick other kernels for the
+    encoder's other row count: on the CPU they are equal bit for bit, tests/test_model.py);
+    a model without forward_chain has no chain."""
     from unpwc_svdlo import ops
     from unpwc_svdlo.data.preprocess import preprocess
     from unpwc_svdlo.model.graphed import GraphedForward
@@ -130,7 +132,10 @@ def test_graphed_chain_replays_the_eager_chain(street):
     gf = GraphedForward(model)
     with torch.inference_mode():
         with ops.unchecked():
-            want = model(p[:-1], n[:-1], p[1:], n[1:])
+            want = model.forward_chain(p, n)
+            pairs = model(p[:-1], n[:-1], p[1:], n[1:])
+        for x, y in zip([want.R, want.T], [pairs.R, pairs.T]):
+            assert float((x - y).abs().max()) < 1e-4, float((x - y).abs().max())
         for i in range(3):
             got = gf.chain(p, n)
             for x, y in zip([got.R, got.T, *got.flows], [want.R, want.T, *want.flows]):
