@@ -6,11 +6,11 @@
 For each model (the shipped weights): the median forward time of a batch of frame pairs
 (the batch ``Odometry.run`` sends on CUDA; on CUDA also with the kernels' data checks off,
 as one chain of consecutive clouds (``forward_chain``, each cloud encoded once, as
-``Odometry.run`` sends its batches) and replayed from a CUDA graph), then one profiled forward with the ops ranked by
-their own device time (self CUDA time on a GPU, self CPU time on the CPU), and the same
-forward with TF32 matmuls and under bf16 autocast timed beside it, each with its largest
-pose difference from float32 (whether reduced precision is a road to issue 6's 200
-frames/s; nothing here changes what ``Odometry`` runs). A diagnosis tool, not a claim:
+``Odometry.run`` sends its batches) and replayed from a CUDA graph), then one profiled
+forward with the ops ranked by their own device time (self CUDA time on a GPU, self CPU
+time on the CPU), and the same forward with TF32 matmuls and under bf16 autocast timed
+beside it, each with its largest pose difference from float32 (whether reduced precision
+is a road to issue 6's 200 frames/s; nothing here changes what ``Odometry`` runs). A diagnosis tool, not a claim:
 speed claims live in bench_odometry.py.
 """
 

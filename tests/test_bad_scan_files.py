@@ -225,7 +225,9 @@ def test_run_with_bad_frames_raise_stops_and_keeps_the_frames_done(root, tmp_pat
 def test_run_interrupted_writes_the_frames_done_and_exits_130(root, tmp_path, weights,
                                                                monkeypatch):
     fail_at(monkeypatch, "000004.bin", KeyboardInterrupt())
-    r = run_cli(root, tmp_path / "out", weights)
+    # One pair a batch: Ctrl-C stops at once, and the frames of a batch still being gathered
+    # (up to batch_size - 1 of them, read but not yet through the network) are not done.
+    r = run_cli(root, tmp_path / "out", weights, "--batch-size", "1")
     assert r.exit_code == 130, r.output
     assert "interrupted" in r.output and "4 of 6 frames done" in r.output
     kitti, (_, tum), cfg, metrics = outputs(tmp_path / "out")

@@ -155,6 +155,21 @@ def test_batched_run_equals_frame_by_frame(street, batch):
         make_odo(batch_size=0)
 
 
+def test_default_batch_size_by_device_and_network():
+    """batch_size=None: 16 pairs on CUDA; on the CPU 8 for a network of at most 4096
+    level-0 points (lite, whose batched ops fill the cores better), 1 for larger ones."""
+    from unpwc_svdlo.odometry import CPU_BATCH, default_batch_size
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert default_batch_size(ModelConfig.lite(), cpu) == CPU_BATCH == 8
+    assert default_batch_size(ModelConfig(), cpu) == 1
+    assert default_batch_size(ModelConfig(), cuda) == default_batch_size(ModelConfig.lite(),
+                                                                         cuda) == 16
+    assert make_odo().batch_size == 8 and make_odo(batch_size=2).batch_size == 2
+    big = dict(TINY.to_dict(), num_points=[4160, 64, 32, 16])
+    with pytest.warns(UserWarning, match="randomly initialised"):
+        assert Odometry(ModelConfig(**big), device="cpu", refine=None).batch_size == 1
+
+
 def test_ground_truth_motion_gives_ground_truth_trajectory(street):
     scans, poses, _ = street
     stand_in = GroundTruthStandIn(scans, poses)
@@ -499,13 +514,14 @@ def test_run_reads_ahead_boundedly(street):
             yield scans[i % len(scans)]
 
     w = DEFAULT_WORKERS      # the staged runner's preparing threads, each with one in hand
+    # One pair a network call: the bounds count frames in the queues, not a batch's.
     for stage, bound in ((None, 2 + 1), (True, 2 + w * max(1, 2 // w) + w + 1)):
         pulled[0], ahead_seen[:] = 0, []
-        odo = pipelined(stage, model=Watch())
+        odo = pipelined(stage, model=Watch(), batch_size=1)
         odo.run(frames(10), progress=False, prefetch=2)
         assert max(ahead_seen) <= bound and max(ahead_seen) >= 2
         pulled[0], ahead_seen[:] = 0, []
-        odo = make_odo(model=Watch())
+        odo = make_odo(model=Watch(), batch_size=1)
         odo.run(frames(3), progress=False, prefetch=0)
         assert max(ahead_seen) == 0
 

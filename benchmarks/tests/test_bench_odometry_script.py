@@ -19,7 +19,7 @@ def test_breakdown_writes_the_runner_timeline_beside_the_row(tmp_path, capsys):
     mod = load()
     out = tmp_path / "o.json"
     mod.main(["--quick", "--no-kiss", "--breakdown", "--threads", "1", "--frames", "4",
-              "--json", str(out)])
+              "--batch-size", "1", "--json", str(out)])
     rows = json.loads(out.read_text())["rows"]
     piped = [r for r in rows if r["prefetch"] != 0]
     assert len(piped) == 1 and "breakdown" not in [r for r in rows if r["prefetch"] == 0][0]

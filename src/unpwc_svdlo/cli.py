@@ -43,8 +43,8 @@ REFINE = typer.Option("none" if DEFAULT_REFINE is None else DEFAULT_REFINE,
                       "ICP against a local map; none: the learned network alone (the paper's "
                       "method).")
 PROGRESS = typer.Option(True, help="Show progress bars (on stderr).")
-BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA, "
-                     "1 on the CPU).")
+BATCH = typer.Option(None, min=1, help="Frame pairs per network call (default: 16 on CUDA; "
+                     "on the CPU 8 for lite, 1 for the default model).")
 PASSES = typer.Option(1, min=1, help="Network passes a frame pair: pass n runs on frame k "
                       "moved by the motion of the passes before (1: the paper's single pass).")
 DESKEW = typer.Option(False, help="Deskew each raw scan (points fired across the sweep) with "

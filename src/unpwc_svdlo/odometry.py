@@ -31,8 +31,9 @@ from unpwc_svdlo.model.passes import check_passes
 from unpwc_svdlo.runners import Runner, make_runner, unreadable_frame
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
-__all__ = ["DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry", "Trajectory",
-           "WEIGHTS_DIR", "degeneracy_score", "load_weights", "resolve_device"]
+__all__ = ["CPU_BATCH", "DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry",
+           "Trajectory", "WEIGHTS_DIR", "default_batch_size", "degeneracy_score",
+           "load_weights", "resolve_device"]
 
 REFINE = (None, "p2pl")
 # The mode of Odometry(...), from_pretrained() and the `run` and `demo` commands when none is
@@ -54,6 +55,21 @@ def pretrained_name() -> str:
     of :data:`PREFERRED` that is shipped."""
     return next((n for n in PREFERRED if (Path(WEIGHTS_DIR) / f"{n}.pt").is_file()),
                 PREFERRED[0])
+
+
+# run's batches on the CPU: a small network's ops fill few cores better in batches; the
+# default model's larger clouds outgrow the caches instead (docs/odometry.md, "Batches in
+# `run`").
+CPU_BATCH, CPU_BATCH_MAX_POINTS = 8, 4096
+
+
+def default_batch_size(config: ModelConfig, device: torch.device) -> int:
+    """Frame pairs :meth:`Odometry.run` sends at once when ``batch_size`` is None: 16 on
+    CUDA; on the CPU :data:`CPU_BATCH` for a network of at most
+    :data:`CPU_BATCH_MAX_POINTS` level-0 points (lite), else 1."""
+    if torch.device(device).type == "cuda":
+        return 16
+    return CPU_BATCH if config.num_points[0] <= CPU_BATCH_MAX_POINTS else 1
 
 
 class Odometry:
@@ -80,9 +96,11 @@ class Odometry:
         refine_config: the hybrid mode's :class:`RefineConfig`.
         model: a ready module with UnPWCSVDLO's call signature instead of building one
             (a custom or stand-in network); ``weights``, when given, are loaded into it.
-        batch_size: frame pairs ``run`` sends through the network at once (default 16 on
-            CUDA, 1 on the CPU); the poses are the same as frame-by-frame ``step``. The
-            hybrid mode always goes frame by frame.
+        batch_size: frame pairs ``run`` sends through the network at once (default
+            :func:`default_batch_size`: 16 on CUDA; on the CPU 8 for a network of at most
+            4096 level-0 points, such as lite, else 1); the poses are the same as
+            frame-by-frame ``step``. The hybrid mode's refinement always goes frame by
+            frame.
         cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
             size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`): the
             same kernels and poses, launched at once instead of one by one. None (the
@@ -150,7 +168,7 @@ class Odometry:
         self.refine = refine
         self._refinement = MapRefinement(refine_config) if refine else None
         if batch_size is None:
-            batch_size = 16 if self.device.type == "cuda" else 1
+            batch_size = default_batch_size(config, self.device)
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"Odometry: batch_size must be a positive int, got {batch_size!r}")
         self.batch_size = batch_size
