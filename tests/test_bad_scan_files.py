@@ -207,6 +207,17 @@ def test_run_skips_an_unreadable_scan_and_exits_3(root, tmp_path, weights):
     assert cfg["bad_frames"] == "skip" and metrics["frames"] == 6
 
 
+def test_run_precision_is_recorded_and_checked(root, tmp_path, weights):
+    """--precision bfloat16 runs (the config says so); a bad value is one error line."""
+    r = run_cli(root, tmp_path / "out", weights, "--precision", "bfloat16")
+    assert r.exit_code in (0, 3), r.output
+    cfg = json.loads((tmp_path / "out" / "00_config.json").read_text())
+    assert cfg["precision"] == "bfloat16"
+    bad = run_cli(root, tmp_path / "bad", weights, "--precision", "half")
+    errors = [ln for ln in bad.output.splitlines() if ln.startswith("error:")]
+    assert bad.exit_code == 1 and len(errors) == 1 and "precision must be one of" in errors[0]
+
+
 def test_run_with_bad_frames_raise_stops_and_keeps_the_frames_done(root, tmp_path, weights):
     r = run_cli(root, tmp_path / "out", weights, "--bad-frames", "raise")
     errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]

@@ -1081,3 +1081,28 @@ def test_the_estimator_directly_gives_steps_poses(street):
     odo.step(scans[0])
     # the pose is the motion projected onto SE(3) once more: equal to float64 precision
     np.testing.assert_allclose(odo.step(scans[1]), got.motion, rtol=0, atol=1e-12)
+
+
+def test_precision_bfloat16_runs_the_network_under_autocast_on_the_cpu(street, monkeypatch):
+    """precision='bfloat16': the network's layers compute in bfloat16 (autocast), its poses
+    stay float32 and near the float32 run's; bad values, CUDA and a CPU without native
+    bfloat16 are told in one line (a warning for the last)."""
+    from unpwc_svdlo import odometry as odo_mod
+    scans = street[0][:5]
+    dtypes = []
+    model = tiny_model()
+    model.encoder.level0.register_forward_hook(lambda m, a, out: dtypes.append(out.dtype))
+    low = make_odo(model=model, precision="bfloat16")
+    assert low.precision == "bfloat16" and make_odo().precision == "float32"
+    traj = low.run(scans, progress=False)
+    assert dtypes and set(dtypes) == {torch.bfloat16}
+    ref = make_odo().run(scans, progress=False)
+    assert np.isfinite(traj.poses).all()
+    assert np.abs(traj.poses[:, :3, 3] - ref.poses[:, :3, 3]).max() < 0.5
+    with pytest.raises(ValueError, match="precision must be one of"):
+        make_odo(precision="float16")
+    with pytest.raises(ValueError, match="precision='bfloat16' is for the CPU"):
+        odo_mod.check_precision("bfloat16", torch.device("cuda"))
+    monkeypatch.setattr(odo_mod, "native_bf16", lambda: False)
+    with pytest.warns(UserWarning, match="no native bfloat16"):
+        make_odo(precision="bfloat16")

@@ -226,7 +226,7 @@ def _trajectory(odo, frames, refine: str | None, progress: bool) -> np.ndarray:
                      preprocess=odo.preprocess_config, bad_frames="skip",
                      degeneracy_threshold=odo.degeneracy_threshold, min_points=odo.min_points,
                      refine_config=cfg, batch_size=odo.batch_size, passes=odo.passes,
-                     deskew=odo.deskew)
+                     deskew=odo.deskew, precision=getattr(odo, "precision", "float32"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")     # bad frames were reported by the preprocessing
         traj = other.run(frames, progress=progress)

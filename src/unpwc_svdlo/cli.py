@@ -199,6 +199,10 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         refine: Optional[str] = REFINE, device: str = DEVICE,
         batch_size: Optional[int] = BATCH, passes: int = PASSES, deskew: bool = DESKEW,
         refine_deskew: bool = REFINE_DESKEW,
+        precision: str = typer.Option(
+            "float32", help="The network's forward: float32, or bfloat16 on a CPU with "
+            "native bfloat16 (faster; the network alone less accurate, the hybrid mode "
+            "about as accurate: docs/odometry.md, 'Precision')."),
         bad_frames: str = typer.Option(
             "skip", callback=check_bad_frames,
             help=f"skip: a scan that cannot be read or used gets the constant-velocity guess, "
@@ -218,7 +222,8 @@ def run(out: Path = typer.Option(..., help="Where poses, plot, metrics go."),
         with reported("run"):
             sequence = open_input(data, seq, scans, poses, bag, topic, pcap, meta)
             odo, used = make_odometry(weights, lite, config, device, refine, "run",
-                                      batch_size, bad_frames, passes, deskew, refine_deskew)
+                                      batch_size, bad_frames, passes, deskew, refine_deskew,
+                                      precision)
             name = sequence.name
             cfg = odometry_config(odo, command="run", weights=used,
                                   input=str(getattr(sequence, "path", scans or data)),

@@ -243,7 +243,7 @@ def load_train_config(path: Path | None):
 def make_odometry(weights: Path | None, lite: bool, config: Path | None, device: str,
                   refine: str | None, command: str, batch_size: int | None = None,
                   bad_frames: str = "skip", passes: int = 1, deskew: bool = False,
-                  refine_deskew: bool = False):
+                  refine_deskew: bool = False, precision: str = "float32"):
     """``(Odometry, what weights)`` from ``--weights`` (one's own checkpoint) or else the
     shipped weights: ``lite`` with ``--lite``, otherwise what
     :meth:`Odometry.from_pretrained` picks (``odometry.PREFERRED``). ``refine_deskew``:
@@ -255,7 +255,7 @@ def make_odometry(weights: Path | None, lite: bool, config: Path | None, device:
 
     cfg = load_train_config(config)
     kw = dict(device=device, refine=refine, bad_frames=bad_frames, passes=passes,
-              deskew=deskew)
+              deskew=deskew, precision=precision)
     if refine_deskew:
         if refine is None:
             raise CliError("--refine-deskew deskews the hybrid mode's refinement; it needs "
@@ -300,7 +300,8 @@ def odometry_config(odo, **extra) -> dict:
          "preprocess": dataclasses.asdict(odo.preprocess_config), "refine": odo.refine,
          "bad_frames": odo.bad_frames, "degeneracy_threshold": odo.degeneracy_threshold,
          "batch_size": getattr(odo, "batch_size", 1), "passes": getattr(odo, "passes", 1),
-         "deskew": getattr(odo, "deskew", False)}
+         "deskew": getattr(odo, "deskew", False),
+         "precision": getattr(odo, "precision", "float32")}
     if odo.local_map is not None:
         d["refine_config"] = dataclasses.asdict(odo.local_map.cfg)
     d.update({k: str(v) if isinstance(v, Path) else v for k, v in extra.items()})

@@ -32,7 +32,7 @@ from unpwc_svdlo.runners import Runner, make_runner, unreadable_frame
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["CPU_BATCH", "DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry",
-           "Trajectory", "WEIGHTS_DIR", "default_batch_size", "degeneracy_score",
+           "PRECISIONS", "Trajectory", "WEIGHTS_DIR", "default_batch_size", "degeneracy_score",
            "load_weights", "resolve_device"]
 
 REFINE = (None, "p2pl")
@@ -61,6 +61,33 @@ def pretrained_name() -> str:
 # default model's larger clouds outgrow the caches instead (docs/odometry.md, "Batches in
 # `run`").
 CPU_BATCH, CPU_BATCH_MAX_POINTS = 8, 4096
+
+
+PRECISIONS = ("float32", "bfloat16")
+
+
+def native_bf16() -> bool:
+    """Whether this CPU runs bfloat16 matmuls natively (oneDNN's check)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def check_precision(precision, device: torch.device) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS` and runs on ``device``, else
+    ValueError naming the problem; a warning where the CPU lacks native bfloat16."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"Odometry: precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "bfloat16":
+        if torch.device(device).type != "cpu":
+            raise ValueError("Odometry: precision='bfloat16' is for the CPU; on CUDA it made "
+                             "the forward slower, so the network runs in float32 there")
+        if not native_bf16():
+            warnings.warn("Odometry: this CPU has no native bfloat16 (AVX512-BF16 or AMX); "
+                          "precision='bfloat16' will be slower than float32 here",
+                          stacklevel=3)
+    return precision
 
 
 def default_batch_size(config: ModelConfig, device: torch.device) -> int:
@@ -116,6 +143,11 @@ class Odometry:
             mode's map both get the deskewed points). For raw scans, whose columns fire
             across the sweep; off by default. Frames then go through the network one pair
             at a time, since each scan waits for the motion before it.
+        precision: the network's forward in ``"float32"`` (the default) or, on the CPU,
+            under ``"bfloat16"`` autocast (its matmuls in bfloat16, the pose solves in
+            float32): faster on CPUs with native bfloat16 (AVX512-BF16, AMX), slower on
+            others, and the network alone less accurate (docs/odometry.md, "Precision").
+            Not on CUDA, where it made the forward slower.
     """
 
     def __init__(self, config: ModelConfig | None = None, weights=None, *, device="auto",
@@ -124,7 +156,8 @@ class Odometry:
                  bad_frames: str = "skip", degeneracy_threshold: float = DEGENERACY_THRESHOLD,
                  min_points: int | None = None, refine_config: RefineConfig | None = None,
                  model: torch.nn.Module | None = None, batch_size: int | None = None,
-                 cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False):
+                 cuda_graphs: bool | None = None, passes: int = 1, deskew: bool = False,
+                 precision: str = "float32"):
         if refine not in REFINE:
             raise ValueError(f"Odometry: refine must be one of {REFINE}, got {refine!r}")
         if bad_frames not in BAD_FRAMES:
@@ -175,10 +208,13 @@ class Odometry:
         if cuda_graphs is not None and not isinstance(cuda_graphs, bool):
             raise ValueError(f"Odometry: cuda_graphs must be None, True or False, got "
                              f"{cuda_graphs!r}")
+        self.precision = check_precision(precision, self.device)
         # The network's call: its kernels unchecked (the clouds come from our preprocessing,
         # and every pose is checked by the estimator), from CUDA graphs when asked.
         self.estimator = Estimator(
-            graphed_or_eager(self.model, self.device, cuda_graphs), prep, self.device,
+            graphed_or_eager(self.model, self.device, cuda_graphs,
+                             torch.bfloat16 if self.precision == "bfloat16" else None),
+            prep, self.device,
             passes=passes, min_points=c0 // 4 if min_points is None else int(min_points),
             bad_frames=bad_frames, degeneracy_threshold=degeneracy_threshold, deskew=deskew,
             post_steps=[self._refinement] if self._refinement else [])

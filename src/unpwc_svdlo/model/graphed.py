@@ -18,6 +18,7 @@ replay run under), the same shapes, and no host-side branching on tensor values.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Callable
 
@@ -130,20 +131,25 @@ class GraphedForward:
         return self._graphs[key]
 
 
-def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool | None
-                     ) -> Callable:
+def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool | None,
+                     autocast: torch.dtype | None = None) -> Callable:
     """The forward ``Odometry`` calls, always under ``ops.unchecked()``: on CUDA a
     :class:`GraphedForward` for every batch size when ``enabled`` is True, for batches of one
-    pair when it is None (``step`` and the hybrid mode), none when False."""
-    if enabled is not False and device.type == "cuda":
+    pair when it is None (``step`` and the hybrid mode), none when False. ``autocast``: a
+    dtype to run the eager forward under ``torch.autocast`` (the CPU's bfloat16)."""
+    if enabled is not False and device.type == "cuda" and autocast is None:
         return GraphedForward(model, max_batch=None if enabled else 1)
 
+    def scope():
+        return torch.autocast(device.type, dtype=autocast) if autocast is not None \
+            else contextlib.nullcontext()
+
     def eager(*args):
-        with ops.unchecked():
+        with ops.unchecked(), scope():
             return model(*args)
     if hasattr(model, "forward_chain"):
         def chain(points, normals):
-            with ops.unchecked():
+            with ops.unchecked(), scope():
                 return model.forward_chain(points, normals)
         eager.chain = chain
     return eager
