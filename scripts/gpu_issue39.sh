@@ -9,7 +9,8 @@
 #      batch's pairs sharing their encoding and encoded apart, 3 runs each, then one run
 #      under the profiler (the GPU's busy time);                           NET_S (150)
 #   2b. one batched forward of each model profiled (profile_model.py), log only; PROFILE_S (60)
-#   3. the same with CUDA graphs for every batch (2 threads);              GRAPHS_S (120)
+#   3. the same with CUDA graphs for every batch ($GRAPHS_WORKERS threads, default 2;
+#      models $GRAPHS_MODELS, default both);                              GRAPHS_S (120)
 #   4. the hybrid mode: network thread on, with and without the timeline,
 #      and off (60 frames);                                               HYBRID_S (80 each)
 #   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
@@ -43,8 +44,8 @@ step "network alone, eager" "${NET_S:-150}" python benchmarks/bench_odometry.py 
 step "model profile" "${PROFILE_S:-60}" python benchmarks/profile_model.py --device cuda \
   --models default,lite --batch 16 --top 12
 step "network alone, graphs" "${GRAPHS_S:-120}" python benchmarks/bench_odometry.py \
-  --device cuda --frames 200 --models default,lite --no-kiss --repeat 3 --workers 2 \
-  --cuda-graphs $SIM --json "$OUT_DIR/net_graphs.json"
+  --device cuda --frames 200 --models "${GRAPHS_MODELS:-default,lite}" --no-kiss --repeat 3 \
+  --workers "${GRAPHS_WORKERS:-2}" --cuda-graphs $SIM --json "$OUT_DIR/net_graphs.json"
 # The per-stage timeline's own cost on the hybrid rows: the same run with and without it
 # (the third row, the network thread off, goes to the log only: eight files at most).
 for way in "network-thread" "network-thread --breakdown" "no-network-thread --breakdown"; do
