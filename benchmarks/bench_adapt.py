@@ -5,7 +5,8 @@ sequence's ground truth, to t_rel): unsupervised fine-tuning on a simulated or g
                                      [--data ROOT --seq NAME] [--scene urban] [--sensor hdl64]
                                      [--seed 0] [--sim-dir DIR] [--steps N] [--time-budget S]
                                      [--azimuth-steps N]
-                                     [--threads N] [--score] [--profile N] [--json out.json]
+                                     [--threads N] [--score] [--profile N] [--peer]
+                                     [--json out.json]
 
 Targets (docs/benchmarks.md): the default model adapts on 1000 frames in at most 2 minutes on
 one H100; lite on 200 frames in at most 10 minutes on 2 CPU cores, each with adapt's default
@@ -20,7 +21,11 @@ drive before and after and prints t_rel against the ground truth (not counted in
 The shipped weights are adapted in memory only; nothing is written. ``--profile N`` (CUDA):
 after the timed run, N more steps of adapt under torch.profiler, printing the ops by their
 own CUDA time and by their own CPU time and how long the GPU was busy (a diagnosis of where
-a step's time goes, not a speed).
+a step's time goes, not a speed). ``--peer``: the same adaptation once more, from the same
+weights, with every step's loss read back from the device at once
+(``adapt.LOSS_READ_EVERY = 1``) and the backward formulas of knn and group re-checking their
+forward's indices (``ops._registrations.BACKWARD_CHECKS``): the row the host waits removed
+are measured against, in the same run.
 """
 
 from __future__ import annotations
@@ -39,9 +44,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _gpu_timeline import activities, kernel_summary  # noqa: E402
 from bench_kernels import cpu_model  # noqa: E402
 
+from unpwc_svdlo import adapt as adapt_mod  # noqa: E402
 from unpwc_svdlo import build_info  # noqa: E402
 from unpwc_svdlo import odometry as odo_mod  # noqa: E402
 from unpwc_svdlo.data import open_sequence, simulate  # noqa: E402
+from unpwc_svdlo.ops import _registrations  # noqa: E402
 
 TARGETS = {("cuda", "default"): (1000, 120.0, "one H100, default model, 1000 frames"),
            ("cpu", "lite"): (200, 600.0, "2 CPU cores, lite model, 200 frames")}
@@ -93,6 +100,28 @@ def profile_steps(odo, seq, steps: int, top: int = 15) -> dict:
     return out
 
 
+def peer_run(args, seq) -> dict:
+    """The same adaptation from the same weights, every step's loss read at once and the
+    backward re-checking the forward's indices (module settings put back after it)."""
+    odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+    saved = adapt_mod.LOSS_READ_EVERY, _registrations.BACKWARD_CHECKS
+    adapt_mod.LOSS_READ_EVERY, _registrations.BACKWARD_CHECKS = 1, True
+    try:
+        if args.device == "cuda":
+            torch.cuda.synchronize()
+        s = odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False)
+    finally:
+        adapt_mod.LOSS_READ_EVERY, _registrations.BACKWARD_CHECKS = saved
+    train_s = s.seconds - s.preprocess_seconds
+    out = dict(what="every loss read at once, the backward re-checking indices",
+               seconds=s.seconds, steps=s.steps, train_s=round(train_s, 2),
+               s_per_step=round(train_s / s.steps, 3) if s.steps else None,
+               loss_after=s.loss_after)
+    print(f"peer: {s.steps} steps in {s.seconds:.1f} s ({out['s_per_step']} s a step)",
+          flush=True)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -113,6 +142,8 @@ def main(argv=None):
     p.add_argument("--score", action="store_true", help="t_rel before and after")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="CUDA: N more adapt steps under torch.profiler, ops ranked")
+    p.add_argument("--peer", action="store_true",
+                   help="once more with every loss read at once and the backward checked")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if (args.data is None) != (args.seq is None):
@@ -135,6 +166,7 @@ def main(argv=None):
         s = odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False)
         after = t_rel(odo, seq) if args.score else None
         profiled = profile_steps(odo, seq, args.profile) if args.profile else None
+        peer = peer_run(args, seq) if args.peer else None
     train_s = s.seconds - s.preprocess_seconds
     row = dict(machine=machine, threads=torch.get_num_threads(), device=args.device,
                model=args.model, frames=s.frames, steps=s.steps, batch=s.batch_size,
@@ -156,6 +188,9 @@ def main(argv=None):
         row["target_note"] = f"{est:.0f} s ({note}): " + ("met" if est <= limit else "missed")
     if profiled is not None:
         row["profile"] = profiled
+    if peer is not None:
+        row["peer"] = peer
+        row["vs_peer"] = round(peer["seconds"] / s.seconds, 3)
     print(json.dumps(row), flush=True)
     print(f"\n{s.message}")
     if "target_note" in row:

@@ -14,7 +14,8 @@
 #   4. the hybrid mode: network thread on, with and without the timeline,
 #      and off (60 frames);                                               HYBRID_S (80 each)
 #   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
-#   6. adapt on the default model (bench_adapt.py, 100 frames), then $ADAPT_PROFILE (10)
+#   6. adapt on the default model (bench_adapt.py, $ADAPT_FRAMES (100) frames; its peer row
+#      too: every loss read at once, the backward re-checking), then $ADAPT_PROFILE (10)
 #      steps of it profiled;                                                ADAPT_S (150)
 # A step's limit of 0 skips it.
 #   bash scripts/gpu_issue39.sh OUT_DIR
@@ -58,5 +59,5 @@ done
 step "refinement profile" "${PROF_S:-40}" python benchmarks/profile_refine.py --device cuda \
   --frames 30 --json "$OUT_DIR/refine.json"
 step "adapt" "${ADAPT_S:-150}" python benchmarks/bench_adapt.py --device cuda --model default \
-  --frames 100 --profile "${ADAPT_PROFILE:-10}" --json "$OUT_DIR/adapt.json"
+  --frames "${ADAPT_FRAMES:-100}" --profile "${ADAPT_PROFILE:-10}" --peer --json "$OUT_DIR/adapt.json"
 cat "$LOG"

@@ -2,7 +2,9 @@
 (held-back pairs pick the weights kept, the shipped weights are never written, short or bad
 input refused in one line) and the checkpoint round trip."""
 
+import dataclasses
 import hashlib
+import math
 import types
 import warnings
 
@@ -115,6 +117,57 @@ def test_a_rising_held_back_loss_keeps_the_earlier_state(frames, monkeypatch):
     assert s.loss_after == min(losses.values()) == losses[s.kept_step] < s.loss_last
     assert same_state(state_of(odo), snaps[s.kept_step])
     assert f"rose after step {s.kept_step}: that state kept" in s.message
+
+
+def small_batches(monkeypatch, size=2):
+    """adapt's recipe with batches of ``size`` pairs: 10 pairs trained on, 5 steps an epoch."""
+    real = adapt_module.training_config
+
+    def recipe(odo):
+        cfg, source = real(odo)
+        return dataclasses.replace(cfg, batch_size=size), source
+    monkeypatch.setattr(adapt_module, "training_config", recipe)
+
+
+def test_reading_the_losses_a_few_steps_at_a_time_changes_nothing(frames, monkeypatch):
+    """The steps' losses read back every step or three at a time: the same summary (every
+    evaluation, the training losses' means) and the same weights, bit for bit."""
+    small_batches(monkeypatch)
+    runs = []
+    for every in (1, 3):
+        monkeypatch.setattr(adapt_module, "LOSS_READ_EVERY", every)
+        odo = make_odo()
+        s = odo.adapt(frames, steps=7, progress=False)
+        runs.append((s, state_of(odo)))
+    (a, wa), (b, wb) = runs
+    assert a.steps == b.steps == 7 and a.batch_size == 2
+    strip = [{k: v for k, v in h.items() if k != "seconds"} for h in a.history]
+    assert strip == [{k: v for k, v in h.items() if k != "seconds"} for h in b.history]
+    assert [h["step"] for h in a.history] == [0, 5, 7]
+    assert (a.loss_after, a.kept_step) == (b.loss_after, b.kept_step)
+    assert same_state(wa, wb)
+
+
+def test_a_non_finite_loss_stops_at_the_next_read_and_keeps_the_best_state(frames,
+                                                                            monkeypatch):
+    """The second step's loss is NaN; its losses are read three steps at a time, so the run
+    stops after step 3, and the weights go back to the last state evaluated (the initial
+    one: no epoch ended)."""
+    small_batches(monkeypatch)
+    monkeypatch.setattr(adapt_module, "LOSS_READ_EVERY", 3)
+    odo = make_odo()
+    before = state_of(odo)
+    real, count = adapt_module.optimisation_step, [0]
+
+    def poisoned(*a, **kw):
+        out = real(*a, **kw)
+        count[0] += 1
+        return dataclasses.replace(out, total=out.total * math.nan) if count[0] == 2 else out
+    monkeypatch.setattr(adapt_module, "optimisation_step", poisoned)
+    s = odo.adapt(frames, steps=8, progress=False)
+    assert s.stopped == "non-finite loss" and s.steps == 3 and count[0] == 3
+    assert s.kept == "initial" and math.isnan(s.loss_last)
+    assert same_state(state_of(odo), before)
 
 
 def test_a_loss_that_never_falls_leaves_the_weights_as_they_were(frames):

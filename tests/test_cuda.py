@@ -524,6 +524,38 @@ def _opcheck_cases():
     }
 
 
+def test_backward_formulas_do_not_recheck_the_forwards_indices(monkeypatch):
+    """knn's and group's backward through autograd read nothing back from the device (no
+    synchronising call under torch's sync debug mode) and give the gradients the re-checking
+    backward gives; the thread's check setting is as it was after them."""
+    from unpwc_svdlo.ops import _registrations as reg
+
+    torch.manual_seed(0)
+    base = [torch.randn(2, n, c, dtype=torch.float64, device=DEV) for n, c in
+            ((24, 3), (32, 3), (32, 5))]
+
+    def grads():
+        q, r, f = (t.clone().requires_grad_() for t in base)
+        with ops.unchecked():
+            d, idx = ops.knn(q, r, 4)
+            g = ops.group(f, idx)
+        (d.sum() + (g ** 2).sum()).backward()
+        return q.grad, r.grad, f.grad
+
+    monkeypatch.setattr(reg, "BACKWARD_CHECKS", True)
+    want = grads()
+    monkeypatch.setattr(reg, "BACKWARD_CHECKS", False)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        got = grads()
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert ops._checked()
+
+
 @pytest.mark.parametrize("name", ["farthest_point_sample", "knn", "group", "voxel_mean",
                                   "estimate_normals", "p2pl_solve", "knn_backward",
                                   "group_backward", "p2pl_solve_backward"])

@@ -49,6 +49,11 @@ MIN_FRAMES = 6          # the fewest frames adapt takes: 5 pairs, one of them he
 HOLD_EVERY = 10         # every 10th pair (at least one) is held back, never trained on
 DEFAULT_EPOCHS = 5      # steps=None: this many passes over the pairs trained on
 CHECKS = (None, "hybrid")   # adapt(check=...): none, or against the hybrid mode's trajectory
+# The steps' losses are read back from the device this many at a time (and at every epoch's
+# end): each read makes the host wait for the device, so reading every step's would stop it
+# from queueing the next step while the GPU runs this one. A non-finite loss then ends the
+# training up to this many steps later; the state kept is the best evaluated one either way.
+LOSS_READ_EVERY = 10
 # The network side of PreprocessConfig: taken from the Odometry, so that adaptation trains on
 # the clouds inference makes; the loss side comes from the recipe.
 _NETWORK_FIELDS = ("drop_lowest", "voxel_size", "num_points", "normal_k")
@@ -315,6 +320,18 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
         return total / len(held_idx)
 
     step, stopped, sums, history, bar = 0, "steps", [], [], None
+    pending = []      # the latest steps' losses, on the device, not yet read
+
+    def read_losses() -> bool:
+        """The pending losses into ``sums`` (one wait for the device); False if one of them
+        is not finite."""
+        values = torch.stack(pending).tolist() if pending else []
+        pending.clear()
+        for value in values:
+            if not math.isfinite(value):
+                return False
+            sums.append(value)
+        return True
 
     def evaluate() -> float:
         loss = held_loss()
@@ -341,20 +358,23 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
                     break
                 model.train()
                 items = [train_set[int(i)] for i in order[b * batch:(b + 1) * batch]]
+                finite = True
                 try:
                     loss = optimisation_step(model, optimizer,
                                              to_device(collate_pairs(items), dev), amp,
                                              cfg.unchecked_kernels)
-                    value = float(loss.total.detach())
+                    pending.append(loss.total.detach())
                 except ValueError as err:
                     if not _non_finite(err):
                         raise
-                    value = math.nan
+                    finite = False
                 step += 1
-                if not math.isfinite(value):
+                if not finite or len(pending) >= LOSS_READ_EVERY or step == steps or \
+                        step % per_epoch == 0:
+                    finite = read_losses() and finite
+                if not finite:
                     stopped = "non-finite loss"
                     break
-                sums.append(value)
                 if bar is not None:
                     bar.update(1)
                 if step == steps:
@@ -364,6 +384,8 @@ def adapt(odo, frames, *, steps: int | None = None, time_budget: float | None = 
                     if last < best[0]:
                         best = (last, step, _snapshot(model))
             epoch += 1
+        if not read_losses():                        # a time budget's last steps
+            stopped = "non-finite loss"
         if stopped == "non-finite loss":
             last = math.nan
         elif step > history[-1]["step"]:

@@ -27,7 +27,8 @@ import torch
 
 from unpwc_svdlo import ops
 from unpwc_svdlo.data.deskew import deskew
-from unpwc_svdlo.registration import IcpConfig, RadiusIndex, icp, to_device
+from unpwc_svdlo._device import to_device
+from unpwc_svdlo.registration import IcpConfig, RadiusIndex, icp
 
 __all__ = ["LocalMap", "MapRefinement", "RefineConfig", "parse_refine_config"]
 

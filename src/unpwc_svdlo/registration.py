@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from unpwc_svdlo import ops
+from unpwc_svdlo._device import to_device
 from unpwc_svdlo.geometry import kabsch, pose_from_x
 
 __all__ = ["METHODS", "IcpConfig", "RadiusIndex", "icp", "to_device"]
@@ -80,14 +81,6 @@ class RadiusIndex:
         return torch.ops.unpwc_svdlo.radius_nearest(
             query.contiguous(), self.sorted_points, self.keys, self.order, self.origin,
             self.dims, self.radius)
-
-
-def to_device(t: torch.Tensor, device: torch.device) -> torch.Tensor:
-    """A small CPU tensor on ``device``: on CUDA through pinned memory without waiting (a
-    copy from pageable memory may wait for the device's queue)."""
-    if device.type != "cuda":
-        return t.to(device)
-    return t.pin_memory().to(device, non_blocking=True)
 
 
 def _gicp(src: torch.Tensor, tgt: torch.Tensor, init: np.ndarray, cfg: IcpConfig) -> np.ndarray:

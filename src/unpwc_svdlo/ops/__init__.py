@@ -37,7 +37,9 @@ def unchecked() -> Iterator[None]:
     non-finite solutions for non-finite systems; but nothing raises, so check the results
     (Odometry checks every pose it returns). The shape, dtype and device checks stay, the CPU
     kernels always check (their checks cost no wait), and other threads are not affected
-    (autograd's backward runs checked). Nests; the previous setting comes back on exit.
+    (autograd's backward runs checked, but for the index checks of knn's and group's
+    backward, which re-check nothing their forward did not make or check). Nests; the
+    previous setting comes back on exit.
     """
     before = unpwc_svdlo._ext._C._data_checks()
     unpwc_svdlo._ext._C._set_data_checks(False)

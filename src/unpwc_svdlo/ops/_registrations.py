@@ -2,6 +2,14 @@
 
 The fakes give torch.compile / FakeTensor the output shapes; the backward formulas call the
 compiled backward ops, so gradients run in C++ (or CUDA) too.
+
+The backward formulas of ``knn`` and ``group`` call their backward ops without the
+data-dependent index checks (on CUDA each reads a flag back from the device, a wait in the
+middle of the backward): the indices are the forward's own, which that forward made
+(``knn``) or was given and checked or was told to trust (``group``), and autograd refuses a
+saved tensor changed in place since. Called directly, the backward ops check as every op
+does. :data:`BACKWARD_CHECKS` set to True makes the formulas check again (the peer row of
+``benchmarks/bench_adapt.py``).
 """
 
 from __future__ import annotations
@@ -9,7 +17,23 @@ from __future__ import annotations
 import torch
 from torch.library import register_autograd, register_fake
 
+import unpwc_svdlo._ext
+
 _ops = torch.ops.unpwc_svdlo
+BACKWARD_CHECKS = False   # re-check the forward's indices in knn's and group's backward
+
+
+class _ForwardsIndices:
+    """The block of a backward formula: its ops skip the index checks on this thread unless
+    :data:`BACKWARD_CHECKS` (the previous setting comes back on exit)."""
+
+    def __enter__(self):
+        self.before = unpwc_svdlo._ext._C._data_checks()
+        if not BACKWARD_CHECKS:
+            unpwc_svdlo._ext._C._set_data_checks(False)
+
+    def __exit__(self, *exc):
+        unpwc_svdlo._ext._C._set_data_checks(self.before)
 _NORMAL_EQS = 27  # upper triangle of A^T W A (21) and A^T W b (6)
 
 
@@ -90,7 +114,8 @@ def _knn_setup(ctx, inputs, output):
 
 def _knn_backward(ctx, grad_dist, grad_idx):
     query, ref, idx = ctx.saved_tensors
-    gq, gr = _ops.knn_backward(grad_dist, query, ref, idx)
+    with _ForwardsIndices():
+        gq, gr = _ops.knn_backward(grad_dist, query, ref, idx)
     return gq, gr, None
 
 
@@ -105,7 +130,8 @@ def _group_setup(ctx, inputs, output):
 
 def _group_backward(ctx, grad):
     (idx,) = ctx.saved_tensors
-    return _ops.group_backward(grad, idx, ctx.n), None
+    with _ForwardsIndices():
+        return _ops.group_backward(grad, idx, ctx.n), None
 
 
 register_autograd("unpwc_svdlo::group", _group_backward, setup_context=_group_setup)

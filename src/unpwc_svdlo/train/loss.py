@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from unpwc_svdlo import ops
+from unpwc_svdlo._device import to_device
 
 __all__ = ["LossResult", "loss_normals", "pad_clouds", "point_to_plane_residuals",
            "unsupervised_loss"]
@@ -64,7 +65,7 @@ def pad_clouds(clouds: list[torch.Tensor], *others: list[torch.Tensor]):
         raise ValueError("pad_clouds: an empty cloud cannot be padded")
     m = max(sizes)
     device = clouds[0].device
-    lengths = torch.tensor(sizes, device=device)
+    lengths = to_device(torch.tensor(sizes), device)
     rows = torch.arange(m, device=device)
     mask = rows[None, :] < lengths[:, None]
     out = []

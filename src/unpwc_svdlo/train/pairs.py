@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from unpwc_svdlo._device import to_device
 from unpwc_svdlo.data import open_sequence, prepare_for_loss, preprocess
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.geometry import euler_to_matrix
@@ -317,7 +318,8 @@ class FramePairs(Dataset):
                     aug.drop_lowest_extra_max * q, aug.dropout_max * f, aug.range_noise_m, gen)
         if height != 0.0:   # another mounting height: every cloud's z
             for key in _POINT_KEYS:
-                item[key] = item[key] + item[key].new_tensor([0.0, 0.0, height])
+                shift = torch.tensor([0.0, 0.0, height], dtype=item[key].dtype)
+                item[key] = item[key] + to_device(shift, item[key].device)
         if yaw != 0.0:   # one turn about z for every cloud of the pair
             _turn(item, _CLOUD_KEYS, yaw)
         if turn != 0.0:  # the pair's yaw changes by -turn
@@ -348,14 +350,14 @@ def _thinned(points: torch.Tensor, normals: torch.Tensor, lowest: float, dropout
     if lowest > 0:
         cut = min(int(n * lowest), n - 3)
         keep = torch.sort(torch.argsort(points[:, 2], stable=True)[cut:]).values
-    if dropout > 0:
-        kept = keep[(torch.rand(keep.shape[0], generator=gen) >= dropout).to(dev)]
-        keep = kept if kept.shape[0] >= 3 else keep[:3]
+    if dropout > 0:   # the kept positions found on the host: no wait for the device
+        kept = torch.nonzero(torch.rand(keep.shape[0], generator=gen) >= dropout).view(-1)
+        keep = keep[to_device(kept, dev)] if kept.shape[0] >= 3 else keep[:3]
     if keep.shape[0] < n:
         idx = keep[torch.arange(n, device=dev) % keep.shape[0]]
         points, normals = points[idx], normals[idx]
     if noise > 0:
-        step = torch.randn(n, 1, generator=gen).to(dev, points.dtype) * (noise / 20.0)
+        step = to_device(torch.randn(n, 1, generator=gen).to(points.dtype), dev) * (noise / 20.0)
         points = points + points * step      # r * step along the unit ray p / r
     return points, normals
 
@@ -366,8 +368,12 @@ def _turn(item: dict, keys: tuple[str, ...], angle: float, axis: int = 2) -> Non
     euler = [0.0, 0.0, 0.0]
     euler[axis] = angle
     r_t = euler_to_matrix(torch.tensor(euler, dtype=torch.float64)).T
+    on = {}       # one copy per dtype and device (to a GPU without waiting for it)
     for key in keys:
-        item[key] = item[key] @ r_t.to(item[key].dtype).to(item[key].device)
+        t = item[key]
+        if (t.dtype, t.device) not in on:
+            on[t.dtype, t.device] = to_device(r_t.to(t.dtype), t.device)
+        item[key] = t @ on[t.dtype, t.device]
 
 
 def _split(item: dict, angle: float, axis: int) -> None:
