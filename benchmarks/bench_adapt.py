@@ -25,7 +25,8 @@ a step's time goes, not a speed). ``--peer``: the same adaptation once more, fro
 weights, with every step's loss read back from the device at once
 (``adapt.LOSS_READ_EVERY = 1``) and the backward formulas of knn and group re-checking their
 forward's indices (``ops._registrations.BACKWARD_CHECKS``): the row the host waits removed
-are measured against, in the same run.
+are measured against, in the same run. With it both ways run three untimed steps first, then
+``--repeat`` (2) timed runs each, in turn, from fresh weights; the fastest of each is reported.
 """
 
 from __future__ import annotations
@@ -100,7 +101,26 @@ def profile_steps(odo, seq, steps: int, top: int = 15) -> dict:
     return out
 
 
-def peer_run(args, seq) -> dict:
+def timed_adapt(args, seq, odo):
+    """``(summary, odo)`` of one adaptation of ``odo`` on ``seq`` with the options given."""
+    if args.device == "cuda":
+        torch.cuda.synchronize()
+    return odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False), odo
+
+
+def warm_up(args, seq) -> None:
+    """Three steps of each way, untimed (the allocator's blocks, cuBLAS's handles, the
+    pinned pool), so that neither timed way pays them."""
+    for way in (timed_adapt, peer_run):
+        odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+        if way is timed_adapt:
+            odo.adapt(seq, steps=3, progress=False)
+        else:
+            peer_run(argparse.Namespace(**{**vars(args), "steps": 3, "time_budget": None}),
+                     seq, quiet=True)
+
+
+def peer_run(args, seq, quiet=False) -> dict:
     """The same adaptation from the same weights, every step's loss read at once and the
     backward re-checking the forward's indices (module settings put back after it)."""
     odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
@@ -117,8 +137,9 @@ def peer_run(args, seq) -> dict:
                seconds=s.seconds, steps=s.steps, train_s=round(train_s, 2),
                s_per_step=round(train_s / s.steps, 3) if s.steps else None,
                loss_after=s.loss_after)
-    print(f"peer: {s.steps} steps in {s.seconds:.1f} s ({out['s_per_step']} s a step)",
-          flush=True)
+    if not quiet:
+        print(f"peer: {s.steps} steps in {s.seconds:.1f} s ({out['s_per_step']} s a step)",
+              flush=True)
     return out
 
 
@@ -143,7 +164,9 @@ def main(argv=None):
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="CUDA: N more adapt steps under torch.profiler, ops ranked")
     p.add_argument("--peer", action="store_true",
-                   help="once more with every loss read at once and the backward checked")
+                   help="also with every loss read at once and the backward checked")
+    p.add_argument("--repeat", type=int, default=2,
+                   help="with --peer: timed runs of each way, in turn (the fastest kept)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if (args.data is None) != (args.seq is None):
@@ -161,12 +184,22 @@ def main(argv=None):
         seq = sequence(args, tmp)
         odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
         before = t_rel(odo, seq) if args.score else None
-        if args.device == "cuda":
-            torch.cuda.synchronize()
-        s = odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False)
+        if args.peer:       # both ways timed after the same warm-up, in turn, best kept
+            warm_up(args, seq)
+            runs, peers = [], []
+            for _ in range(args.repeat):
+                runs.append(timed_adapt(args, seq, odo_mod.Odometry.from_pretrained(
+                    device=args.device, name=args.model)))
+                peers.append(peer_run(args, seq))
+            runs.sort(key=lambda r: r[0].seconds)
+            s, odo = runs[0]
+            peer = min(peers, key=lambda r: r["seconds"])
+            peer["seconds_runs"] = [r["seconds"] for r in peers]
+        else:
+            s, odo = timed_adapt(args, seq, odo)
+            peer = None
         after = t_rel(odo, seq) if args.score else None
         profiled = profile_steps(odo, seq, args.profile) if args.profile else None
-        peer = peer_run(args, seq) if args.peer else None
     train_s = s.seconds - s.preprocess_seconds
     row = dict(machine=machine, threads=torch.get_num_threads(), device=args.device,
                model=args.model, frames=s.frames, steps=s.steps, batch=s.batch_size,

@@ -221,7 +221,7 @@ def main(argv=None):
     p.add_argument("out", type=Path)
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
     p.add_argument("--seqs", default="", help="sequences of the role (default: all, the "
-                   "tunnel too)")
+                   "tunnel too; none: only the --real scans)")
     p.add_argument("--role", choices=("test", "val"), default="test",
                    help="test sequences (the default) or the validation ones, to choose on")
     p.add_argument("--real", type=Path, default=None)
@@ -256,7 +256,7 @@ def main(argv=None):
                  "network passes a pair)")
     every = split_names("cross-domain", a.role) + (
         split_names("cross-domain", "other") if a.role == "test" else [])
-    names = a.seqs.split(",") if a.seqs else every
+    names = [] if a.seqs == "none" else a.seqs.split(",") if a.seqs else every
     bad = [n for n in names if n not in every]
     if bad:
         sys.exit(f"cross_domain: unknown {a.role} sequences {bad}; known: {', '.join(every)}")

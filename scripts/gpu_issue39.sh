@@ -5,9 +5,10 @@
 # .carry/_C.so for the next fresh machine) and one JSON a benchmark:
 #   1. the CUDA tests (pytest -m cuda $TEST_PATHS, default tests), summary in the log;
 #                                                                           TESTS_S (240)
-#   2. the network alone, eager, 1 and 2 preparing threads ($NET_WORKERS), each with the
-#      batch's pairs sharing their encoding and encoded apart, 3 runs each, then one run
-#      under the profiler (the GPU's busy time);                           NET_S (150)
+#   2. the network alone ($NET_MODELS, default both), eager, 1 and 2 preparing threads
+#      ($NET_WORKERS), each with the batch's pairs sharing their encoding and encoded apart
+#      ($NET_SHARED, default on,off), 3 runs each, then one run under the profiler (the
+#      GPU's busy time);                                                   NET_S (150)
 #   2b. one batched forward of each model profiled (profile_model.py), log only; PROFILE_S (60)
 #   3. the same with CUDA graphs for every batch ($GRAPHS_WORKERS threads, default 2;
 #      models $GRAPHS_MODELS, default both);                              GRAPHS_S (120)
@@ -40,8 +41,8 @@ SIM="--sim-dir /tmp/gpu_issue39_sim"
 step "cuda tests" "${TESTS_S:-240}" python -m pytest -q -p no:cacheprovider -m cuda \
   ${TEST_PATHS:-tests}
 step "network alone, eager" "${NET_S:-150}" python benchmarks/bench_odometry.py --device cuda \
-  --frames 200 --models default,lite --no-kiss --repeat 3 --workers "${NET_WORKERS:-1,2}" \
-  --shared-encoder on,off --breakdown --device-timeline $SIM --json "$OUT_DIR/net_eager.json"
+  --frames 200 --models "${NET_MODELS:-default,lite}" --no-kiss --repeat 3 \
+  --workers "${NET_WORKERS:-1,2}" --shared-encoder "${NET_SHARED:-on,off}" --breakdown --device-timeline $SIM --json "$OUT_DIR/net_eager.json"
 step "model profile" "${PROFILE_S:-60}" python benchmarks/profile_model.py --device cuda \
   --models default,lite --batch 16 --top 12
 step "network alone, graphs" "${GRAPHS_S:-120}" python benchmarks/bench_odometry.py \

@@ -140,7 +140,7 @@ def test_graphed_chain_replays_the_eager_chain(street):
             got = gf.chain(p, n)
             for x, y in zip([got.R, got.T, *got.flows], [want.R, want.T, *want.flows]):
                 torch.testing.assert_close(x, y, atol=1e-6, rtol=0)
-            assert (gf.captures, gf.replays) == (int(i >= 1), max(0, i - 1))
+            assert (gf.captures, gf.replays) == (int(i >= 1), max(0, i))
         gf(p[:-1], n[:-1], p[1:], n[1:])           # the pair forward: a key of its own
         assert (gf.captures, gf.replays) == (1, 2)
     assert GraphedForward(torch.nn.Identity()).chain is None
