@@ -20,6 +20,7 @@ from torch.library import register_autograd, register_fake
 import unpwc_svdlo._ext
 
 _ops = torch.ops.unpwc_svdlo
+_NORMAL_EQS = 27  # upper triangle of A^T W A (21) and A^T W b (6)
 BACKWARD_CHECKS = False   # re-check the forward's indices in knn's and group's backward
 
 
@@ -34,7 +35,6 @@ class _ForwardsIndices:
 
     def __exit__(self, *exc):
         unpwc_svdlo._ext._C._set_data_checks(self.before)
-_NORMAL_EQS = 27  # upper triangle of A^T W A (21) and A^T W b (6)
 
 
 @register_fake("unpwc_svdlo::farthest_point_sample")
