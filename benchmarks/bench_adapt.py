@@ -3,7 +3,8 @@ sequence's ground truth, to t_rel): unsupervised fine-tuning on a simulated or g
 
     python benchmarks/bench_adapt.py [--device cpu|cuda] [--model lite|default] [--frames 200]
                                      [--data ROOT --seq NAME] [--scene urban] [--sensor hdl64]
-                                     [--seed 0] [--sim-dir DIR] [--steps N] [--time-budget S]
+                                     [--seed 0] [--sim-dir DIR] [--sim-workers N]
+                                     [--steps N] [--time-budget S]
                                      [--azimuth-steps N]
                                      [--threads N] [--score] [--profile N] [--peer]
                                      [--json out.json]
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -75,7 +77,8 @@ def sequence(args, tmp: str):
     if not mark.is_file():
         t0 = time.perf_counter()
         simulate(root, seq="00", frames=args.frames, seed=args.seed, scene=args.scene,
-                 sensor=args.sensor, azimuth_steps=args.azimuth_steps)
+                 sensor=args.sensor, azimuth_steps=args.azimuth_steps,
+                 workers=args.sim_workers)
         mark.write_text("simulated\n")
         print(f"simulated {args.frames} frames ({args.scene}, {args.sensor}) in "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -157,6 +160,9 @@ def main(argv=None):
                    help="columns a sweep (default: the sensor's; fewer: a quick look)")
     p.add_argument("--sim-dir", type=Path, default=None,
                    help="simulate into this folder once and reuse it")
+    p.add_argument("--sim-workers", type=int, default=max(1, (os.cpu_count() or 1) - 1),
+                   help="processes casting the drive's frames (default: the cores but one; "
+                        "the scans are the same)")
     p.add_argument("--steps", type=int, default=None, help="adapt's steps (default: its own)")
     p.add_argument("--time-budget", type=float, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")

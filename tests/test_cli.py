@@ -51,6 +51,11 @@ def test_simulate_then_baseline_follow_the_conventions(tmp_path):
     assert r.exit_code == 0, r.output
     seq = KittiSequence(tmp_path / "root", "03")
     assert len(seq) == 5
+    r = invoke("simulate", "--out", tmp_path / "two", "--seq", "03", "--frames", 5,
+               "--seed", 2, "--workers", 2)                 # frames cast in 2 processes
+    assert r.exit_code == 0, r.output
+    two = KittiSequence(tmp_path / "two", "03")
+    assert len(two) == 5 and all(np.array_equal(a, b) for a, b in zip(seq.scans(), two.scans()))
     r = invoke("baseline", "--method", "po2pl", "--data", tmp_path / "root", "--seq", "3",
                "--out", tmp_path / "out")                      # 3 means sequence 03
     assert r.exit_code == 0, r.output

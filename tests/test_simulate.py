@@ -51,6 +51,20 @@ def test_the_sequence_is_a_function_of_its_seed():
     assert not np.array_equal(a[1], c[1])
 
 
+def test_frames_cast_in_worker_processes_are_the_same_bit_for_bit():
+    """workers=2 splits the frames into two runs cast in processes of their own, each drawing
+    the world again from the config: the scans, poses and drawn parameters equal one
+    process's; a bad worker count is refused in one line."""
+    cfg = SimConfig(frames=5, seed=4, scene="suburban", sensor="vlp16", azimuth_steps=180)
+    one, two = simulate_sequence(cfg), simulate_sequence(cfg, workers=2)
+    assert len(two[0]) == 5 and all(np.array_equal(x, y) for x, y in zip(one[0], two[0]))
+    assert np.array_equal(one[1], two[1]) and np.array_equal(one[2], two[2])
+    assert one.info == two.info
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be an int >= 1"):
+            simulate_sequence(cfg, workers=bad)
+
+
 def test_legacy_scenes_are_the_original_simulator():
     # Point counts and coordinate sums of the original simulator (the code the shipped weights
     # were trained on), recorded when it became the legacy scenes: they must not move.

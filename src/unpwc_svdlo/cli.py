@@ -101,6 +101,8 @@ def simulate(out: Optional[Path] = typer.Option(None, help="Root of the KITTI la
              motion_compensated: bool = typer.Option(
                  False, help="Write scans in the frame's sensor pose, as KITTI odometry does "
                  "(default: raw, each point in the pose of its own firing time)."),
+             workers: int = typer.Option(
+                 1, min=1, help="Processes casting the frames (the scans are the same)."),
              list_: bool = typer.Option(False, "--list", help="List scenes and sensors.")):
     """Simulate a lidar sequence and write it in the KITTI odometry layout."""
     from unpwc_svdlo.data.simulate import SimConfig, choices, simulate_sequence, \
@@ -123,7 +125,7 @@ def simulate(out: Optional[Path] = typer.Option(None, help="Root of the KITTI la
             cfg.check()
         except ValueError as err:   # the library's "simulate: ..." without the repeat
             raise CliError(str(err).removeprefix("simulate: ")) from None
-        result = simulate_sequence(cfg)
+        result = simulate_sequence(cfg, workers)
         folder = write_kitti_layout(out, seq, *result)
         (folder / "simulation.json").write_text(json.dumps(
             {"config": vars(cfg), "drawn": result.info}, indent=1))

@@ -123,11 +123,16 @@ def choices() -> dict:
     return {"scenes": scenes, "sensors": {k: v.description for k, v in SENSORS.items()}}
 
 
-def simulate_sequence(cfg: SimConfig) -> SimResult:
+def simulate_sequence(cfg: SimConfig, workers: int = 1) -> SimResult:
     """Simulate a sequence in memory: a list of (N_i, 4) float32 scans (x, y, z,
     reflectance in the lidar frame), (K, 4, 4) lidar-frame poses (frame i -> frame 0) and
-    (K,) timestamps in seconds, with ``.info``. Deterministic in ``cfg``."""
+    (K,) timestamps in seconds, with ``.info``. Deterministic in ``cfg``: ``workers`` > 1
+    casts the frames in that many processes, with the same result bit for bit (the legacy
+    scenes ignore it). The processes are spawned and import the calling script: call it
+    under ``if __name__ == "__main__":`` there."""
     cfg.check()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"simulate: workers must be an int >= 1, got {workers!r}")
     if cfg.scene in LEGACY_SCENES:
         old = legacy.SimConfig(frames=cfg.frames, seed=cfg.seed,
                                scene=cfg.scene.split("-", 1)[1],
@@ -139,7 +144,7 @@ def simulate_sequence(cfg: SimConfig) -> SimResult:
         dist = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
         return SimResult(scans, poses, stamps, {"scene": cfg.scene, "sensor": "legacy-hdl64",
                                                 "metres": dist})
-    return _simulate(cfg)
+    return _simulate(cfg, workers)
 
 
 def _drive(cfg: SimConfig):
@@ -175,21 +180,29 @@ def drive_metres(cfg: SimConfig) -> float:
     return float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
 
 
-def _simulate(cfg: SimConfig) -> SimResult:
+def _world(cfg: SimConfig) -> tuple:
+    """``(sensor, traffic, weather, ground, path, scene)`` of ``cfg``'s sequence: everything
+    drawn before a ray is cast, the same on every call for one ``cfg``."""
     rng, sensor, traffic, weather, layout, road, ground, path = _drive(cfg)
-    model = sensor.model
     builder = SceneBuilder(rng, road, ground, MARGIN - 125.0,
                            float(path.s.max()) + 125.0, layout.clearance, path, traffic)
     layout.furnish(builder, traffic)
-    scene = builder.build()
+    return sensor, traffic, weather, ground, path, builder.build()
 
-    stamps = np.arange(cfg.frames) / cfg.hz
+
+def _cast(cfg: SimConfig, world: tuple, frames) -> list[np.ndarray]:
+    """The scans of the frames ``frames`` (indices) of ``cfg``'s sequence in ``world``: each
+    frame's draws come from a generator of its own (seeded by the sequence's seed and the
+    frame's index), so any subset of frames casts as it does in the whole sequence."""
+    sensor, _, weather, ground, path, scene = world
+    model = sensor.model
     col_dt = sensor.column_time() / cfg.hz
     true_dirs = sensor.directions(true=True)
     nominal = sensor.directions(true=False)
     el_max = float(np.max(np.abs(sensor.elevation_true)))
     scans = []
-    for i, t in enumerate(stamps):
+    for i in frames:
+        t = i / cfg.hz
         cols = path.poses(t + col_dt, sensor.height, sensor.pitch)
         mid = path.poses(np.array([t]), sensor.height, sensor.pitch)[0]
         rot, org = cols[:, :3, :3], cols[:, :3, 3]
@@ -201,7 +214,7 @@ def _simulate(cfg: SimConfig) -> SimResult:
                       tilt * math.tan(el_max) + 0.5 * float(np.ptp(yaw_c)) + 0.01,
                       float(np.max(np.linalg.norm(org - mid[:3, 3], axis=1))),
                       model.max_range)
-        frng = np.random.default_rng([cfg.seed, 1, i])
+        frng = np.random.default_rng([cfg.seed, 1, int(i)])
         down = np.flatnonzero(sweep.flat[:, 2] < 0.1)
         tg, cg, rg = ground.cast(sweep.ray_origin(down), sweep.flat[down], model.max_range)
         sweep.offer(down, tg, cg, rg)
@@ -215,9 +228,55 @@ def _simulate(cfg: SimConfig) -> SimResult:
         pts = nominal[keep] * rng_m[keep][:, None]
         if cfg.motion_compensated:
             c = np.nonzero(keep)[1]
-            world = np.einsum("nij,nj->ni", rot[c], pts) + org[c]
-            pts = (world - mid[:3, 3]) @ mid[:3, :3]
+            world_pts = np.einsum("nij,nj->ni", rot[c], pts) + org[c]
+            pts = (world_pts - mid[:3, 3]) @ mid[:3, :3]
         scans.append(np.c_[pts, inten[keep]].astype(np.float32))
+    return scans
+
+
+def _cast_part(cfg: SimConfig, frames: list[int]) -> list[np.ndarray]:
+    """A worker's share: the world drawn again from ``cfg`` (the same as the caller's), then
+    its frames cast."""
+    return _cast(cfg, _world(cfg), frames)
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _cast_parallel(cfg: SimConfig, workers: int) -> list[np.ndarray]:
+    """Every frame's scan, the frames split into ``workers`` runs of consecutive frames, each
+    cast in a process of its own. The processes start fresh (spawn: forking a process whose
+    BLAS or OpenMP threads run can hang the child) with one BLAS thread each unless the
+    environment sets its own count, so that the workers share the cores."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from concurrent.futures.process import BrokenProcessPool
+
+    parts = [p.tolist() for p in np.array_split(np.arange(cfg.frames), workers)]
+    unset = [v for v in _THREAD_VARS if v not in os.environ]
+    os.environ.update({v: "1" for v in unset})     # read by the workers as they start
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            return [s for part in ex.map(_cast_part, [cfg] * workers, parts) for s in part]
+    except BrokenProcessPool:
+        raise RuntimeError(
+            "simulate: a worker process ended before casting its frames; with workers > 1 "
+            "the workers are spawned and import the calling script, so call it under `if "
+            "__name__ == '__main__':` (or pass workers=1)") from None
+    finally:
+        for v in unset:
+            os.environ.pop(v, None)
+
+
+def _simulate(cfg: SimConfig, workers: int = 1) -> SimResult:
+    world = _world(cfg)
+    sensor, traffic, weather, _, path, scene = world
+    workers = min(workers, cfg.frames)
+    scans = _cast_parallel(cfg, workers) if workers > 1 else \
+        _cast(cfg, world, range(cfg.frames))
+    stamps = np.arange(cfg.frames) / cfg.hz
     poses = path.poses(stamps, sensor.height, sensor.pitch)
     poses = np.linalg.inv(poses[0]) @ poses
     dist = float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
@@ -240,8 +299,9 @@ def write_kitti_layout(root, seq: str, scans, poses, stamps) -> Path:
 
 
 def simulate(out, seq: str = "00", frames: int = 200, seed: int = 0, scene: str = "urban",
-             **options) -> Path:
+             workers: int = 1, **options) -> Path:
     """Simulate a sequence and write it in the KITTI odometry layout under ``out``; returns
-    the sequence folder. ``options`` are further :class:`SimConfig` fields."""
+    the sequence folder. ``options`` are further :class:`SimConfig` fields; ``workers``:
+    processes casting the frames (:func:`simulate_sequence`)."""
     cfg = SimConfig(frames=frames, seed=seed, scene=scene, **options)
-    return write_kitti_layout(out, seq, *simulate_sequence(cfg))
+    return write_kitti_layout(out, seq, *simulate_sequence(cfg, workers))
