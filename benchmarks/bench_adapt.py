@@ -111,22 +111,23 @@ def timed_adapt(args, seq, odo):
     return odo.adapt(seq, steps=args.steps, time_budget=args.time_budget, progress=False), odo
 
 
+def fresh(args):
+    """The shipped weights of ``args.model`` on ``args.device``, loaded anew."""
+    return odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+
+
 def warm_up(args, seq) -> None:
     """Three steps of each way, untimed (the allocator's blocks, cuBLAS's handles, the
     pinned pool), so that neither timed way pays them."""
-    for way in (timed_adapt, peer_run):
-        odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
-        if way is timed_adapt:
-            odo.adapt(seq, steps=3, progress=False)
-        else:
-            peer_run(argparse.Namespace(**{**vars(args), "steps": 3, "time_budget": None}),
-                     seq, quiet=True)
+    short = argparse.Namespace(**{**vars(args), "steps": 3, "time_budget": None})
+    timed_adapt(short, seq, fresh(args))
+    peer_run(short, seq, quiet=True)
 
 
 def peer_run(args, seq, quiet=False) -> dict:
     """The same adaptation from the same weights, every step's loss read at once and the
     backward re-checking the forward's indices (module settings put back after it)."""
-    odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+    odo = fresh(args)
     saved = adapt_mod.LOSS_READ_EVERY, _registrations.BACKWARD_CHECKS
     adapt_mod.LOSS_READ_EVERY, _registrations.BACKWARD_CHECKS = 1, True
     try:
@@ -188,14 +189,13 @@ def main(argv=None):
           flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_adapt_") as tmp:
         seq = sequence(args, tmp)
-        odo = odo_mod.Odometry.from_pretrained(device=args.device, name=args.model)
+        odo = fresh(args)
         before = t_rel(odo, seq) if args.score else None
         if args.peer:       # both ways timed after the same warm-up, in turn, best kept
             warm_up(args, seq)
             runs, peers = [], []
             for _ in range(args.repeat):
-                runs.append(timed_adapt(args, seq, odo_mod.Odometry.from_pretrained(
-                    device=args.device, name=args.model)))
+                runs.append(timed_adapt(args, seq, fresh(args)))
                 peers.append(peer_run(args, seq))
             runs.sort(key=lambda r: r[0].seconds)
             s, odo = runs[0]

@@ -15,43 +15,13 @@ import torch
 
 import unpwc_svdlo._ext  # noqa: F401  (loads the kernels)
 from unpwc_svdlo.ops import _checks as chk
+from unpwc_svdlo.ops._checks import data_checked as _checked, unchecked  # noqa: F401
 from unpwc_svdlo.ops import _registrations  # noqa: F401  (fake kernels, autograd)
 
 _ops = torch.ops.unpwc_svdlo
 
 __all__ = ["drop_lowest", "estimate_normals", "estimate_normals_at", "farthest_point_sample", "group", "knn",
            "kernel_variant", "p2pl_solve", "unchecked", "voxel_mean"]
-
-
-@contextlib.contextmanager
-def unchecked() -> Iterator[None]:
-    """Skip the CUDA kernels' data-dependent input checks on this thread, for a block of
-    work on tensors known to be good (``Odometry`` runs its network forward this way).
-
-    Every CUDA op checks its inputs' values on the device (non-finite coordinates, indices
-    out of range, negative weights) and reads the result back, which makes each call wait for
-    the GPU: a network forward of about a hundred ops then cannot queue its kernels ahead.
-    Inside this block those checks are not run and nothing is read back. The kernels stay
-    memory-safe: ``group`` gathers zeros for an index out of range, ``knn`` returns indices in
-    range (non-finite distances where the input was not finite), ``p2pl_solve`` returns
-    non-finite solutions for non-finite systems; but nothing raises, so check the results
-    (Odometry checks every pose it returns). The shape, dtype and device checks stay, the CPU
-    kernels always check (their checks cost no wait), and other threads are not affected
-    (autograd's backward runs checked, but for the index checks of knn's and group's
-    backward, which re-check nothing their forward did not make or check). Nests; the
-    previous setting comes back on exit.
-    """
-    before = unpwc_svdlo._ext._C._data_checks()
-    unpwc_svdlo._ext._C._set_data_checks(False)
-    try:
-        yield
-    finally:
-        unpwc_svdlo._ext._C._set_data_checks(before)
-
-
-def _checked() -> bool:
-    """Whether this thread runs the data-dependent checks (False inside :func:`unchecked`)."""
-    return bool(unpwc_svdlo._ext._C._data_checks())
 
 
 @contextlib.contextmanager

@@ -14,27 +14,21 @@ does. :data:`BACKWARD_CHECKS` set to True makes the formulas check again (the pe
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch.library import register_autograd, register_fake
 
-import unpwc_svdlo._ext
+from unpwc_svdlo.ops._checks import unchecked
 
 _ops = torch.ops.unpwc_svdlo
 _NORMAL_EQS = 27  # upper triangle of A^T W A (21) and A^T W b (6)
 BACKWARD_CHECKS = False   # re-check the forward's indices in knn's and group's backward
 
 
-class _ForwardsIndices:
-    """The block of a backward formula: its ops skip the index checks on this thread unless
-    :data:`BACKWARD_CHECKS` (the previous setting comes back on exit)."""
-
-    def __enter__(self):
-        self.before = unpwc_svdlo._ext._C._data_checks()
-        if not BACKWARD_CHECKS:
-            unpwc_svdlo._ext._C._set_data_checks(False)
-
-    def __exit__(self, *exc):
-        unpwc_svdlo._ext._C._set_data_checks(self.before)
+def _forwards_indices():
+    """The block of a backward formula: ``ops.unchecked()`` unless :data:`BACKWARD_CHECKS`."""
+    return contextlib.nullcontext() if BACKWARD_CHECKS else unchecked()
 
 
 @register_fake("unpwc_svdlo::farthest_point_sample")
@@ -114,7 +108,7 @@ def _knn_setup(ctx, inputs, output):
 
 def _knn_backward(ctx, grad_dist, grad_idx):
     query, ref, idx = ctx.saved_tensors
-    with _ForwardsIndices():
+    with _forwards_indices():
         gq, gr = _ops.knn_backward(grad_dist, query, ref, idx)
     return gq, gr, None
 
@@ -130,7 +124,7 @@ def _group_setup(ctx, inputs, output):
 
 def _group_backward(ctx, grad):
     (idx,) = ctx.saved_tensors
-    with _ForwardsIndices():
+    with _forwards_indices():
         return _ops.group_backward(grad, idx, ctx.n), None
 
 
