@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from unpwc_svdlo import Odometry
+from unpwc_svdlo import odometry as odometry_module
 from unpwc_svdlo.data import PreprocessConfig
 from unpwc_svdlo.data.simulate import SimConfig, simulate, simulate_sequence
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
@@ -146,10 +147,11 @@ def test_graphed_chain_replays_the_eager_chain(street):
     assert GraphedForward(torch.nn.Identity()).chain is None
 
 
-def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
+def test_odometry_with_cuda_graphs_gives_the_eager_poses(street, monkeypatch):
     """Odometry(cuda_graphs=True) on CUDA replays graphs (batches of the same size from the
-    second on); its trajectory is the eager one's; by default only one-pair forwards
-    (step) replay, run's batches do not; and cuda_graphs is validated."""
+    second on); its trajectory is the eager one's; by default a small network's batches
+    replay too, a larger one's do not (only its one-pair forwards, step, do); and
+    cuda_graphs is validated."""
     scans, _ = street
     plain = odometry("cuda", batch_size=2, cuda_graphs=False)
     assert not hasattr(plain.forward, "replays")
@@ -159,6 +161,12 @@ def test_odometry_with_cuda_graphs_gives_the_eager_poses(street):
     assert odo.forward.replays >= 1
     np.testing.assert_allclose(graphed.poses, eager.poses, atol=1e-6)
     np.testing.assert_allclose(graphed.score, eager.score, rtol=1e-6)
+    # By default a small network (TINY, like lite) replays run's batches too ...
+    small = odometry("cuda", batch_size=2)
+    np.testing.assert_allclose(small.run(scans, progress=False).poses, eager.poses, atol=1e-6)
+    assert small.forward.replays >= 1 and small.forward.max_batch is None
+    # ... and a larger one (here: TINY counted as large) only its one-pair forwards.
+    monkeypatch.setattr(odometry_module, "GRAPH_BATCH_MAX_POINTS", TINY.num_points[0] - 1)
     default = odometry("cuda", batch_size=2)
     np.testing.assert_allclose(default.run(scans, progress=False).poses, eager.poses, atol=1e-6)
     assert default.forward.replays == 0 and default.forward.max_batch == 1

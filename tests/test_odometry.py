@@ -170,6 +170,19 @@ def test_default_batch_size_by_device_and_network():
         assert Odometry(ModelConfig(**big), device="cpu", refine=None).batch_size == 1
 
 
+def test_default_cuda_graphs_by_device_and_network():
+    """cuda_graphs=None: on CUDA graphs for every batch (True) for a network of at most
+    4096 level-0 points (lite), for one-pair forwards only (None) for larger ones (the
+    default model); nothing on the CPU."""
+    from unpwc_svdlo.odometry import default_cuda_graphs
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert default_cuda_graphs(ModelConfig.lite(), cuda) is True
+    assert default_cuda_graphs(ModelConfig(), cuda) is None
+    assert default_cuda_graphs(ModelConfig.lite(), cpu) is None
+    assert default_cuda_graphs(ModelConfig(num_points=(4096, 1024, 256, 64)), "cuda") is True
+    assert default_cuda_graphs(ModelConfig(num_points=(4160, 1024, 256, 64)), "cuda") is None
+
+
 def test_ground_truth_motion_gives_ground_truth_trajectory(street):
     scans, poses, _ = street
     stand_in = GroundTruthStandIn(scans, poses)

@@ -32,7 +32,8 @@ from unpwc_svdlo.runners import Runner, make_runner, unreadable_frame
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["CPU_BATCH", "DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry",
-           "PRECISIONS", "Trajectory", "WEIGHTS_DIR", "default_batch_size", "degeneracy_score",
+           "PRECISIONS", "Trajectory", "WEIGHTS_DIR", "default_batch_size", "default_cuda_graphs",
+           "degeneracy_score",
            "load_weights", "resolve_device"]
 
 REFINE = (None, "p2pl")
@@ -99,6 +100,21 @@ def default_batch_size(config: ModelConfig, device: torch.device) -> int:
     return CPU_BATCH if config.num_points[0] <= CPU_BATCH_MAX_POINTS else 1
 
 
+# run's batches on CUDA: a small network's eager forward costs the host more than the GPU
+# (its kernels are short and launched one by one), so its batches replay from CUDA graphs;
+# a larger network keeps the GPU busy enough that graphs made its pipeline slower.
+GRAPH_BATCH_MAX_POINTS = 4096
+
+
+def default_cuda_graphs(config: ModelConfig, device: torch.device) -> bool | None:
+    """``cuda_graphs`` when None is given: on CUDA True (graphs for every batch size) for a
+    network of at most :data:`GRAPH_BATCH_MAX_POINTS` level-0 points (lite), else None
+    (graphs for one-pair forwards only)."""
+    if torch.device(device).type == "cuda" and config.num_points[0] <= GRAPH_BATCH_MAX_POINTS:
+        return True
+    return None
+
+
 class Odometry:
     """Lidar odometry with the UnPWC-SVDLO network.
 
@@ -131,9 +147,12 @@ class Odometry:
         cuda_graphs: replay the network's forward from CUDA graphs, one captured per batch
             size on its second use (:class:`unpwc_svdlo.model.graphed.GraphedForward`): the
             same kernels and poses, launched at once instead of one by one. None (the
-            default): for one-pair forwards only (``step``, the hybrid mode), not for
-            ``run``'s batches, where graphs make the pipeline slower (docs/odometry.md);
-            True: for every batch size; False: never.
+            default, :func:`default_cuda_graphs`): on CUDA for every batch size with a
+            network of at most 4096 level-0 points (lite, whose eager batches the host
+            cannot launch as fast as the GPU runs them), else for one-pair forwards only
+            (``step``, the hybrid mode), not for ``run``'s batches, where graphs make the
+            default model's pipeline slower (docs/odometry.md); True: for every batch size;
+            False: never.
         passes: network passes a pair (default 1, the paper's single pass). Pass n runs the
             network on frame k moved by the motion of passes 1..n-1 and composes its answer
             onto it (:mod:`unpwc_svdlo.model.passes`): each pass costs one more forward.
@@ -209,6 +228,8 @@ class Odometry:
             raise ValueError(f"Odometry: cuda_graphs must be None, True or False, got "
                              f"{cuda_graphs!r}")
         self.precision = check_precision(precision, self.device)
+        if cuda_graphs is None:
+            cuda_graphs = default_cuda_graphs(config, self.device)
         # The network's call: its kernels unchecked (the clouds come from our preprocessing,
         # and every pose is checked by the estimator), from CUDA graphs when asked.
         self.estimator = Estimator(

@@ -6,8 +6,10 @@ GPU needs to run them, and in ``Odometry.run`` that host time is shared with the
 prepares the next scans. A CUDA graph captured once per input shape replays the same kernels
 with one launch. :class:`GraphedForward` wraps a model for that. ``Odometry`` replays
 graphs for its one-pair forwards by default (``step``, where the host's launches bound the
-forward) but not for ``run``'s batches, where they made the pipeline slower (the graph's
-dense stream of kernels delays the stage thread's preprocessing; docs/odometry.md). Eager on the first call of
+forward), and for ``run``'s batches too with a small network (lite, whose eager batch costs
+the host more than the GPU); not for the default model's batches, where they made the
+pipeline slower (the graph's dense stream of kernels delays the preparing threads'
+preprocessing; docs/odometry.md). Eager on the first call of
 a shape (which also warms every lazy initialisation up), captured on the second, replayed
 from the third on; any failure to capture falls back to eager calls for good, with a warning.
 
