@@ -189,6 +189,31 @@ def test_bin_size_not_multiple_of_16(tmp_path):
         read_scan(path)
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(0, 300), seed=st.integers(0, 2**31 - 1),
+       bad=st.sampled_from([None, np.nan, np.inf, -np.inf]), huge=st.booleans())
+def test_bin_read_equals_the_bytes_and_refuses_exactly_the_non_finite(tmp_path_factory, n, seed,
+                                                                      bad, huge):
+    """A .bin scan reads as its bytes (little-endian float32 quadruples), writable; it is
+    refused exactly when some value (reflectance too) is NaN or inf, also among values as
+    large as float32 holds (whose sum overflows float32)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(0, 30, (n, 4)).astype(np.float32)
+    if huge and n:
+        pts[rng.random((n, 4)) < 0.5] = np.float32(3.0e38)
+    if bad is not None and n:
+        pts[rng.integers(n), rng.integers(4)] = bad
+    path = tmp_path_factory.mktemp("bin") / "s.bin"
+    path.write_bytes(pts.astype("<f4").tobytes())
+    if bad is not None and n:
+        with pytest.raises(ValueError, match=r"s\.bin.*NaN or inf"):
+            read_scan(path)
+        return
+    got = read_scan(path)
+    assert got.dtype == np.float32 and got.shape == (n, 4) and got.flags.writeable
+    np.testing.assert_array_equal(got, np.frombuffer(path.read_bytes(), "<f4").reshape(-1, 4))
+
+
 @pytest.mark.parametrize("suffix,ascii_", [(".bin", False), (".npy", False), (".ply", False),
                                            (".ply", True), (".pcd", False), (".pcd", True)])
 @pytest.mark.parametrize("bad", [np.nan, np.inf])

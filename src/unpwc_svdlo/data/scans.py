@@ -55,12 +55,19 @@ def _finish(path, xyz: np.ndarray, refl: np.ndarray | None) -> np.ndarray:
 # ---------------------------------------------------------------------------- .bin / .npy
 
 def _read_bin(path: Path) -> np.ndarray:
-    raw = path.read_bytes()
-    if len(raw) % 16:
-        raise _fail(path, f"size {len(raw)} bytes is not a multiple of 16 (4 float32 a "
+    # Read once, straight into the array that is returned (no copy), and checked in one
+    # pass: the float64 sum of float32 values cannot overflow, so it is finite exactly when
+    # every value is; only a file that fails is looked at again, to say where.
+    size = path.stat().st_size
+    if size % 16:
+        raise _fail(path, f"size {size} bytes is not a multiple of 16 (4 float32 a "
                           "point); the file is truncated or not a KITTI .bin scan")
-    pts = np.frombuffer(raw, dtype="<f4").reshape(-1, 4)
-    return _finish(path, pts[:, :3], pts[:, 3])
+    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    if pts.size * 4 != size:   # the file changed under us
+        raise _fail(path, f"read {pts.size * 4} bytes of {size}")
+    if not np.isfinite(pts.sum(dtype=np.float64)):
+        return _finish(path, pts[:, :3], pts[:, 3])    # raises, naming the first bad point
+    return pts if pts.dtype == np.float32 else pts.astype(np.float32)
 
 
 def _read_npy(path: Path) -> np.ndarray:
