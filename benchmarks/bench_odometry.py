@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import tempfile
@@ -180,7 +181,8 @@ def throughput(args, device: str) -> list[dict]:
         root = Path(args.sim_dir) / f"frames_{args.frames}" if args.sim_dir else Path(tmp)
         kept = args.sim_dir is not None and (root / "done").is_file()
         if not kept:
-            simulate(root, seq="00", frames=args.frames, seed=5, scene="legacy-street")
+            simulate(root, seq="00", frames=args.frames, seed=5, scene="legacy-street",
+                     workers=args.sim_workers)
             if args.sim_dir is not None:
                 (root / "done").write_text("simulate seq 00, seed 5\n")
         seq = open_sequence(root, "00")
@@ -381,6 +383,9 @@ def main(argv=None):
     p.add_argument("--sim-dir", type=Path, default=None,
                    help="throughput: simulate the drive into this folder once and reuse it "
                         "in later runs with the same --frames (default: a temporary folder)")
+    p.add_argument("--sim-workers", type=int, default=max(1, (os.cpu_count() or 1) - 1),
+                   help="throughput: processes casting the drive's frames (default: the cores "
+                        "but one; the scans are the same)")
     p.add_argument("--passes", default="1",
                    help="throughput: network passes a pair, comma-separated (a row each)")
     p.add_argument("--deskew", action="store_true",
