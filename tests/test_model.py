@@ -121,6 +121,35 @@ def test_chain_equals_its_pairs(clouds, seed, head):
         torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-6)
 
 
+@settings(max_examples=6, deadline=None)
+@given(pairs=st.integers(1, 3), seed=st.integers(0, 1000),
+       head=st.sampled_from(["multi_svd_refine", "svd_po2pl", "mlp"]))
+def test_encode_then_decode_equals_forward(pairs, seed, head):
+    """decode(encode(a), encode(b)) is forward(a, b): the encoder sees each cloud alone, so a
+    frame encoded once serves both pairs it is in."""
+    torch.manual_seed(seed)
+    model = UnPWCSVDLO(ModelConfig(head=head, **TINY)).eval()
+    p, n = _chain(pairs + 1, seed)
+    with torch.no_grad():
+        got = model.decode(model.encode(p[:-1], n[:-1]), model.encode(p[1:], n[1:]))
+        want = model(p[:-1], n[:-1], p[1:], n[1:])
+    assert got.levels == want.levels
+    for x, y in zip([*got.rotations, *got.translations, *got.flows, *got.points],
+                    [*want.rotations, *want.translations, *want.flows, *want.points]):
+        torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-6)
+
+
+def test_decode_refuses_pyramids_of_different_sizes():
+    model = UnPWCSVDLO(ModelConfig(**TINY)).eval()
+    p, n = _chain(3, 0)
+    with torch.no_grad():
+        a, b = model.encode(p[:2], n[:2]), model.encode(p[:1], n[:1])
+        with pytest.raises(ValueError, match="2 source clouds against 1 target clouds"):
+            model.decode(a, b)
+        with pytest.raises(ValueError, match=r"points must have shape \(B, 256, 3\)"):
+            model.encode(p[:, :100], n[:, :100])
+
+
 def test_chain_gradients_reach_every_parameter_like_pairs():
     """A chain trains like its pairs: the same loss, the same gradients (each cloud's
     encoding gets the gradient of both pairs it is in)."""

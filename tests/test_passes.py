@@ -212,3 +212,54 @@ def test_shared_encoder_gives_the_poses_of_separate_pairs(drive, passes):
     # passes run on moved sources, as separate pairs.
     assert sizes[0][0] == 3 and sizes[1][0] == 4
     assert sum(sizes[0]) < sum(sizes[1])
+
+
+@pytest.mark.parametrize("passes", [1, 2])
+def test_one_pair_at_a_time_encodes_each_frame_once(drive, passes):
+    """One pair at a time on the CPU (batch 1, the default model's run there, and step),
+    each frame's encoding is kept for the next pair: every good frame goes through the
+    encoder once for the first pass (the later passes run on moved sources), and the poses,
+    scores and flags are those of the pairs encoded apart, bit for bit, with a bad frame
+    among them too."""
+    scans = list(drive) + [drive[2].copy()]
+    scans[3] = np.full_like(scans[3], np.nan)          # a bad frame: the pairs skip it
+    runs, calls = [], []
+    for shared in (True, False):
+        odo = _odometry(passes=passes, batch_size=1)
+        odo.estimator.shared_encoder = shared
+        calls.append([])
+        hook = odo.model.encoder.register_forward_hook(
+            lambda mod, args, out, s=calls[-1]: s.append(args[0].shape[0]))
+        with pytest.warns(UserWarning, match="frame 3"):
+            runs.append(odo.run(scans, progress=False, prefetch=0))
+        hook.remove()
+    on, off = runs
+    assert np.array_equal(on.poses, off.poses) and on.skipped.tolist() == off.skipped.tolist()
+    assert np.array_equal(on.score, off.score, equal_nan=True) and on.skipped[3]
+    pairs = 4                                  # (0,1) (1,2) (2,4) (4,5)
+    # Kept: five good frames encoded once each; a later pass encodes its pair's two clouds.
+    assert sorted(calls[0]) == [1] * 5 + [2] * (pairs * (passes - 1))
+    assert calls[1] == [2] * (pairs * passes)             # apart: both clouds, every pass
+    stepper = _odometry(passes=passes)
+    with pytest.warns(UserWarning, match="frame 3"):
+        stepped = np.stack([stepper.step(s) for s in scans])
+    assert np.array_equal(stepped, on.poses)
+
+
+def test_a_kept_encoding_is_not_used_after_the_weights_change(drive):
+    """Weights changed in place between two frames (as adapt's steps or load_state_dict
+    change them): the next pair encodes its source again with the new weights, giving
+    the pose of the pairs encoded apart."""
+    poses = []
+    for shared in (True, False):
+        odo = _odometry()
+        odo.estimator.shared_encoder = shared
+        got = [odo.step(drive[0]), odo.step(drive[1])]
+        with torch.no_grad():
+            for p in odo.model.parameters():
+                p.mul_(1.01)
+        got += [odo.step(s) for s in drive[2:]]
+        poses.append(np.stack(got))
+    assert np.array_equal(poses[0], poses[1])
+    fresh = _odometry()
+    assert not np.array_equal(poses[0][2:], np.stack([fresh.step(s) for s in drive])[2:])

@@ -69,6 +69,10 @@ class PreparedScan:
     #: what the post-steps that begin early (``PostStep.begins_early``) made of ``raw`` at
     #: preparation, one entry a post-step (None for the others); None where none does
     states: tuple | None = None
+    #: the network's encoding of this scan, kept by :meth:`Estimator.estimate` for the next
+    #: pair where the forward can encode and decode apart (one pair at a time on the CPU):
+    #: ``(weights key, pyramid)``; None until then
+    encoding: tuple | None = None
 
     def without_raw(self) -> "PreparedScan":
         return dataclasses.replace(self, raw=None) if self.raw is not None else self
@@ -252,7 +256,12 @@ class Estimator:
         # and advance's own pairs; a replayed CUDA graph's output is overwritten by the
         # next replay of its shape).
         with self._forward_lock:
-            first = chain(cp, cn) if chain is not None else None
+            if chain is not None:
+                first = chain(cp, cn)
+            elif len(prevs) == 1 and self.shared_encoder and hasattr(self.forward, "encode"):
+                first = self._decode_kept(prevs[0], curs[0])
+            else:
+                first = None
             mats, ok_pose, ok_eig, eig = self._forward_pairs(sp, sn, tp, tn, first)
         res = []
         for j in range(len(prevs)):
@@ -265,6 +274,19 @@ class Estimator:
                 res.append(Estimate(nearest_rigid(np.linalg.inv(mats[j])),
                                     degeneracy_score(eig[j], sp.shape[1])))
         return res
+
+    def _decode_kept(self, prev: PreparedScan, cur: PreparedScan):
+        """The network's output for one pair, the source's encoding taken from the pair
+        before when it was made with the weights as they are (each frame is then encoded
+        once, not twice); the target's kept for the next pair. The same values as the
+        pair's forward (the encoder works on each cloud alone)."""
+        fwd = self.forward
+        key = fwd.weights_key()
+        if prev.encoding is None or prev.encoding[0] != key:
+            prev.encoding = (key, fwd.encode(prev.points[None], prev.normals[None]))
+        cur.encoding = (key, fwd.encode(cur.points[None], cur.normals[None]))
+        prev.encoding, src = None, prev.encoding[1]   # a frame is a pair's source once
+        return fwd.decode(src, cur.encoding[1])
 
     def _forward_pairs(self, sp, sn, tp, tn, first=None):
         """The network on stacked pairs (``first``: its first pass's output, when made

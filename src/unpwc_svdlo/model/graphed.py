@@ -154,4 +154,19 @@ def graphed_or_eager(model: torch.nn.Module, device: torch.device, enabled: bool
             with ops.unchecked(), scope():
                 return model.forward_chain(points, normals)
         eager.chain = chain
+    if device.type == "cpu" and hasattr(model, "encode") and hasattr(model, "decode"):
+        # One pair at a time (the default model's batches on the CPU, step): the estimator
+        # keeps each frame's encoding for the next pair (Estimator.estimate). On CUDA the
+        # batches are chains and one-pair forwards replay graphs, so this stays off there.
+        def encode(points, normals):
+            with ops.unchecked(), scope():
+                return model.encode(points, normals)
+
+        def decode(src, tgt):
+            with ops.unchecked(), scope():
+                return model.decode(src, tgt)
+        eager.encode, eager.decode = encode, decode
+        # What a kept encoding was made with: the parameters' storage and in-place versions
+        # (adapt's steps and load_state_dict change them).
+        eager.weights_key = lambda: tuple((p.data_ptr(), p._version) for p in model.parameters())
     return eager

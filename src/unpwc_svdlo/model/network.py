@@ -163,7 +163,23 @@ class UnPWCSVDLO(nn.Module):
         b = src_pts.shape[0]
         both = self.encoder(torch.cat([src_pts, tgt_pts]).contiguous(),
                             torch.cat([src_nrm, tgt_nrm]).contiguous())
-        return self._decode(both, slice(0, b), slice(b, 2 * b))
+        return self._decode(both, slice(0, b), both, slice(b, 2 * b))
+
+    def encode(self, points: torch.Tensor, normals: torch.Tensor) -> Pyramid:
+        """The encoder's pyramid of B clouds (B, C0, 3) float32, for :meth:`decode`. The
+        encoder works on each cloud alone, so a frame's pyramid serves both pairs it is in:
+        ``decode(encode(a), encode(b))`` is ``forward(a..., b...)``."""
+        self._check(points, normals, names=("points", "normals"))
+        return self.encoder(points.contiguous(), normals.contiguous())
+
+    def decode(self, src: Pyramid, tgt: Pyramid) -> ModelOutput:
+        """The pairs ``(src row j, tgt row j)`` from two pyramids of :meth:`encode` with the
+        same number of clouds."""
+        b = src.points[0].shape[0]
+        if tgt.points[0].shape[0] != b:
+            raise ValueError(f"UnPWCSVDLO.decode: {b} source clouds against "
+                             f"{tgt.points[0].shape[0]} target clouds")
+        return self._decode(src, slice(0, b), tgt, slice(0, b))
 
     def forward_chain(self, points, normals) -> ModelOutput:
         """The pairs of B+1 consecutive clouds, ``(points[j], points[j+1])`` for j < B, each
@@ -176,12 +192,14 @@ class UnPWCSVDLO(nn.Module):
                              f"{points.shape[0]}")
         n = points.shape[0]
         pyramid = self.encoder(points.contiguous(), normals.contiguous())
-        return self._decode(pyramid, slice(0, n - 1), slice(1, n))
+        return self._decode(pyramid, slice(0, n - 1), pyramid, slice(1, n))
 
-    def _decode(self, pyr: Pyramid, src: slice, tgt: slice) -> ModelOutput:
-        """Flows and poses of the pairs (pyramid rows ``src``, pyramid rows ``tgt``)."""
-        split = lambda ts: [(t[src], t[tgt]) for t in ts]   # noqa: E731
-        pts, nrm, ctx = split(pyr.points), split(pyr.normals), split(pyr.context)
+    def _decode(self, pyr: Pyramid, src: slice, tgt_pyr: Pyramid, tgt: slice) -> ModelOutput:
+        """Flows and poses of the pairs (rows ``src`` of ``pyr``, rows ``tgt`` of
+        ``tgt_pyr``)."""
+        split = lambda ss, ts: [(s[src], t[tgt]) for s, t in zip(ss, ts)]   # noqa: E731
+        pts, nrm = split(pyr.points, tgt_pyr.points), split(pyr.normals, tgt_pyr.normals)
+        ctx = split(pyr.context, tgt_pyr.context)
         src_pts = pts[0][0]
         b = src_pts.shape[0]
         feats = [t[src] for t in pyr.feats]
