@@ -16,8 +16,10 @@
 #      and off (60 frames);                                               HYBRID_S (80 each)
 #   5. the refinement step by step (profile_refine.py);                     PROF_S (40)
 #   6. adapt on the default model (bench_adapt.py, $ADAPT_FRAMES (100) frames; its peer row
-#      too: every loss read at once, the backward re-checking), then $ADAPT_PROFILE (10)
-#      steps of it profiled;                                                ADAPT_S (150)
+#      too unless ADAPT_PEER=0: every loss read at once, the backward re-checking), then
+#      $ADAPT_PROFILE (10) steps of it profiled;                            ADAPT_S (150)
+#   7. the GIL's share: the default model pipelined with Python's thread switch interval
+#      at its 5 ms and at 0.5 ms, alternating twice (log only);           SWITCH_S (0)
 # A step's limit of 0 skips it.
 #   bash scripts/gpu_issue39.sh OUT_DIR
 set -uo pipefail
@@ -59,6 +61,13 @@ for way in "network-thread" "network-thread --breakdown" "no-network-thread --br
 done
 step "refinement profile" "${PROF_S:-40}" python benchmarks/profile_refine.py --device cuda \
   --frames 30 --json "$OUT_DIR/refine.json"
+peer=(--peer); [ "${ADAPT_PEER:-1}" = 0 ] && peer=()
 step "adapt" "${ADAPT_S:-150}" python benchmarks/bench_adapt.py --device cuda --model default \
-  --frames "${ADAPT_FRAMES:-100}" --profile "${ADAPT_PROFILE:-10}" --peer --json "$OUT_DIR/adapt.json"
+  --frames "${ADAPT_FRAMES:-100}" --profile "${ADAPT_PROFILE:-10}" "${peer[@]}" \
+  --json "$OUT_DIR/adapt.json"
+for si in 0.005 0.0005 0.005 0.0005; do
+  step "switch interval $si s" "$(( ${SWITCH_S:-0} / 4 ))" python benchmarks/bench_odometry.py \
+    --device cuda --frames 200 --models default --no-kiss --repeat 3 --workers 2 \
+    --switch-interval "$si" $SIM
+done
 cat "$LOG"
