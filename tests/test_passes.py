@@ -188,16 +188,16 @@ def test_validation_guesses_through_a_pair_the_network_cannot_estimate(setup):
         np.testing.assert_allclose(poses[:, 0, 3], [0, -1, -2, -3], atol=1e-12)
 
 
-@pytest.mark.parametrize("passes", [1, 2])
-def test_shared_encoder_gives_the_poses_of_separate_pairs(drive, passes):
-    """A batch of consecutive pairs goes through the encoder as one chain (each cloud once:
-    batch + 1 clouds where separate pairs take 2 * batch); the poses, scores and flags are
-    those of the pairs encoded apart, bit for bit, with a bad frame among them too."""
+def _shared_and_apart(drive, passes, batch_size):
+    """The drive with a bad frame 3, run with the encodings shared and with the pairs encoded
+    apart: ``(scans, (shared run, apart run), (cloud counts of each encoder call, each
+    way))``, after checking that the two give the same poses, flags and scores bit for
+    bit."""
     scans = list(drive) + [drive[2].copy()]
     scans[3] = np.full_like(scans[3], np.nan)          # a bad frame: the pairs skip it
     runs, sizes = [], []
     for shared in (True, False):
-        odo = _odometry(passes=passes, batch_size=3)
+        odo = _odometry(passes=passes, batch_size=batch_size)
         odo.estimator.shared_encoder = shared
         sizes.append([])
         hook = odo.model.encoder.register_forward_hook(
@@ -208,6 +208,15 @@ def test_shared_encoder_gives_the_poses_of_separate_pairs(drive, passes):
     on, off = runs
     assert np.array_equal(on.poses, off.poses) and on.skipped.tolist() == off.skipped.tolist()
     assert np.array_equal(on.score, off.score, equal_nan=True) and on.skipped[3]
+    return scans, runs, sizes
+
+
+@pytest.mark.parametrize("passes", [1, 2])
+def test_shared_encoder_gives_the_poses_of_separate_pairs(drive, passes):
+    """A batch of consecutive pairs goes through the encoder as one chain (each cloud once:
+    batch + 1 clouds where separate pairs take 2 * batch); the poses, scores and flags are
+    those of the pairs encoded apart, bit for bit, with a bad frame among them too."""
+    scans, (on, off), sizes = _shared_and_apart(drive, passes, batch_size=3)
     # Chunks of 3 frames: [0 1 2] -> pairs (0,1), (1,2); [3 4 5] -> (2,4), (4,5); the later
     # passes run on moved sources, as separate pairs.
     assert sizes[0][0] == 3 and sizes[1][0] == 4
@@ -221,21 +230,7 @@ def test_one_pair_at_a_time_encodes_each_frame_once(drive, passes):
     encoder once for the first pass (the later passes run on moved sources), and the poses,
     scores and flags are those of the pairs encoded apart, bit for bit, with a bad frame
     among them too."""
-    scans = list(drive) + [drive[2].copy()]
-    scans[3] = np.full_like(scans[3], np.nan)          # a bad frame: the pairs skip it
-    runs, calls = [], []
-    for shared in (True, False):
-        odo = _odometry(passes=passes, batch_size=1)
-        odo.estimator.shared_encoder = shared
-        calls.append([])
-        hook = odo.model.encoder.register_forward_hook(
-            lambda mod, args, out, s=calls[-1]: s.append(args[0].shape[0]))
-        with pytest.warns(UserWarning, match="frame 3"):
-            runs.append(odo.run(scans, progress=False, prefetch=0))
-        hook.remove()
-    on, off = runs
-    assert np.array_equal(on.poses, off.poses) and on.skipped.tolist() == off.skipped.tolist()
-    assert np.array_equal(on.score, off.score, equal_nan=True) and on.skipped[3]
+    scans, (on, _), calls = _shared_and_apart(drive, passes, batch_size=1)
     pairs = 4                                  # (0,1) (1,2) (2,4) (4,5)
     # Kept: five good frames encoded once each; a later pass encodes its pair's two clouds.
     assert sorted(calls[0]) == [1] * 5 + [2] * (pairs * (passes - 1))
