@@ -32,9 +32,8 @@ from unpwc_svdlo.runners import Runner, make_runner, unreadable_frame
 from unpwc_svdlo.trajectory import FrameInfo, Trajectory
 
 __all__ = ["CPU_BATCH", "DEFAULT_REFINE", "DEGENERACY_THRESHOLD", "FrameInfo", "Odometry",
-           "PRECISIONS", "Trajectory", "WEIGHTS_DIR", "default_batch_size", "default_cuda_graphs",
-           "degeneracy_score",
-           "load_weights", "resolve_device"]
+           "PRECISIONS", "Trajectory", "WEIGHTS_DIR", "default_batch_size",
+           "default_cuda_graphs", "degeneracy_score", "load_weights", "resolve_device"]
 
 REFINE = (None, "p2pl")
 # The mode of Odometry(...), from_pretrained() and the `run` and `demo` commands when none is
