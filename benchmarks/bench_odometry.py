@@ -20,7 +20,9 @@ pipelined run (``prefetch`` from ``--prefetch``, else run's default: background 
 read, and on CUDA copy and preprocess, the next scans while the network runs) and its peer
 with ``prefetch=0`` (everything on the calling thread, one frame after the other). "vs
 prefetch 0" is the ratio of their frames/s, and says whether both gave the same poses bit
-for bit. ``--repeat R`` alternates the two R times and keeps the faster of each
+for bit. ``--repeat R`` runs every row and its peer R times in turns (round r times each
+way once, every model, worker count and encoder setting, after all are warmed up, so that a
+host whose speed drifts during the call shifts them alike) and keeps the fastest of each
 (``fps_runs`` lists every run). KISS-ICP
 (``pip install kiss-icp``) runs on the same sequence, on the CPU, with its own threads.
 ``--threads`` sets torch's CPU threads. On a machine whose cores other processes share,
@@ -194,6 +196,10 @@ def throughput(args, device: str) -> list[dict]:
             pass
         read_ms = (time.perf_counter() - t0) / len(seq) * 1e3
         print(f"reading alone: {read_ms:.1f} ms a frame", flush=True)
+        # Every way is set up and warmed up first, then timed in turns (round r runs each
+        # way once, pipelined and serial), so that a host whose speed drifts during the call
+        # shifts every way alike.
+        ways_all = []
         for name, passes, workers, shared in [(m, n, w, s) for m in args.models
                                               for n in args.passes for w in args.workers
                                               for s in args.shared]:
@@ -214,20 +220,29 @@ def throughput(args, device: str) -> list[dict]:
             # the side stream, the allocator's blocks) on CUDA; three frames on the CPU.
             warm = [seq[i] for i in range(min(len(seq), 3 if device == "cpu"
                                               else depth + 2 * odo.batch_size))]
+            ways = {args.prefetch: kw, 0: dict(prefetch=0)}
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                ways = {args.prefetch: kw, 0: dict(prefetch=0)}
                 for pf in (args.prefetch, 0):
                     odo.run(warm, progress=False, **ways[pf])
-                best, walls = {}, defaultdict(list)
-                for _ in range(args.repeat):       # alternating, the faster of each kept
+            ways_all.append(dict(name=name, passes=passes, shared=shared, odo=odo, note=note,
+                                 label=label, kw=kw, runner=runner, depth=depth, ways=ways,
+                                 best={}, walls=defaultdict(list)))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for _ in range(args.repeat):       # in turns, the faster of each kept
+                for way in ways_all:
                     for pf in (args.prefetch, 0):
                         t0 = time.perf_counter()
-                        traj = odo.run(seq, progress=False, **ways[pf])
+                        traj = way["odo"].run(seq, progress=False, **way["ways"][pf])
                         wall = time.perf_counter() - t0
-                        walls[pf].append(wall)
-                        if pf not in best or wall < best[pf][0]:
-                            best[pf] = (wall, traj)
+                        way["walls"][pf].append(wall)
+                        if pf not in way["best"] or wall < way["best"][pf][0]:
+                            way["best"][pf] = (wall, traj)
+        for way in ways_all:
+            name, passes, shared, odo, note, label, kw, runner, depth, best, walls = (
+                way[k] for k in ("name", "passes", "shared", "odo", "note", "label", "kw",
+                                 "runner", "depth", "best", "walls"))
             (wall, traj), (wall0, traj0) = best[args.prefetch], best[0]
             same = bool(np.array_equal(traj.poses, traj0.poses) and
                         np.array_equal(traj.score, traj0.score, equal_nan=True) and
@@ -372,7 +387,8 @@ def main(argv=None):
     p.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=None,
                    help="Odometry's cuda_graphs (default: its own choice, on CUDA)")
     p.add_argument("--repeat", type=int, default=1,
-                   help="timed runs of each way, alternating; the faster is kept")
+                   help="timed runs of each way (every row and its serial peer), in turns: "
+                        "round r runs each once; the fastest is kept")
     p.add_argument("--via", default="step", choices=["step", "run"],
                    help="stream mode: frame by frame through step, or one pipelined run")
     p.add_argument("--switch-interval", type=float, default=None,
