@@ -255,7 +255,8 @@ def throughput(args, device: str) -> list[dict]:
                                                  if pf and hasattr(runner, "batches_ahead")
                                                  else None),
                                  passes=passes, deskew=args.deskew, shared_encoder=shared,
-                                 workers=getattr(runner, "workers", None) if pf else None,
+                                 workers=(runner.workers_for(odo.estimator)
+                                          if pf and hasattr(runner, "workers_for") else None),
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),

@@ -20,6 +20,7 @@
 #      $ADAPT_PROFILE (10) steps of it profiled;                            ADAPT_S (150)
 #   7. the GIL's share: the default model pipelined with Python's thread switch interval
 #      at its 5 ms and at 0.5 ms, alternating twice (log only);           SWITCH_S (0)
+#      (the first run simulates the drive if no step before did, SWITCH_SIM_S (120) more)
 # A step's limit of 0 skips it.
 #   bash scripts/gpu_issue39.sh OUT_DIR
 set -uo pipefail
@@ -65,8 +66,12 @@ peer=(--peer); [ "${ADAPT_PEER:-1}" = 0 ] && peer=()
 step "adapt" "${ADAPT_S:-150}" python benchmarks/bench_adapt.py --device cuda --model default \
   --frames "${ADAPT_FRAMES:-100}" --profile "${ADAPT_PROFILE:-10}" "${peer[@]}" \
   --json "$OUT_DIR/adapt.json"
+# The drive is simulated by the first of these runs unless an earlier step did: it gets
+# SWITCH_SIM_S (120) more seconds for that.
+extra=0; [ -f /tmp/gpu_issue39_sim/frames_200/done ] || extra=${SWITCH_SIM_S:-120}
 for si in 0.005 0.0005 0.005 0.0005; do
-  step "switch interval $si s" "$(( ${SWITCH_S:-0} / 4 ))" python benchmarks/bench_odometry.py \
+  limit=$(( ${SWITCH_S:-0} / 4 )); [ "$limit" -gt 0 ] && limit=$(( limit + extra )) && extra=0
+  step "switch interval $si s" "$limit" python benchmarks/bench_odometry.py \
     --device cuda --frames 200 --models default --no-kiss --repeat 3 --workers 2 \
     --switch-interval "$si" $SIM
 done

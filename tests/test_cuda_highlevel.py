@@ -150,7 +150,7 @@ def test_graphed_chain_replays_the_eager_chain(street):
 def test_odometry_with_cuda_graphs_gives_the_eager_poses(street, monkeypatch):
     """Odometry(cuda_graphs=True) on CUDA replays graphs (batches of the same size from the
     second on); its trajectory is the eager one's; by default a small network's batches
-    replay too, a larger one's do not (only its one-pair forwards, step, do); and
+    replay too (prepared by three threads), a larger one's do not (only its one-pair forwards, step, do); and
     cuda_graphs is validated."""
     scans, _ = street
     plain = odometry("cuda", batch_size=2, cuda_graphs=False)
@@ -165,6 +165,11 @@ def test_odometry_with_cuda_graphs_gives_the_eager_poses(street, monkeypatch):
     small = odometry("cuda", batch_size=2)
     np.testing.assert_allclose(small.run(scans, progress=False).poses, eager.poses, atol=1e-6)
     assert small.forward.replays >= 1 and small.forward.max_batch is None
+    # ... with three preparing threads, where eager batches get two.
+    assert StagedRunner().workers_for(small.estimator) == 3
+    assert StagedRunner().workers_for(plain.estimator) == 2
+    staged = small.run(scans, progress=False, runner="staged")
+    np.testing.assert_allclose(staged.poses, eager.poses, atol=1e-6)
     # ... and a larger one (here: TINY counted as large) only its one-pair forwards.
     monkeypatch.setattr(odometry_module, "GRAPH_BATCH_MAX_POINTS", TINY.num_points[0] - 1)
     default = odometry("cuda", batch_size=2)

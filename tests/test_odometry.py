@@ -183,6 +183,31 @@ def test_default_cuda_graphs_by_device_and_network():
     assert default_cuda_graphs(ModelConfig(num_points=(4160, 1024, 256, 64)), "cuda") is None
 
 
+def test_default_preparing_threads_by_forward_and_device():
+    """StagedRunner(workers=None): 3 preparing threads where the batches replay from CUDA
+    graphs (a GraphedForward for every batch size, enabled, on CUDA) without post-steps,
+    else 2; a given count wins everywhere."""
+    from types import SimpleNamespace
+
+    from unpwc_svdlo.model.graphed import GraphedForward
+    from unpwc_svdlo.runners import GRAPHED_WORKERS, StagedRunner, default_workers
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    every, one_pair = GraphedForward(tiny_model()), GraphedForward(tiny_model(), max_batch=1)
+    est = lambda fwd, dev, post=(): SimpleNamespace(forward=fwd, device=dev,  # noqa: E731
+                                                    post_steps=post)
+    assert (GRAPHED_WORKERS, DEFAULT_WORKERS) == (3, 2)
+    assert default_workers(est(every, cuda)) == GRAPHED_WORKERS
+    assert default_workers(est(every, cuda, [print])) == DEFAULT_WORKERS   # the hybrid mode
+    for fwd, dev in ((one_pair, cuda), (tiny_model(), cuda), (every, cpu)):
+        assert default_workers(est(fwd, dev)) == DEFAULT_WORKERS
+    every.enabled = False                 # a failed capture: eager from then on
+    assert default_workers(est(every, cuda)) == DEFAULT_WORKERS
+    assert StagedRunner().workers is None and StagedRunner(workers=1).workers == 1
+    odo = make_odo()
+    assert StagedRunner().workers_for(odo.estimator) == DEFAULT_WORKERS
+    assert StagedRunner(workers=4).workers_for(odo.estimator) == 4
+
+
 def test_ground_truth_motion_gives_ground_truth_trajectory(street):
     scans, poses, _ = street
     stand_in = GroundTruthStandIn(scans, poses)

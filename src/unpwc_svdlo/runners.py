@@ -11,7 +11,9 @@ where the reading and the preparation happen; the poses are the same with every 
 - :class:`PrefetchRunner`: a background thread reads ``depth`` scans ahead; the calling
   thread prepares them (on the CPU a second preparing thread would compete with the network
   for the cores);
-- :class:`StagedRunner`: a background thread reads and ``workers`` more prepare; on CUDA
+- :class:`StagedRunner`: a background thread reads and ``workers`` more prepare
+  (:func:`default_workers`: 3 where the batches replay from CUDA graphs, outside the
+  hybrid mode, else 2); on CUDA
   in the hybrid mode one more runs the network batches a chunk ahead of the frames'
   refinement (``network_thread``), on a stream of its own; each preparing thread runs on a
   side stream of its own (pinned host memory, a
@@ -40,9 +42,10 @@ from unpwc_svdlo._prefetch import Prefetcher
 from unpwc_svdlo.data.base import LazyScan, Sequence, UnreadableScan
 from unpwc_svdlo.estimator import Estimator, PreparedScan
 from unpwc_svdlo.frames import BadFrame, as_tensor
+from unpwc_svdlo.model.graphed import GraphedForward
 
-__all__ = ["DEFAULT_WORKERS", "PrefetchRunner", "Runner", "SerialRunner", "StagedRunner", "TIMELINE_STAGES",
-           "make_runner"]
+__all__ = ["DEFAULT_WORKERS", "GRAPHED_WORKERS", "PrefetchRunner", "Runner", "SerialRunner",
+           "StagedRunner", "TIMELINE_STAGES", "default_workers", "make_runner"]
 
 # The preparing stream runs at a higher priority than the network's: its host syncs wait
 # for its own small kernels, which then need not queue behind a batch of the network's.
@@ -255,8 +258,13 @@ class StagedRunner(PrefetchRunner):
         if network_thread is not None and not isinstance(network_thread, bool):
             raise ValueError(f"StagedRunner: network_thread must be None, True or False, got "
                              f"{network_thread!r}")
-        self.workers = DEFAULT_WORKERS if workers is None else int(workers)
+        self.workers = None if workers is None else int(workers)
         self.network_thread = network_thread
+
+    def workers_for(self, est: Estimator) -> int:
+        """The preparing threads for ``est``: ``workers``, or where None
+        :func:`default_workers`."""
+        return default_workers(est) if self.workers is None else self.workers
 
     def batches_ahead(self, est: Estimator) -> bool:
         """Whether the network batches run in a thread of their own, one chunk ahead of the
@@ -304,11 +312,11 @@ class StagedRunner(PrefetchRunner):
             ahead.close()
 
     def read_ahead(self, est, batch_size):
-        return max(super().read_ahead(est, batch_size), self.workers)
+        return max(super().read_ahead(est, batch_size), self.workers_for(est))
 
     def _source(self, est, frames):
         lazy = getattr(frames, "lazy_scans", None) \
-            if self.workers > 1 and not est.deskew else None
+            if self.workers_for(est) > 1 and not est.deskew else None
         scans = lazy() if lazy is not None and isinstance(frames, Sequence) else None
         return super()._source(est, frames) if scans is None else scans
 
@@ -316,14 +324,28 @@ class StagedRunner(PrefetchRunner):
         if est.deskew:
             return super()._open(est, source, depth)
         feed = Prefetcher(source, depth, stage=_stage(est), name="odometry-prefetch",
-                          workers=self.workers)
+                          workers=self.workers_for(est))
         return feed, feed.close
 
 
 # Preparing threads of the staged runner: two keep one side stream's host waits (the
 # voxel grid's size, the finite points' count) off the other's critical path
-# (docs/benchmarks.md, issue 39's table).
+# (docs/benchmarks.md, issue 39's table). Where the batches replay from CUDA graphs the
+# network costs the host little and the preparation is the bound: a third thread helps.
 DEFAULT_WORKERS = 2
+GRAPHED_WORKERS = 3
+
+
+def default_workers(est: Estimator) -> int:
+    """The staged runner's preparing threads when none are given: :data:`GRAPHED_WORKERS`
+    on CUDA for an estimator whose batches replay from CUDA graphs (lite's default) and that
+    has no post-steps (the hybrid mode's refinement, bound by the calling thread, is not
+    measured with more), else :data:`DEFAULT_WORKERS`."""
+    fwd = est.forward
+    graphed = isinstance(fwd, GraphedForward) and fwd.max_batch is None and fwd.enabled
+    if graphed and est.device.type == "cuda" and not getattr(est, "post_steps", ()):
+        return GRAPHED_WORKERS
+    return DEFAULT_WORKERS
 
 
 def _stage(est: Estimator):
