@@ -38,7 +38,8 @@ A diagnosis of where the frames per second go, not a speed claim.
 
 ``--passes 1,2,3``: each model runs once per number of network passes a pair
 (``Odometry(passes=N)``), so the rows give the cost of each further pass; ``--deskew`` runs
-every row with ``Odometry(deskew=True)``. ``--workers 1,2,3``: each model runs once per
+every row with ``Odometry(deskew=True)``. ``--batch-size 16,32``: each model runs once per
+batch size. ``--workers 1,2,3``: each model runs once per
 number of preparing threads of the staged runner (``StagedRunner(workers=W)``; without the
 option, the runner's default); ``--[no-]network-thread`` sets the staged runner's network
 thread (``StagedRunner(network_thread=...)``; default: on in the hybrid mode on CUDA).
@@ -200,10 +201,10 @@ def throughput(args, device: str) -> list[dict]:
         # way once, pipelined and serial), so that a host whose speed drifts during the call
         # shifts every way alike.
         ways_all = []
-        for name, passes, workers, shared in [(m, n, w, s) for m in args.models
-                                              for n in args.passes for w in args.workers
-                                              for s in args.shared]:
-            odo, note = make_odometry(name, device, args.refine, args.batch_size,
+        for name, passes, workers, shared, size in [
+                (m, n, w, s, b) for m in args.models for n in args.passes
+                for w in args.workers for s in args.shared for b in args.batch_sizes]:
+            odo, note = make_odometry(name, device, args.refine, size,
                                       args.cuda_graphs, passes, args.deskew, args.refine_config)
             odo.estimator.shared_encoder = shared
             label = f"UnPWC-SVDLO {name}" + (f" + {args.refine}" if args.refine else "") + \
@@ -211,6 +212,7 @@ def throughput(args, device: str) -> list[dict]:
                 (f", {passes} passes" if passes != 1 else "") + \
                 (", deskew" if args.deskew else "") + \
                 (f", {workers} workers" if workers is not None else "") + \
+                (f", batch {size}" if len(args.batch_sizes) > 1 else "") + \
                 ("" if shared else ", pairs encoded apart")
             kw = pipelined(args, workers)
             runner = kw["runner"] if not isinstance(kw["runner"], (str, type(None))) else \
@@ -374,8 +376,9 @@ def main(argv=None):
                    help="long-stream mode over N frames (default 10000)")
     p.add_argument("--model", default="lite", choices=["default", "lite"], help="stream model")
     p.add_argument("--quick", action="store_true", help="10 frames, lite model only")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="frame pairs per network call in Odometry.run (default: 16 on CUDA)")
+    p.add_argument("--batch-size", dest="batch_sizes", default=None,
+                   help="frame pairs per network call in Odometry.run, comma-separated (a "
+                        "row each; default: Odometry's, 16 on CUDA)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice)")
     p.add_argument("--runner", choices=["prefetch", "staged"], default=None,
@@ -430,17 +433,19 @@ def main(argv=None):
     if args.refine_config is not None and args.refine is None:
         sys.exit("bench_odometry: --refine-config sets the hybrid mode's refinement; "
                  "add --refine p2pl")
-    for opt in ("passes", "workers"):
+    for opt in ("passes", "workers", "batch_sizes"):
         text = getattr(args, opt)
         if text is None:
             setattr(args, opt, [None])
             continue
+        flag = "batch-size" if opt == "batch_sizes" else opt
+        refused = f"bench_odometry: --{flag} takes positive integers, got {text!r}"
         try:
             vals = [int(n) for n in text.split(",") if n.strip()]
         except ValueError:
-            sys.exit(f"bench_odometry: --{opt} takes positive integers, got {text!r}")
+            sys.exit(refused)
         if not vals or min(vals) < 1:
-            sys.exit(f"bench_odometry: --{opt} takes positive integers, got {text!r}")
+            sys.exit(refused)
         setattr(args, opt, vals)
     if args.switch_interval is not None:
         if not args.switch_interval > 0:
