@@ -45,7 +45,8 @@ option, the runner's default); ``--[no-]network-thread`` sets the staged runner'
 thread (``StagedRunner(network_thread=...)``; default: on in the hybrid mode on CUDA).
 ``--shared-encoder on,off``: each model runs with a batch's consecutive pairs encoded as one
 chain (on, ``Odometry``'s way: each cloud through the encoder once) and as separate pairs
-(off), the same poses either way. ``--device-timeline`` (CUDA): one more pipelined run per
+(off), the same poses either way. ``--queue-ahead on,off``: the staged runner queues each
+batch on the device before reading the one before back (on, its default on CUDA) or not. ``--device-timeline`` (CUDA): one more pipelined run per
 model under torch.profiler, saying how long the GPU ran kernels, per stream, and which
 kernels took the most of it (the profiler slows the host: a diagnosis, not a speed).
 
@@ -134,12 +135,13 @@ def timed_reads(seq, spent: dict):
         yield scan
 
 
-def pipelined(args, workers):
+def pipelined(args, workers, queue=None):
     """``Odometry.run``'s runner arguments of a pipelined row: ``--runner`` and
-    ``--prefetch``, or a staged runner with ``workers`` preparing threads."""
-    if workers is None and args.network_thread is None:
+    ``--prefetch``, or a staged runner with ``workers`` preparing threads (and ``queue``:
+    its ``queue_ahead``)."""
+    if workers is None and args.network_thread is None and queue is None:
         return dict(prefetch=args.prefetch, runner=args.runner)
-    return dict(runner=StagedRunner(args.prefetch, workers, args.network_thread))
+    return dict(runner=StagedRunner(args.prefetch, workers, args.network_thread, queue))
 
 
 def breakdown(odo, seq, runner) -> dict:
@@ -201,9 +203,10 @@ def throughput(args, device: str) -> list[dict]:
         # way once, pipelined and serial), so that a host whose speed drifts during the call
         # shifts every way alike.
         ways_all = []
-        for name, passes, workers, shared, size in [
-                (m, n, w, s, b) for m in args.models for n in args.passes
-                for w in args.workers for s in args.shared for b in args.batch_sizes]:
+        for name, passes, workers, shared, size, queue in [
+                (m, n, w, s, b, q) for m in args.models for n in args.passes
+                for w in args.workers for s in args.shared for b in args.batch_sizes
+                for q in args.queue]:
             odo, note = make_odometry(name, device, args.refine, size,
                                       args.cuda_graphs, passes, args.deskew, args.refine_config)
             odo.estimator.shared_encoder = shared
@@ -213,8 +216,9 @@ def throughput(args, device: str) -> list[dict]:
                 (", deskew" if args.deskew else "") + \
                 (f", {workers} workers" if workers is not None else "") + \
                 (f", batch {size}" if len(args.batch_sizes) > 1 else "") + \
+                ({True: ", queued ahead", False: ", not queued ahead", None: ""}[queue]) + \
                 ("" if shared else ", pairs encoded apart")
-            kw = pipelined(args, workers)
+            kw = pipelined(args, workers, queue)
             runner = kw["runner"] if not isinstance(kw["runner"], (str, type(None))) else \
                 make_runner(args.runner, args.prefetch, odo.device)
             depth = runner.read_ahead(odo.estimator, odo.batch_size)
@@ -259,6 +263,9 @@ def throughput(args, device: str) -> list[dict]:
                                  passes=passes, deskew=args.deskew, shared_encoder=shared,
                                  workers=(runner.workers_for(odo.estimator)
                                           if pf and hasattr(runner, "workers_for") else None),
+                                 queued_ahead=(runner.queues_ahead(odo.estimator)
+                                               if pf and hasattr(runner, "queues_ahead")
+                                               else None),
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
@@ -421,6 +428,10 @@ def main(argv=None):
                    help="throughput: consecutive pairs of a batch share their clouds' "
                         "encoding (on, Odometry's way) or are encoded apart (off); "
                         "'on,off' runs both")
+    p.add_argument("--queue-ahead", dest="queue_text", default=None, metavar="on,off",
+                   help="throughput: the staged runner queues each batch before reading the "
+                        "one before back (on; its default on CUDA) or not (off); 'on,off' "
+                        "runs both")
     p.add_argument("--device-timeline", action="store_true",
                    help="CUDA: one more pipelined run per model under torch.profiler: how "
                         "long the GPU was busy, per stream, and its costliest kernels")
@@ -460,6 +471,11 @@ def main(argv=None):
         args.frames, args.models = min(args.frames, 10), ["lite"]
     if any(m not in ("default", "lite") for m in args.models):
         sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
+    queue = [w.strip() for w in (args.queue_text or "").split(",") if w.strip()]
+    if any(w not in ("on", "off") for w in queue) or (args.queue_text is not None and not queue):
+        sys.exit(f"bench_odometry: --queue-ahead takes on, off or on,off, got "
+                 f"{args.queue_text!r}")
+    args.queue = [w == "on" for w in queue] or [None]
     shared = [w.strip() for w in args.shared_text.split(",") if w.strip()]
     if not shared or any(w not in ("on", "off") for w in shared):
         sys.exit(f"bench_odometry: --shared-encoder takes on, off or on,off, got "

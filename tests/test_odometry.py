@@ -21,7 +21,7 @@ from unpwc_svdlo.data.simulate import SimConfig, simulate_sequence
 from unpwc_svdlo.geometry import euler_to_matrix
 from unpwc_svdlo.localmap import LocalMap, RefineConfig
 from unpwc_svdlo.model import ModelConfig, UnPWCSVDLO
-from unpwc_svdlo.runners import DEFAULT_WORKERS
+from unpwc_svdlo.runners import DEFAULT_WORKERS, StagedRunner
 
 from stand_ins import GroundTruthStandIn
 
@@ -190,7 +190,7 @@ def test_default_preparing_threads_by_forward_and_device():
     from types import SimpleNamespace
 
     from unpwc_svdlo.model.graphed import GraphedForward
-    from unpwc_svdlo.runners import GRAPHED_WORKERS, StagedRunner, default_workers
+    from unpwc_svdlo.runners import GRAPHED_WORKERS, default_workers
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     every, one_pair = GraphedForward(tiny_model()), GraphedForward(tiny_model(), max_batch=1)
     est = lambda fwd, dev, post=(): SimpleNamespace(forward=fwd, device=dev,  # noqa: E731
@@ -378,13 +378,16 @@ def same_trajectory(a, b):
 
 class pipelined:
     """An Odometry whose run takes the staged runner (reading and preparing ahead: the CUDA
-    pipeline's layout, driven on the CPU) when ``ahead``, else the CPU default (reading
-    ahead); ``prefetch=0`` is the serial runner either way."""
+    pipeline's layout, driven on the CPU) when ``ahead``, with each batch queued before the
+    one before is read back (CUDA's default) when ``ahead`` is "queued", else the CPU
+    default (reading ahead); ``prefetch=0`` is the serial runner either way."""
 
     def __init__(self, ahead, **kw):
         self.odo, self.ahead = make_odo(**kw), ahead
 
     def run(self, frames, prefetch=None, **kw):
+        if self.ahead == "queued" and prefetch != 0:
+            return self.odo.run(frames, runner=StagedRunner(prefetch, queue_ahead=True), **kw)
         runner = "staged" if self.ahead and prefetch != 0 else None
         return self.odo.run(frames, prefetch=prefetch, runner=runner, **kw)
 
@@ -392,7 +395,7 @@ class pipelined:
         return getattr(self.odo, name)
 
 
-@pytest.mark.parametrize("ahead", [None, True])
+@pytest.mark.parametrize("ahead", [None, True, "queued"])
 def test_pipelined_run_equals_stepping_bit_for_bit(street, ahead):
     scans, _, stamps = street
     odo, stepped, scores = make_odo(), [], []
@@ -410,7 +413,7 @@ def test_pipelined_run_equals_stepping_bit_for_bit(street, ahead):
                                                             prefetch=depth), serial)
 
 
-@pytest.mark.parametrize("ahead", [None, True])
+@pytest.mark.parametrize("ahead", [None, True, "queued"])
 @pytest.mark.parametrize("batch", [1, 3])
 def test_pipelined_bad_frames_as_before(street, ahead, batch):
     """Bad frames in the middle: the same skips, reasons, warnings and constant-velocity
@@ -465,7 +468,8 @@ def read_frame_four():
     raise SensorGone("the sensor went away at frame 4")
 
 
-@pytest.mark.parametrize("prefetch, ahead", [(0, None), (None, None), (None, True), (1, True)])
+@pytest.mark.parametrize("prefetch, ahead", [(0, None), (None, None), (None, True), (1, True),
+                                             (None, "queued"), (1, "queued")])
 @pytest.mark.parametrize("batch", [1, 3])
 def test_run_raises_what_the_iterable_raises_at_its_frame(street, prefetch, ahead, batch):
     scans = street[0]
@@ -510,7 +514,7 @@ class FailingModel(torch.nn.Module):
 
 
 @pytest.mark.parametrize("error", [RuntimeError, KeyboardInterrupt])
-@pytest.mark.parametrize("ahead", [None, True])
+@pytest.mark.parametrize("ahead", [None, True, "queued"])
 def test_early_stop_leaves_no_thread(street, error, ahead):
     scans = street[0]
     closed = []
@@ -707,7 +711,6 @@ def test_hybrid_downsampling_goes_with_the_preparation(street):
     """The map refinement begins early: its downsampled scan is made in the preparing
     threads and travels with the prepared scan, which then drops its raw points; every
     runner gives the serial trajectory bit for bit."""
-    from unpwc_svdlo.runners import StagedRunner
     scans = street[0][:6]
     odo = make_odo(refine="p2pl", batch_size=2)
     assert odo.estimator.needs_raw is False
@@ -743,9 +746,8 @@ def test_network_thread_batches_ahead_and_changes_no_pose(street, refine):
     """StagedRunner(network_thread=True): the network's batches run a chunk ahead in their
     own thread, each chunk's first pair against the last prepared frame before it; where the
     network turns a frame bad (so the true reference differs), advance makes its own pair.
-    Poses, flags and reasons are the serial runner's bit for bit; the default is off on the
-    CPU and for the network alone."""
-    from unpwc_svdlo.runners import StagedRunner
+    Poses, flags and reasons are the serial runner's bit for bit, as with each batch queued
+    ahead instead (queue_ahead); the default is off on the CPU and for the network alone."""
     scans = street[0]
     with torch.inference_mode():
         pre = [Odometry(TINY, model=tiny_model(), preprocess=PRE, device="cpu",
@@ -759,19 +761,25 @@ def test_network_thread_batches_ahead_and_changes_no_pose(street, refine):
     runner = StagedRunner(network_thread=True)
     assert runner.batches_ahead(odo.estimator)
     assert not StagedRunner().batches_ahead(odo.estimator)          # CPU: off by default
-    for r in (runner, StagedRunner(workers=3, network_thread=True)):
+    # Each batch queued before the one before is read back (CUDA's default without a
+    # network thread): the same chunks' references, on the calling thread.
+    queued = StagedRunner(queue_ahead=True)
+    assert queued.queues_ahead(odo.estimator) and not StagedRunner().queues_ahead(odo.estimator)
+    assert not StagedRunner(network_thread=True, queue_ahead=True).queues_ahead(odo.estimator)
+    for r in (runner, StagedRunner(workers=3, network_thread=True), queued):
         with pytest.warns(UserWarning, match="frame 3 skipped"):
             same_trajectory(odo.run(scans, progress=False, runner=r), ref)
         tl = odo.runner.timeline
         assert tl["network batch"] > 0 and tl["per-frame steps"] > 0
     with pytest.raises(ValueError, match="network_thread must be None, True or False"):
         StagedRunner(network_thread=1)
+    with pytest.raises(ValueError, match="queue_ahead must be None, True or False"):
+        StagedRunner(queue_ahead="yes")
 
 
 def test_network_thread_raises_at_its_chunk_and_stops(street):
     """An error of the network in the batching thread comes out of run after the frames
     before its chunk, and no thread is left."""
-    from unpwc_svdlo.runners import StagedRunner
     scans = street[0]
     calls = [0]
 
@@ -1044,8 +1052,7 @@ def test_every_runner_gives_the_same_trajectory_and_a_timeline(street):
     """The serial, prefetching and staged runners (by name or instance) give the same poses
     bit for bit; each keeps the seconds of its last run per stage; bad choices are refused
     by name."""
-    from unpwc_svdlo.runners import (TIMELINE_STAGES, PrefetchRunner, SerialRunner,
-                                     StagedRunner)
+    from unpwc_svdlo.runners import TIMELINE_STAGES, PrefetchRunner, SerialRunner
     scans = street[0][:5]
     odo = make_odo(batch_size=2)
     ref = odo.run(scans, progress=False, runner="serial")
@@ -1076,7 +1083,6 @@ def test_staged_workers_read_a_sequences_files_themselves(tmp_path, street):
     threads (LazyScan), one unreadable file becoming a skipped frame at its place; the
     trajectory is the serial runner's bit for bit."""
     from unpwc_svdlo.data.base import LazyScan, UnreadableScan
-    from unpwc_svdlo.runners import StagedRunner
     simulate(tmp_path, seq="00", frames=6, seed=2, scene="legacy-street")
     seq = open_sequence(tmp_path, "00")
     lazy = list(seq.lazy_scans())

@@ -120,6 +120,24 @@ def _early(step) -> bool:
     return bool(getattr(step, "begins_early", False))
 
 
+def read_later(*tensors: torch.Tensor):
+    """A function returning host copies of ``tensors`` (the first as a numpy array). On
+    CUDA the copies go into pinned memory now, in the current stream's order, without
+    waiting; the function waits for them. On the CPU it copies when called."""
+    if not tensors[0].is_cuda:
+        return lambda: (tensors[0].cpu().numpy(), *(t.cpu() for t in tensors[1:]))
+    host = [torch.empty(t.shape, dtype=t.dtype, pin_memory=True) for t in tensors]
+    for h, t in zip(host, tensors):
+        h.copy_(t, non_blocking=True)
+    done = torch.cuda.Event()
+    done.record()
+
+    def read():
+        done.synchronize()
+        return (host[0].numpy(), *host[1:])
+    return read
+
+
 class Estimator:
     """Frame-to-frame poses from a network (see the module's docstring).
 
@@ -235,10 +253,12 @@ class Estimator:
             return bad
 
     # -- the network ----------------------------------------------------------------------------
-    def estimate(self, prevs: Sequence[PreparedScan], curs: Sequence[PreparedScan]
-                 ) -> list[Estimate]:
+    def estimate(self, prevs: Sequence[PreparedScan], curs: Sequence[PreparedScan],
+                 defer: bool = False):
         """The motions of the pairs ``(prevs[j], curs[j])`` in one batch (no state used or
-        changed)."""
+        changed): a list of :class:`Estimate`; with ``defer``, a function returning it,
+        which waits for the device only when called (on CUDA the results are copied to
+        the host in the stream's order, so further work may be queued first)."""
         chain = getattr(self.forward, "chain", None) if self.shared_encoder else None
         if chain is not None and len(prevs) > 1 and \
                 all(prevs[j + 1] is curs[j] for j in range(len(prevs) - 1)):
@@ -262,18 +282,23 @@ class Estimator:
                 first = self._decode_kept(prevs[0], curs[0])
             else:
                 first = None
-            mats, ok_pose, ok_eig, eig = self._forward_pairs(sp, sn, tp, tn, first)
-        res = []
-        for j in range(len(prevs)):
-            if not bool(ok_pose[j]):
-                res.append(Estimate(None, math.nan, "the network's pose is not finite"))
-            elif not bool(ok_eig[j]):
-                res.append(Estimate(None, math.nan,
-                                    "the network's point-to-plane eigenvalues are not finite"))
-            else:
-                res.append(Estimate(nearest_rigid(np.linalg.inv(mats[j])),
-                                    degeneracy_score(eig[j], sp.shape[1])))
-        return res
+            read = self._forward_pairs(sp, sn, tp, tn, first)
+        rows = sp.shape[1]
+
+        def results() -> list[Estimate]:
+            mats, ok_pose, ok_eig, eig = read()
+            res = []
+            for j in range(len(prevs)):
+                if not bool(ok_pose[j]):
+                    res.append(Estimate(None, math.nan, "the network's pose is not finite"))
+                elif not bool(ok_eig[j]):
+                    res.append(Estimate(None, math.nan, "the network's point-to-plane "
+                                        "eigenvalues are not finite"))
+                else:
+                    res.append(Estimate(nearest_rigid(np.linalg.inv(mats[j])),
+                                        degeneracy_score(eig[j], rows)))
+            return res
+        return results if defer else results()
 
     def _decode_kept(self, prev: PreparedScan, cur: PreparedScan):
         """The network's output for one pair, the source's encoding taken from the pair
@@ -290,8 +315,8 @@ class Estimator:
 
     def _forward_pairs(self, sp, sn, tp, tn, first=None):
         """The network on stacked pairs (``first``: its first pass's output, when made
-        already): host copies of the (B, 4, 4) motions, the finite flags of the poses and of
-        the eigenvalues, and the eigenvalues."""
+        already), queued: a function returning host copies of the (B, 4, 4) motions, the
+        finite flags of the poses and of the eigenvalues, and the eigenvalues."""
         R, T, out = network_passes(self.forward, sp, sn, tp, tn, self.passes, first)
         ok_pose = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(T).all(1)
         eig = getattr(out, "eigvals", None)
@@ -302,22 +327,18 @@ class Estimator:
             _, nn = ops.knn(moved, tp, 1)
             pick = lambda t: torch.gather(t, 1, nn.expand(-1, -1, 3))   # noqa: E731
             _, eig = ops.p2pl_solve(moved, pick(tp), pick(tn))
-        mats = to_matrix(R, T).cpu().numpy()
-        ok_pose = ok_pose.cpu()
-        ok_eig = torch.isfinite(eig).all(1).cpu()
-        eig = eig.cpu()
-        return mats, ok_pose, ok_eig, eig
+        return read_later(to_matrix(R, T), ok_pose, torch.isfinite(eig).all(1), eig)
 
     def lookahead(self, preps: Sequence[PreparedScan | BadFrame],
-                  prev: PreparedScan | None = None
-                  ) -> list[tuple[PreparedScan, Estimate] | None]:
+                  prev: PreparedScan | None = None, defer: bool = False):
         """Motions for consecutive prepared frames in one batch, each against the good frame
         before it (the pairs :meth:`advance` forms, as long as no frame turns out bad on the
         network's side; :meth:`advance` checks that the reference matches), the first
         against ``prev`` (None: the last good frame so far; a runner that batches ahead
         passes the last prepared frame of the chunk before). Aligned with ``preps``:
-        ``(reference, estimate)``, or None for a bad frame and for a first frame. Changes
-        no state (another thread may run it while frames advance)."""
+        ``(reference, estimate)``, or None for a bad frame and for a first frame; with
+        ``defer``, a function returning that list (see :meth:`estimate`). Changes no state
+        (another thread may run it while frames advance)."""
         prev, pairs, slots = self._prev if prev is None else prev, [], []
         for j, p in enumerate(preps):
             if isinstance(p, BadFrame):
@@ -326,12 +347,15 @@ class Estimator:
                 pairs.append((prev, p))
                 slots.append(j)
             prev = p
-        out: list = [None] * len(preps)
-        if pairs:
-            res = self.estimate([a for a, _ in pairs], [b for _, b in pairs])
-            for j, (a, _), r in zip(slots, pairs, res):
+        read = self.estimate([a for a, _ in pairs], [b for _, b in pairs], defer=True) \
+            if pairs else list
+
+        def results() -> list:
+            out: list = [None] * len(preps)
+            for j, (a, _), r in zip(slots, pairs, read()):
                 out[j] = (a, r)
-        return out
+            return out
+        return results if defer else results()
 
     # -- the trajectory -----------------------------------------------------------------------
     def advance(self, prepared: PreparedScan | BadFrame,

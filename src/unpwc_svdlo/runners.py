@@ -133,10 +133,12 @@ class Runner(ABC):
         for chunk, error in chunks:
             yield chunk, error, (self._batch(est, chunk, None) if chunk else None)
 
-    def _batch(self, est: Estimator, frames: list, prev, tl: dict | None = None):
+    def _batch(self, est: Estimator, frames: list, prev, tl: dict | None = None,
+               defer: bool = False):
         """One chunk's network pairs in one batch, the first against ``prev`` (None: the
         estimator's last good frame): ``(preps, ahead, seconds a frame)``; its seconds are
-        added to ``tl`` (default the timeline)."""
+        added to ``tl`` (default the timeline). With ``defer``, ``ahead`` is a function
+        returning it (:meth:`Estimator.lookahead`'s), the batch queued on the device."""
         tl = self.timeline if tl is None else tl
         t0 = time.perf_counter()
         preps, ahead = [f.prep for f in frames], [None] * len(frames)
@@ -151,8 +153,10 @@ class Runner(ABC):
                          for f, p in zip(frames, preps)]
                 t2 = time.perf_counter()
                 tl["preparation"] += t2 - t1
-                ahead = est.lookahead(preps, prev)
+                ahead = est.lookahead(preps, prev, defer=defer)
                 tl["network batch"] += time.perf_counter() - t2
+            elif defer:
+                ahead = (lambda none: lambda: none)(ahead)
         return preps, ahead, (time.perf_counter() - t0) / len(frames)
 
     def _advance(self, est: Estimator, frames: list, preps, ahead, shared: float):
@@ -249,8 +253,12 @@ class StagedRunner(PrefetchRunner):
     the frame before it is done, so it runs as :class:`PrefetchRunner` does."""
 
     def __init__(self, depth: int | None = None, workers: int | None = None,
-                 network_thread: bool | None = None):
+                 network_thread: bool | None = None, queue_ahead: bool | None = None):
         super().__init__(depth)
+        if queue_ahead is not None and not isinstance(queue_ahead, bool):
+            raise ValueError(f"StagedRunner: queue_ahead must be None, True or False, got "
+                             f"{queue_ahead!r}")
+        self.queue_ahead = queue_ahead
         if workers is not None and (isinstance(workers, bool) or
                                     not isinstance(workers, (int, np.integer)) or workers < 1):
             raise ValueError(f"StagedRunner: workers must be None or an int >= 1, got "
@@ -277,7 +285,51 @@ class StagedRunner(PrefetchRunner):
             return self.network_thread
         return bool(est.post_steps) and est.device.type == "cuda"
 
+    def queues_ahead(self, est: Estimator) -> bool:
+        """Whether, without a network thread, each chunk's batch is queued on the device
+        before the results of the chunk before are read (so the device does not wait for
+        the host between batches): ``queue_ahead``, or where None on CUDA; never for a
+        sequential (deskewing) estimator or with a network thread."""
+        if est.sequential or self.batches_ahead(est):
+            return False
+        if self.queue_ahead is not None:
+            return self.queue_ahead
+        return est.device.type == "cuda"
+
+    def _queued(self, est, chunks):
+        """:meth:`_batches` with each chunk's batch queued before the chunk before is read
+        back, the first pair against the last prepared frame of the chunk before (as a
+        network thread's; :meth:`Estimator.advance` checks the reference)."""
+        pending, prev = None, None
+
+        def read(item):
+            chunk, error, queued = item
+            if not chunk:
+                return chunk, error, None
+            preps, ahead, shared = queued
+            t0 = time.perf_counter()
+            ahead = ahead()
+            spent = time.perf_counter() - t0
+            self.timeline["network batch"] += spent
+            return chunk, error, (preps, ahead, shared + spent / len(chunk))
+
+        for chunk, error in chunks:
+            queued = None
+            if chunk:
+                queued = self._batch(est, chunk, prev, defer=True)
+                good = [p for p in queued[0] if isinstance(p, PreparedScan)]
+                if good:
+                    prev = good[-1]
+            if pending is not None:
+                yield read(pending)
+            pending = (chunk, error, queued)
+        if pending is not None:
+            yield read(pending)
+
     def _batches(self, est, chunks):
+        if self.queues_ahead(est):
+            yield from self._queued(est, chunks)
+            return
         if not self.batches_ahead(est):
             yield from super()._batches(est, chunks)
             return
