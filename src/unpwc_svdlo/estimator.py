@@ -272,9 +272,9 @@ class Estimator:
             sn = torch.stack([p.normals for p in prevs])
             tp = torch.stack([c.points for c in curs])
             tn = torch.stack([c.normals for c in curs])
-        # One forward at a time, its outputs read before the next (a runner's network thread
-        # and advance's own pairs; a replayed CUDA graph's output is overwritten by the
-        # next replay of its shape).
+        # One forward at a time, its outputs read (or their copies to the host queued)
+        # before the next (a runner's network thread and advance's own pairs; a replayed
+        # CUDA graph's output is overwritten by the next replay of its shape).
         with self._forward_lock:
             if chain is not None:
                 first = chain(cp, cn)
