@@ -46,7 +46,10 @@ thread (``StagedRunner(network_thread=...)``; default: on in the hybrid mode on 
 ``--shared-encoder on,off``: each model runs with a batch's consecutive pairs encoded as one
 chain (on, ``Odometry``'s way: each cloud through the encoder once) and as separate pairs
 (off), the same poses either way. ``--queue-ahead on,off``: the staged runner queues each
-batch on the device before reading the one before back (on, its default on CUDA) or not. ``--device-timeline`` (CUDA): one more pipelined run per
+batch on the device before reading the one before back (on, its default on CUDA) or not.
+``--retain-memory on,off``: each row with freed CPU memory kept in the process for reuse
+(on, ``Odometry``'s default on the CPU: ``unpwc_svdlo.retain_cpu_memory``) and handed back
+to the system (off), set before each of its runs. ``--device-timeline`` (CUDA): one more pipelined run per
 model under torch.profiler, saying how long the GPU ran kernels, per stream, and which
 kernels took the most of it (the profiler slows the host: a diagnosis, not a speed).
 
@@ -81,6 +84,7 @@ from _gpu_timeline import activities, kernel_summary  # noqa: E402
 from bench_kernels import cpu_model  # noqa: E402
 
 from unpwc_svdlo import build_info  # noqa: E402
+from unpwc_svdlo.cpu_memory import retain_cpu_memory, retaining_cpu_memory  # noqa: E402
 from unpwc_svdlo import odometry as odo_mod  # noqa: E402
 from unpwc_svdlo.runners import StagedRunner, make_runner  # noqa: E402
 from unpwc_svdlo.localmap import parse_refine_config  # noqa: E402
@@ -178,6 +182,20 @@ def device_timeline(odo, seq, runner, top: int = 8) -> dict:
     return {"wall_s": round(wall, 3), "frames": len(seq), **kernel_summary(prof, top)}
 
 
+def set_retain(retain: bool | None) -> None:
+    """``--retain-memory``'s choice for the next run (None: leave it as Odometry set it)."""
+    if retain is not None:
+        retain_cpu_memory(retain)
+
+
+def on_off(text: str, option: str) -> list[bool]:
+    """``on``, ``off`` or ``on,off`` -> [True], [False], [True, False]; a clear exit else."""
+    words = [w.strip() for w in text.split(",") if w.strip()]
+    if not words or any(w not in ("on", "off") for w in words):
+        sys.exit(f"bench_odometry: {option} takes on, off or on,off, got {text!r}")
+    return [w == "on" for w in words]
+
+
 def throughput(args, device: str) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_odometry_") as tmp:
@@ -203,10 +221,10 @@ def throughput(args, device: str) -> list[dict]:
         # way once, pipelined and serial), so that a host whose speed drifts during the call
         # shifts every way alike.
         ways_all = []
-        for name, passes, workers, shared, size, queue in [
-                (m, n, w, s, b, q) for m in args.models for n in args.passes
+        for name, passes, workers, shared, size, queue, retain in [
+                (m, n, w, s, b, q, r) for m in args.models for n in args.passes
                 for w in args.workers for s in args.shared for b in args.batch_sizes
-                for q in args.queue]:
+                for q in args.queue for r in args.retain]:
             odo, note = make_odometry(name, device, args.refine, size,
                                       args.cuda_graphs, passes, args.deskew, args.refine_config)
             odo.estimator.shared_encoder = shared
@@ -217,6 +235,7 @@ def throughput(args, device: str) -> list[dict]:
                 (f", {workers} workers" if workers is not None else "") + \
                 (f", batch {size}" if len(args.batch_sizes) > 1 else "") + \
                 ({True: ", queued ahead", False: ", not queued ahead", None: ""}[queue]) + \
+                ({True: ", memory retained", False: ", memory not retained", None: ""}[retain]) + \
                 ("" if shared else ", pairs encoded apart")
             kw = pipelined(args, workers, queue)
             runner = kw["runner"] if not isinstance(kw["runner"], (str, type(None))) else \
@@ -230,8 +249,10 @@ def throughput(args, device: str) -> list[dict]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 for pf in (args.prefetch, 0):
+                    set_retain(retain)
                     odo.run(warm, progress=False, **ways[pf])
             ways_all.append(dict(name=name, passes=passes, shared=shared, odo=odo, note=note,
+                                 retain=retain,
                                  label=label, kw=kw, runner=runner, depth=depth, ways=ways,
                                  best={}, walls=defaultdict(list)))
         with warnings.catch_warnings():
@@ -239,6 +260,7 @@ def throughput(args, device: str) -> list[dict]:
             for _ in range(args.repeat):       # in turns, the faster of each kept
                 for way in ways_all:
                     for pf in (args.prefetch, 0):
+                        set_retain(way["retain"])
                         t0 = time.perf_counter()
                         traj = way["odo"].run(seq, progress=False, **way["ways"][pf])
                         wall = time.perf_counter() - t0
@@ -266,6 +288,8 @@ def throughput(args, device: str) -> list[dict]:
                                  queued_ahead=(runner.queues_ahead(odo.estimator)
                                                if pf and hasattr(runner, "queues_ahead")
                                                else None),
+                                 memory_retained=(way["retain"] if way["retain"] is not None
+                                                  else retaining_cpu_memory()),
                                  frames=len(seq), batch=odo.batch_size, prefetch=pf,
                                  cuda_graphs=bool(getattr(odo.forward, "replays", 0)),
                                  fps=round(len(seq) / w, 2),
@@ -432,6 +456,10 @@ def main(argv=None):
                    help="throughput: the staged runner queues each batch before reading the "
                         "one before back (on; its default on CUDA) or not (off); 'on,off' "
                         "runs both")
+    p.add_argument("--retain-memory", dest="retain_text", default=None, metavar="on,off",
+                   help="throughput: each row with freed CPU memory kept in the process "
+                        "(on; Odometry's default on the CPU, retain_cpu_memory) or handed "
+                        "back to the system (off); 'on,off' runs both, set before each run")
     p.add_argument("--device-timeline", action="store_true",
                    help="CUDA: one more pipelined run per model under torch.profiler: how "
                         "long the GPU was busy, per stream, and its costliest kernels")
@@ -471,16 +499,9 @@ def main(argv=None):
         args.frames, args.models = min(args.frames, 10), ["lite"]
     if any(m not in ("default", "lite") for m in args.models):
         sys.exit(f"bench_odometry: --models takes default and lite, got {args.models}")
-    queue = [w.strip() for w in (args.queue_text or "").split(",") if w.strip()]
-    if any(w not in ("on", "off") for w in queue) or (args.queue_text is not None and not queue):
-        sys.exit(f"bench_odometry: --queue-ahead takes on, off or on,off, got "
-                 f"{args.queue_text!r}")
-    args.queue = [w == "on" for w in queue] or [None]
-    shared = [w.strip() for w in args.shared_text.split(",") if w.strip()]
-    if not shared or any(w not in ("on", "off") for w in shared):
-        sys.exit(f"bench_odometry: --shared-encoder takes on, off or on,off, got "
-                 f"{args.shared_text!r}")
-    args.shared = [w == "on" for w in shared]
+    args.queue = on_off(args.queue_text, "--queue-ahead") if args.queue_text else [None]
+    args.shared = on_off(args.shared_text, "--shared-encoder")
+    args.retain = on_off(args.retain_text, "--retain-memory") if args.retain_text else [None]
     if args.frames < 4:
         sys.exit("bench_odometry: --frames must be at least 4")
     if args.prefetch is not None and args.prefetch < 1:

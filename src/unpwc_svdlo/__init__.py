@@ -6,10 +6,11 @@ of :mod:`unpwc_svdlo.ops`.
 
 from unpwc_svdlo._ext import build_info
 from unpwc_svdlo import ops
+from unpwc_svdlo.cpu_memory import retain_cpu_memory
 
 __version__ = "0.1.0"
 
-__all__ = ["Odometry", "Trajectory", "__version__", "build_info", "ops"]
+__all__ = ["Odometry", "Trajectory", "__version__", "build_info", "ops", "retain_cpu_memory"]
 
 
 def __getattr__(name):

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unpwc_svdlo.cpu_memory import retain_by_default
 from unpwc_svdlo.data.base import UnreadableScan
 from unpwc_svdlo.data.preprocess import PreprocessConfig
 from unpwc_svdlo.estimator import (BAD_FRAMES, DEGENERACY_THRESHOLD, Estimator,
@@ -200,6 +201,8 @@ class Odometry:
             config = cfg_w
         self.config = config = config or ModelConfig()
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            retain_by_default()       # the network's 32 MiB blocks reused, not faulted in anew
         if model is None:
             from unpwc_svdlo.model import UnPWCSVDLO
             model = UnPWCSVDLO(config)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from unpwc_svdlo.cpu_memory import retain_by_default
 from unpwc_svdlo.loading import resolve_device as _resolve
 
 __all__ = ["DistInfo", "resolve_device", "setup_distributed", "teardown_distributed"]
@@ -53,6 +54,8 @@ def setup_distributed(device: str | torch.device = "auto") -> tuple[DistInfo, to
     dev = resolve_device(device, local)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
+    else:
+        retain_by_default()
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
         info.owns_group = True
