@@ -805,6 +805,39 @@ def test_network_thread_raises_at_its_chunk_and_stops(street):
     assert prefetch_threads() == []
 
 
+@pytest.mark.parametrize("prefetch", [None, 1])
+def test_queued_runner_raises_at_the_network_s_chunk_after_the_chunks_before(street,
+                                                                           prefetch):
+    """An error of the network while a batch is queued ahead comes out of run after the
+    frames of the chunk before (read back first), as without queuing: the same frames
+    done, the same partial trajectory."""
+    scans = street[0]
+
+    class Breaks(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner, self.calls = tiny_model(), 0
+
+        def forward(self, *args):
+            self.calls += 1
+            if self.calls == 3:
+                raise KeyError("the third batch")
+            return self.inner(*args)
+
+    seen = {}
+    for queue in (False, True):
+        odo = make_odo(model=Breaks(), batch_size=2)
+        done = []
+        with pytest.raises(KeyError, match="the third batch"):
+            odo.run(scans, progress=False, runner=StagedRunner(prefetch, queue_ahead=queue),
+                    on_frame=lambda k, pose, info: done.append(k))
+        seen[queue] = (done, odo.partial_trajectory.poses)
+        time.sleep(0.2)
+        assert prefetch_threads() == []
+    assert seen[True][0] == seen[False][0] and len(seen[True][0]) >= 3
+    np.testing.assert_array_equal(seen[True][1], seen[False][1])
+
+
 @pytest.mark.parametrize("reanchor", [1e9, 0.7])
 def test_local_map_holds_each_frame_moved_into_the_newest_one(street, reanchor):
     """The held clouds (one tensor in an anchor frame, moved to a new anchor every

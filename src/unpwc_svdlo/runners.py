@@ -316,7 +316,13 @@ class StagedRunner(PrefetchRunner):
         for chunk, error in chunks:
             queued = None
             if chunk:
-                queued = self._batch(est, chunk, prev, defer=True)
+                try:
+                    queued = self._batch(est, chunk, prev, defer=True)
+                except Exception:
+                    # The chunk before is done first, as without queuing ahead.
+                    if pending is not None:
+                        yield read(pending)
+                    raise
                 good = [p for p in queued[0] if isinstance(p, PreparedScan)]
                 if good:
                     prev = good[-1]
