@@ -2,11 +2,11 @@
 block, checked through the process's resident set, and who decides."""
 
 import ctypes
+import subprocess
 import sys
 import warnings
 
 import pytest
-import torch
 
 from unpwc_svdlo import cpu_memory
 from unpwc_svdlo.cpu_memory import ENV, retain_by_default, retain_cpu_memory
@@ -36,27 +36,36 @@ def fresh(monkeypatch):
     cpu_memory._state = before
 
 
-def _rss_mib() -> float:
+# Run in a process of its own: what glibc does with a freed block depends on what the heap
+# holds already (a block served from free heap space is never an mmap one).
+HEAP_PROBE = """
+import numpy as np
+from unpwc_svdlo.cpu_memory import retain_cpu_memory
+
+def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * 4096 / 2 ** 20
 
+def drop(mib):   # how far the resident set falls when a touched block is freed
+    block = np.ones(mib * 2 ** 18, dtype=np.float32)
+    peak = rss()
+    del block
+    return peak - rss()
 
-def _freed_block_drop(mib: int = 96) -> float:
-    """How far the resident set falls when a touched block of ``mib`` MiB is freed."""
-    t = torch.ones(mib * 2 ** 18)        # float32: 4 bytes an element
-    peak = _rss_mib()
-    del t
-    return peak - _rss_mib()
+print(retain_cpu_memory(True), drop(96), drop(96))
+# Larger than all the heap holds: glibc's way again serves it with mmap and gives it back.
+print(retain_cpu_memory(False), drop(256))
+"""
 
 
 @needs_glibc
-def test_retained_memory_stays_in_the_process_and_default_gives_it_back(fresh):
-    assert retain_cpu_memory(True) is True
-    assert cpu_memory.retaining_cpu_memory() is True
-    _freed_block_drop()                   # the heap grown once
-    assert _freed_block_drop() < 16       # kept for the next block
-    assert retain_cpu_memory(False) is False
-    assert _freed_block_drop() > 80       # glibc's way: an mmap block handed back
+def test_retained_memory_stays_in_the_process_and_default_gives_it_back():
+    out = subprocess.run([sys.executable, "-c", HEAP_PROBE], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[0] == "True" and out[3] == "False"
+    first, second, after = float(out[1]), float(out[2]), float(out[4])
+    assert first < 16 and second < 16     # each freed 96 MiB block kept for the next one
+    assert after > 200                    # the 256 MiB block handed back when freed
 
 
 @needs_glibc
@@ -89,6 +98,6 @@ def test_bad_choices_are_named(fresh, monkeypatch):
 
 
 def test_without_glibc_nothing_is_done(fresh, monkeypatch):
-    monkeypatch.setattr(cpu_memory, "_mallopt", lambda: None)
+    monkeypatch.setattr(cpu_memory, "_libc", lambda: None)
     assert retain_cpu_memory(True) is False
     assert retain_by_default() is False

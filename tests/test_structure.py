@@ -36,7 +36,8 @@ PKG = "unpwc_svdlo"
 # Bottom first. A name covers the module and everything under it, unless a longer name of
 # another layer covers that part.
 LAYERS = [
-    ("kernels", ["unpwc_svdlo._C", "unpwc_svdlo._ext", "unpwc_svdlo._device"]),
+    ("kernels", ["unpwc_svdlo._C", "unpwc_svdlo._ext", "unpwc_svdlo._device",
+                 "unpwc_svdlo.cpu_memory"]),
     ("ops", ["unpwc_svdlo.ops"]),
     ("geometry", ["unpwc_svdlo.geometry"]),
     ("data", ["unpwc_svdlo.data"]),

@@ -37,35 +37,38 @@ _lock = threading.Lock()
 _state: bool | None = None    # None: not chosen yet in this process
 
 
-def _mallopt():
-    """glibc's ``mallopt``, or None where the C library is not glibc."""
+def _libc():
+    """glibc, or None where the C library is not glibc."""
     if not sys.platform.startswith("linux"):
         return None
     try:
         libc = ctypes.CDLL(None)
         libc.gnu_get_libc_version          # glibc only (musl has mallopt as a no-op stub)
-        fn = libc.mallopt
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
     except (OSError, AttributeError):
         return None
-    fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return fn
+    return libc
 
 
 def retain_cpu_memory(enable: bool = True) -> bool:
     """Keep freed CPU memory in the process for reuse (``enable=True``) or give glibc its
-    default limits back (``False``; its dynamic ``mmap`` threshold stays off). Process-wide
-    and immediate for later allocations. Returns whether memory is now retained: False
-    where the C library is not glibc."""
+    default limits back (``False``; the free memory kept so far is handed back to the
+    system, and glibc's dynamic ``mmap`` threshold stays off). Process-wide and immediate
+    for later allocations. Returns whether memory is now retained: False where the C
+    library is not glibc."""
     global _state
     if not isinstance(enable, bool):
         raise ValueError(f"retain_cpu_memory: enable must be True or False, got {enable!r}")
-    fn = _mallopt()
+    libc = _libc()
     with _lock:
-        if fn is None:
+        if libc is None:
             _state = False
             return False
         values = _RETAIN if enable else _GLIBC
-        ok = all(fn(k, v) == 1 for k, v in values.items())
+        ok = all(libc.mallopt(k, v) == 1 for k, v in values.items())
+        if not enable:
+            libc.malloc_trim(0)
         _state = enable and ok
         return _state
 

@@ -347,8 +347,13 @@ class Estimator:
                 pairs.append((prev, p))
                 slots.append(j)
             prev = p
-        read = self.estimate([a for a, _ in pairs], [b for _, b in pairs], defer=True) \
-            if pairs else list
+        if not pairs:
+            read = list
+        elif defer:
+            read = self.estimate([a for a, _ in pairs], [b for _, b in pairs], defer=True)
+        else:
+            got = self.estimate([a for a, _ in pairs], [b for _, b in pairs])
+            read = lambda: got          # noqa: E731
 
         def results() -> list:
             out: list = [None] * len(preps)
