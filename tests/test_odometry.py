@@ -155,6 +155,28 @@ def test_batched_run_equals_frame_by_frame(street, batch):
         make_odo(batch_size=0)
 
 
+def test_run_keeps_every_pose_as_its_buffer_grows(street, monkeypatch):
+    """run's poses go into one array that doubles when full: with room for 2 the
+    trajectory (and a partial one, when the iterable raises) is the one it gives with room
+    to spare, and the ground truth's."""
+    from unpwc_svdlo import odometry
+    scans, poses, _ = street
+    full = make_odo(model=GroundTruthStandIn(scans, poses)).run(scans, progress=False)
+    monkeypatch.setattr(odometry._PoseBuffer, "CAPACITY", 2)
+    small = make_odo(model=GroundTruthStandIn(scans, poses)).run(scans, progress=False)
+    np.testing.assert_array_equal(small.poses, full.poses)
+    np.testing.assert_allclose(small.poses, poses, atol=1e-4)
+
+    def five_then_gone():
+        yield from scans[:5]
+        raise KeyError("the sensor is gone")
+
+    odo = make_odo(model=GroundTruthStandIn(scans, poses))
+    with pytest.raises(KeyError, match="the sensor is gone"):
+        odo.run(five_then_gone(), progress=False)
+    np.testing.assert_array_equal(odo.partial_trajectory.poses, full.poses[:5])
+
+
 def test_default_batch_size_by_device_and_network():
     """batch_size=None: 16 pairs on CUDA; on the CPU 8 for a network of at most 4096
     level-0 points (lite, whose batched ops fill the cores better), 1 for larger ones."""

@@ -385,7 +385,7 @@ class Odometry:
         if timestamps is None:
             timestamps = getattr(frames, "timestamps", None)
         total = len(frames) if progress and hasattr(frames, "__len__") else None
-        poses, infos, kind, bar = [], [], None, None
+        poses, infos, kind, bar = _PoseBuffer(), [], None, None
         try:
             if progress:
                 try:
@@ -415,7 +415,36 @@ class Odometry:
         return _trajectory(poses, infos, kind, timestamps, False)
 
 
-def _trajectory(poses: list, infos: list, kind, timestamps, partial: bool) -> Trajectory:
+class _PoseBuffer:
+    """``run``'s poses in one (capacity, 4, 4) float64 array that doubles when full. A
+    list of one small array a frame scatters long-lived 128-byte blocks over the heap
+    among the network's large transient ones, which then cannot be reused whole: the
+    process grew by about 27 MiB a 1000 frames so (docs/benchmarks.md)."""
+
+    CAPACITY = 1024
+
+    def __init__(self):
+        self._data = np.empty((self.CAPACITY, 4, 4), dtype=np.float64)
+        self._n = 0
+
+    def append(self, pose: np.ndarray) -> None:
+        if self._n == len(self._data):
+            grown = np.empty((2 * len(self._data), 4, 4), dtype=np.float64)
+            grown[:self._n] = self._data
+            self._data = grown
+        self._data[self._n] = pose
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def array(self, n: int) -> np.ndarray:
+        """A copy of the first ``n`` poses, (n, 4, 4)."""
+        return self._data[:n].copy()
+
+
+def _trajectory(poses: _PoseBuffer, infos: list, kind, timestamps,
+                partial: bool) -> Trajectory:
     """``run``'s result from its per-frame poses and infos; a ``partial`` one (the frames
     done before an exception) takes the first of the timestamps, or the frame indices where
     too few were given."""
@@ -426,7 +455,7 @@ def _trajectory(poses: list, infos: list, kind, timestamps, partial: bool) -> Tr
         stamps = stamps[:n] if len(stamps) >= n else np.arange(n, dtype=np.float64)
     elif len(stamps) != n:
         raise ValueError(f"Odometry.run: {len(stamps)} timestamps for {n} frames")
-    out = np.stack(poses[:n])
+    out = poses.array(n)
     return Trajectory(
         poses=out if kind == "numpy" else torch.from_numpy(out).to(kind), timestamps=stamps,
         runtime=np.array([i.runtime for i in infos]),
