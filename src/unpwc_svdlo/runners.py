@@ -156,7 +156,8 @@ class Runner(ABC):
                 ahead = est.lookahead(preps, prev, defer=defer)
                 tl["network batch"] += time.perf_counter() - t2
             elif defer:
-                ahead = (lambda none: lambda: none)(ahead)
+                nothing = ahead
+                ahead = lambda: nothing    # noqa: E731  (no pairs: nothing queued)
         return preps, ahead, (time.perf_counter() - t0) / len(frames)
 
     def _advance(self, est: Estimator, frames: list, preps, ahead, shared: float):
